@@ -1,0 +1,120 @@
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use legnav::commands::{bench, scan, step};
+use legnav::profile::ConfigArgs;
+
+/// LegNav: train and evaluate robots that navigate among pedestrians seen as legs by a 2D LiDAR.
+#[derive(Parser)]
+#[command(name = "legnav", version, about)]
+struct Cli {
+    /// Worker threads for batched simulation (default: one per core).
+    #[arg(long, global = true)]
+    threads: Option<usize>,
+    /// Log format on stderr.
+    #[arg(long, global = true, value_enum, default_value = "text")]
+    log_format: LogFormat,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Print the noiseless LiDAR ranges of a JSON scene file as {"ranges": [...]}.
+    Scan {
+        #[arg(long, value_name = "FILE")]
+        scene: PathBuf,
+    },
+    /// Step one environment and write a JSON-lines trace (the reset state, then one line per step).
+    Step {
+        #[command(flatten)]
+        config: ConfigArgs,
+        #[arg(long, default_value = "random")]
+        scenario: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 200)]
+        steps: u64,
+        #[arg(long, value_enum, default_value = "random")]
+        actions: step::ActionMode,
+        /// Upper end of the goal distance for scenarios that use the curriculum distance.
+        #[arg(long, default_value_t = 9.0)]
+        max_goal_distance: f32,
+        #[arg(long, value_name = "FILE", default_value = "trace.jsonl")]
+        trace: PathBuf,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Env-steps/s of the batched simulator with random actions.
+    Sim {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Comma-separated batch sizes.
+        #[arg(long, value_delimiter = ',', default_value = "1,64,1024,4096")]
+        envs: Vec<usize>,
+        #[arg(long, default_value = "random")]
+        scenario: String,
+        /// Seconds timed per batch size.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    match cli.log_format {
+        LogFormat::Text => builder.init(),
+        LogFormat::Json => builder.json().init(),
+    }
+    if let Some(n) = cli.threads {
+        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("configuring the thread pool")?;
+    }
+    match cli.command {
+        Command::Scan { scene } => scan::run(&scene),
+        Command::Step { config, scenario, seed, steps, actions, max_goal_distance, trace } => step::run(&step::StepOptions {
+            cfg: config.load()?,
+            scenario,
+            seed,
+            steps,
+            actions,
+            max_goal_distance,
+            trace,
+        }),
+        Command::Bench { what: BenchCommand::Sim { config, envs, scenario, seconds, seed, json } } => {
+            let cfg = config.load()?;
+            let report = bench::run_sim(&cfg, &scenario, &envs, seconds, seed)?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!("profile {} scenario {}", report.profile, report.scenario);
+                println!("{:>8} {:>8} {:>16}", "envs", "threads", "env-steps/s");
+                for r in &report.results {
+                    println!("{:>8} {:>8} {:>16.0}", r.envs, r.threads, r.env_steps_per_s);
+                }
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,529 @@
+//! One LegNav environment: robot, crowd, sensor, reward and the stacked observation.
+
+use std::sync::Arc;
+
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+
+use crate::SimError;
+use crate::config::{ObservationLayout, PedestrianModel, SimConfig};
+use crate::crowd::{Crowd, ForceObstacles, ForceScratch, HsfmParams, RobotAgent};
+use crate::gait::{GaitParams, LEFT, RIGHT};
+use crate::geometry::{Circle, OrientedBox, Vec2, wrap_angle};
+use crate::lidar::{Lidar, LidarScene, RayCorruption, apply_noise};
+use crate::reward::{self, Events, Outcome, PedView, RewardInputs, RewardParts};
+use crate::robot::{clip_action, unicycle_step};
+use crate::scenario::{EpisodeSettings, EpisodeSpec, Scenario, builtin_scenarios};
+
+/// Everything shared, read-only, by all environments of a batch.
+pub struct SimModel {
+    pub cfg: SimConfig,
+    pub lidar: Lidar,
+    pub hsfm: HsfmParams,
+    pub gait: GaitParams,
+    pub scenarios: Vec<Box<dyn Scenario>>,
+}
+
+impl SimModel {
+    pub fn new(cfg: SimConfig) -> Result<Arc<Self>, SimError> {
+        cfg.validate()?;
+        Ok(Arc::new(Self {
+            lidar: Lidar::new(cfg.lidar.rays, cfg.lidar.range),
+            hsfm: HsfmParams::new(&cfg.hsfm, cfg.pedestrians.body_radius),
+            gait: GaitParams::new(&cfg.gait, &cfg.pedestrians),
+            scenarios: builtin_scenarios(),
+            cfg,
+        }))
+    }
+
+    /// Registry index of a scenario by name.
+    pub fn scenario_index(&self, name: &str) -> Result<usize, SimError> {
+        self.scenarios.iter().position(|s| s.name() == name).ok_or_else(|| {
+            let known: Vec<&str> = self.scenarios.iter().map(|s| s.name()).collect();
+            SimError::UnknownScenario(format!("{name:?}; known: {}", known.join(", ")))
+        })
+    }
+
+    /// Settings for the named scenarios with the profile's ghost probability.
+    pub fn settings_for(&self, names: &[&str], max_goal_distance: f32) -> Result<EpisodeSettings, SimError> {
+        let scenarios = names.iter().map(|n| self.scenario_index(n)).collect::<Result<Vec<_>, _>>()?;
+        Ok(EpisodeSettings { scenarios, max_goal_distance, ghost_probability: self.cfg.episode.ghost_probability })
+    }
+}
+
+/// A seed derived from (seed, stream) with SplitMix64, so neighbouring env indices get
+/// unrelated RNG states.
+pub fn derive_seed(seed: u64, stream: u64) -> u64 {
+    fn mix(mut z: u64) -> u64 {
+        z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    mix(seed ^ mix(stream))
+}
+
+/// The robot's state.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct RobotState {
+    pub x: f32,
+    pub y: f32,
+    pub theta: f32,
+    /// Linear and angular velocity applied in the last step.
+    pub v: f32,
+    pub omega: f32,
+    pub v_max: f32,
+}
+
+/// What one step produced beyond the observation, for metrics, traces and rendering.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct StepInfo {
+    pub step: u32,
+    pub reward: RewardParts,
+    pub events: Events,
+    pub outcome: Option<Outcome>,
+    pub goal_distance: f32,
+    /// Gap between the robot disc and the nearest shoe (legs) or body (discs) edge, ≥ 0.
+    pub min_shoe_gap: f32,
+    /// Robot centre to the nearest pedestrian body centre, and its bearing.
+    pub closest_body: f32,
+    pub closest_bearing: f32,
+    pub yield_zone_occupied: bool,
+    pub ghost: bool,
+}
+
+/// One environment. All state lives in fixed-size arrays or buffers reused across episodes,
+/// so stepping allocates nothing.
+pub struct Env {
+    model: Arc<SimModel>,
+    rng: Pcg64Mcg,
+    seed: u64,
+    index: u64,
+    episode: u64,
+    scenario: usize,
+    spec: EpisodeSpec,
+    obstacles: ForceObstacles,
+    crowd: Crowd,
+    scratch: ForceScratch,
+    robot: RobotState,
+    waypoint: usize,
+    ghost: bool,
+    step: u32,
+    goal_distance: f32,
+    ranges: Vec<f32>,
+    marks: Vec<RayCorruption>,
+    legs: Vec<Circle>,
+    peds_view: Vec<PedView>,
+    pose_stack: Vec<f32>,
+    lidar_stack: Vec<f32>,
+    info: StepInfo,
+}
+
+impl Env {
+    /// Environment `index` of a batch seeded with `seed`; its RNG is Pcg64Mcg seeded from
+    /// [`derive_seed`]. Call [`Env::reset`] before stepping.
+    pub fn new(model: Arc<SimModel>, seed: u64, index: u64) -> Self {
+        let rays = model.cfg.lidar.rays;
+        let frames = model.cfg.observation.frames;
+        Self {
+            rng: Pcg64Mcg::seed_from_u64(derive_seed(seed, index)),
+            seed,
+            index,
+            episode: 0,
+            scenario: 0,
+            spec: EpisodeSpec::default(),
+            obstacles: ForceObstacles::default(),
+            crowd: Crowd::default(),
+            scratch: ForceScratch::default(),
+            robot: RobotState::default(),
+            waypoint: 0,
+            ghost: false,
+            step: 0,
+            goal_distance: 0.0,
+            ranges: vec![0.0; rays],
+            marks: vec![RayCorruption::None; rays],
+            legs: Vec::with_capacity(2 * crate::config::MAX_PEDESTRIANS),
+            peds_view: Vec::with_capacity(crate::config::MAX_PEDESTRIANS),
+            pose_stack: vec![0.0; 3 * frames],
+            lidar_stack: vec![0.0; rays * frames],
+            info: StepInfo::default(),
+            model,
+        }
+    }
+
+    pub fn config(&self) -> &SimConfig {
+        &self.model.cfg
+    }
+    pub fn model(&self) -> &Arc<SimModel> {
+        &self.model
+    }
+    pub fn robot(&self) -> RobotState {
+        self.robot
+    }
+    pub fn crowd(&self) -> &Crowd {
+        &self.crowd
+    }
+    pub fn spec(&self) -> &EpisodeSpec {
+        &self.spec
+    }
+    pub fn goal(&self) -> Vec2 {
+        self.spec.waypoints[self.waypoint]
+    }
+    /// The robot's remaining waypoints, the current goal first.
+    pub fn remaining_waypoints(&self) -> &[Vec2] {
+        &self.spec.waypoints[self.waypoint..]
+    }
+    pub fn is_ghost(&self) -> bool {
+        self.ghost
+    }
+    pub fn scenario_name(&self) -> &str {
+        self.model.scenarios[self.scenario].name()
+    }
+    pub fn episode(&self) -> u64 {
+        self.episode
+    }
+    pub fn step_count(&self) -> u32 {
+        self.step
+    }
+    pub fn info(&self) -> &StepInfo {
+        &self.info
+    }
+    /// The latest ranges as measured (noise included) and which rays the noise corrupted.
+    pub fn ranges(&self) -> &[f32] {
+        &self.ranges
+    }
+    pub fn ray_marks(&self) -> &[RayCorruption] {
+        &self.marks
+    }
+    /// Leg discs (or body discs) the LiDAR saw in the latest scan.
+    pub fn sensed_discs(&self) -> &[Circle] {
+        &self.legs
+    }
+
+    /// The shoe rectangle of a pedestrian's foot.
+    pub fn shoe(&self, i: usize, foot: usize) -> OrientedBox {
+        let g = &self.model.gait;
+        let p = &self.model.cfg.pedestrians;
+        OrientedBox::new(
+            self.crowd.gait.shoe_centre(i, foot, g),
+            Vec2::new(0.5 * p.shoe_length, 0.5 * p.shoe_width),
+            self.crowd.gait.heading[foot][i],
+        )
+    }
+
+    /// Starts a new episode and writes its first observation into `obs`.
+    pub fn reset(&mut self, settings: &EpisodeSettings, obs: &mut [f32]) -> Result<(), SimError> {
+        if settings.scenarios.is_empty() {
+            return Err(SimError::UnknownScenario("the set of unlocked scenarios is empty".into()));
+        }
+        let model = Arc::clone(&self.model);
+        let cfg = &model.cfg;
+        let pick = self.rng.random_range(0..settings.scenarios.len());
+        self.scenario = settings.scenarios[pick];
+        let scenario = model.scenarios.get(self.scenario).ok_or_else(|| {
+            SimError::UnknownScenario(format!("scenario index {} is not registered", self.scenario))
+        })?;
+        scenario.generate(&mut self.spec, &mut self.rng, settings).map_err(|e| SimError::Spawn {
+            source: e,
+            seed: self.seed,
+            env: self.index,
+            episode: self.episode,
+        })?;
+        let [lo, hi] = cfg.episode.vmax_override.unwrap_or(self.spec.vmax_range);
+        let v_max = lo + (hi - lo) * self.rng.random::<f32>();
+        self.robot = RobotState { x: self.spec.robot.x, y: self.spec.robot.y, theta: self.spec.robot_theta, v: 0.0, omega: 0.0, v_max };
+        self.ghost = self.rng.random::<f32>() < settings.ghost_probability;
+        self.waypoint = 0;
+        self.step = 0;
+        self.obstacles.rebuild(
+            self.spec.width,
+            self.spec.height,
+            &self.spec.segments,
+            &self.spec.circles,
+            &self.spec.boxes,
+            &model.hsfm,
+        );
+        self.crowd.clear();
+        self.crowd.stop_and_go = self.spec.stop_and_go;
+        for ped in &self.spec.peds {
+            self.crowd.push(ped.pos, ped.theta, ped.route(), ped.behaviour, ped.respawn, &model.gait, &mut self.rng);
+        }
+        self.goal_distance = (self.goal() - self.position()).norm();
+        self.sense();
+        let frames = cfg.observation.frames;
+        let pose = self.pose_frame();
+        for f in 0..frames {
+            self.pose_stack[3 * f..3 * f + 3].copy_from_slice(&pose);
+        }
+        let rays = cfg.lidar.rays;
+        for f in 0..frames {
+            let (ranges, stack) = (&self.ranges, &mut self.lidar_stack[rays * f..rays * (f + 1)]);
+            normalise_scan(ranges, stack, cfg.lidar.range, cfg.robot.radius);
+        }
+        self.info = StepInfo { goal_distance: self.goal_distance, ghost: self.ghost, ..StepInfo::default() };
+        self.update_pedestrian_view();
+        let (gap, closest, bearing) = self.nearest_pedestrian();
+        self.info.min_shoe_gap = gap;
+        self.info.closest_body = closest;
+        self.info.closest_bearing = bearing;
+        self.write_observation(obs);
+        self.episode += 1;
+        Ok(())
+    }
+
+    fn position(&self) -> Vec2 {
+        Vec2::new(self.robot.x, self.robot.y)
+    }
+
+    /// Advances one control step with the command `[v, ω]` (clipped to the action bounds) and
+    /// writes the new observation into `obs`. Does not reset; see [`crate::VecEnv`].
+    pub fn step(&mut self, action: [f32; 2], obs: &mut [f32]) -> &StepInfo {
+        let model = Arc::clone(&self.model);
+        let cfg = &model.cfg;
+        let r = cfg.robot.radius;
+        let (v, omega) = clip_action(action[0], action[1], self.robot.v_max, cfg.robot.omega_max);
+        let omega_before = self.robot.omega;
+        let from = self.position();
+        let (nx, ny, theta) = unicycle_step(self.robot.x, self.robot.y, self.robot.theta, v, omega, cfg.dt);
+        let (w, h) = (self.spec.width, self.spec.height);
+        let mut events = Events {
+            wall: nx < r || nx > w - r || ny < r || ny > h - r,
+            ..Events::default()
+        };
+        self.robot = RobotState { x: nx.clamp(r, w - r), y: ny.clamp(r, h - r), theta, v, omega, v_max: self.robot.v_max };
+        let to = self.position();
+        let agent = (!self.ghost).then(|| RobotAgent {
+            from,
+            to,
+            velocity: Vec2::from_angle(theta) * v,
+            radius: r,
+        });
+        self.crowd.step(
+            cfg.substeps(),
+            cfg.hsfm_substep,
+            agent,
+            &self.obstacles,
+            &model.hsfm,
+            &model.gait,
+            &mut self.scratch,
+            &mut self.rng,
+        );
+
+        let spec = &self.spec;
+        events.obstacle = spec.circles.iter().any(|c| c.signed_distance(to) < r)
+            || spec.boxes.iter().any(|b| b.distance(to) < r)
+            || spec.segments.iter().any(|s| s.distance(to) < r);
+        self.update_pedestrian_view();
+        let (active, passive) = self.pedestrian_contacts(v);
+        events.active = active;
+        events.passive = passive;
+
+        let before = self.goal_distance;
+        let mut goal_distance = (self.goal() - to).norm();
+        if goal_distance < cfg.goal_radius {
+            if self.waypoint + 1 < self.spec.waypoints.len() {
+                events.waypoint = true;
+                self.waypoint += 1;
+                goal_distance = (self.goal() - to).norm();
+            } else {
+                events.goal = true;
+            }
+        }
+        events.timeout = self.step + 1 >= cfg.max_episode_steps;
+        let progress_from = if events.waypoint { goal_distance } else { before };
+        let goal_bearing = wrap_angle((self.goal() - to).angle() - theta);
+        let (mut parts, occupied) = reward::dense_reward(
+            &cfg.reward,
+            &RewardInputs {
+                goal_distance_before: progress_from,
+                goal_distance,
+                goal_bearing,
+                v,
+                omega,
+                omega_before,
+                v_max: self.robot.v_max,
+                peds: &self.peds_view,
+            },
+        );
+        let outcome = events.outcome();
+        reward::finish(&cfg.reward, &mut parts, outcome);
+        self.goal_distance = goal_distance;
+
+        self.sense();
+        self.push_frame();
+        self.step += 1;
+        let (gap, closest, bearing) = self.nearest_pedestrian();
+        self.info = StepInfo {
+            step: self.step,
+            reward: parts,
+            events,
+            outcome,
+            goal_distance,
+            min_shoe_gap: gap,
+            closest_body: closest,
+            closest_bearing: bearing,
+            yield_zone_occupied: occupied,
+            ghost: self.ghost,
+        };
+        self.write_observation(obs);
+        &self.info
+    }
+
+    /// Body-centre distance and bearing of every pedestrian from the robot.
+    fn update_pedestrian_view(&mut self) {
+        let p = self.position();
+        self.peds_view.clear();
+        for i in 0..self.crowd.n {
+            let d = self.crowd.position(i) - p;
+            self.peds_view.push(PedView { distance: d.norm(), bearing: wrap_angle(d.angle() - self.robot.theta) });
+        }
+    }
+
+    /// (any active contact, any passive contact) with the robot moving at `v`.
+    fn pedestrian_contacts(&self, v: f32) -> (bool, bool) {
+        let cfg = &self.model.cfg;
+        let r = cfg.robot.radius;
+        let p = self.position();
+        let (mut active, mut passive) = (false, false);
+        for i in 0..self.crowd.n {
+            let view = self.peds_view[i];
+            let contact = match cfg.pedestrians.model {
+                PedestrianModel::Discs => view.distance < cfg.pedestrians.body_radius + r,
+                PedestrianModel::Legs => {
+                    view.distance < cfg.collision.body_contact_radius
+                        || [LEFT, RIGHT].iter().any(|&f| self.shoe(i, f).distance(p) < r)
+                }
+            };
+            if contact {
+                if reward::is_active_contact(&cfg.collision, v, view.distance, view.bearing) {
+                    active = true;
+                } else {
+                    passive = true;
+                }
+            }
+        }
+        (active, passive && !active)
+    }
+
+    /// (gap to the nearest shoe or body edge, nearest body-centre distance, its bearing).
+    fn nearest_pedestrian(&self) -> (f32, f32, f32) {
+        let cfg = &self.model.cfg;
+        let p = self.position();
+        let r = cfg.robot.radius;
+        let (mut gap, mut closest, mut bearing) = (f32::INFINITY, f32::INFINITY, 0.0);
+        for (i, view) in self.peds_view.iter().enumerate() {
+            if view.distance < closest {
+                closest = view.distance;
+                bearing = view.bearing;
+            }
+            let g = match cfg.pedestrians.model {
+                PedestrianModel::Discs => view.distance - cfg.pedestrians.body_radius - r,
+                PedestrianModel::Legs => {
+                    self.shoe(i, LEFT).distance(p).min(self.shoe(i, RIGHT).distance(p)) - r
+                }
+            };
+            gap = gap.min(g.max(0.0));
+        }
+        (gap, closest, bearing)
+    }
+
+    /// Casts the scan from the current robot pose, with noise when enabled.
+    fn sense(&mut self) {
+        let model = &self.model;
+        let cfg = &model.cfg;
+        self.legs.clear();
+        for i in 0..self.crowd.n {
+            match cfg.pedestrians.model {
+                PedestrianModel::Legs => {
+                    for foot in [LEFT, RIGHT] {
+                        self.legs.push(Circle::new(self.crowd.gait.heel(i, foot, &model.gait), cfg.pedestrians.leg_radius));
+                    }
+                }
+                PedestrianModel::Discs => {
+                    self.legs.push(Circle::new(self.crowd.position(i), cfg.pedestrians.body_radius));
+                }
+            }
+        }
+        let origin = self.position();
+        let scene = LidarScene {
+            room: Some((self.spec.width, self.spec.height)),
+            segments: &self.spec.segments,
+            circles: &self.spec.circles,
+            boxes: &self.spec.boxes,
+            legs: &self.legs,
+        };
+        model.lidar.cast(origin, self.robot.theta, &scene, &mut self.ranges);
+        if cfg.lidar.noise {
+            apply_noise(
+                &mut self.ranges,
+                &mut self.marks,
+                cfg.lidar.range,
+                cfg.lidar.gaussian_sigma,
+                cfg.lidar.salt_pepper_fraction,
+                &mut self.rng,
+            );
+        } else {
+            self.marks.fill(RayCorruption::None);
+        }
+    }
+
+    /// The goal vector p_t of the configured layout.
+    fn pose_frame(&self) -> [f32; 3] {
+        let cfg = &self.model.cfg.observation;
+        let offset = self.goal() - self.position();
+        let (s, c) = self.robot.theta.sin_cos();
+        let ego = offset.rotate_cs(c, -s) * (1.0 / cfg.distance_scale);
+        let third = match cfg.layout {
+            ObservationLayout::Paper => self.goal_bearing(),
+            ObservationLayout::LegnavSim => self.robot.theta,
+        };
+        [ego.x, ego.y, third / std::f32::consts::PI]
+    }
+
+    fn goal_bearing(&self) -> f32 {
+        wrap_angle((self.goal() - self.position()).angle() - self.robot.theta)
+    }
+
+    /// Drops the oldest frame of both stacks and appends the newest.
+    fn push_frame(&mut self) {
+        let cfg = &self.model.cfg;
+        let pose = self.pose_frame();
+        let n = self.pose_stack.len();
+        self.pose_stack.copy_within(3.., 0);
+        self.pose_stack[n - 3..].copy_from_slice(&pose);
+        let rays = cfg.lidar.rays;
+        let n = self.lidar_stack.len();
+        self.lidar_stack.copy_within(rays.., 0);
+        normalise_scan(&self.ranges, &mut self.lidar_stack[n - rays..], cfg.lidar.range, cfg.robot.radius);
+    }
+
+    /// `[p_{t−N+1} … p_t | k_t | l_{t−N+1} … l_t]`, oldest frame first.
+    fn write_observation(&self, obs: &mut [f32]) {
+        let cfg = &self.model.cfg;
+        assert_eq!(obs.len(), cfg.observation_len(), "observation buffer length");
+        let o = &cfg.observation;
+        let np = self.pose_stack.len();
+        obs[..np].copy_from_slice(&self.pose_stack);
+        let third = match o.layout {
+            ObservationLayout::Paper => self.robot.theta,
+            ObservationLayout::LegnavSim => self.goal_bearing(),
+        };
+        let kin = [
+            self.robot.v / self.robot.v_max.max(1e-3),
+            self.robot.omega / cfg.robot.omega_max,
+            (self.robot.v_max - o.vmax_offset) / o.vmax_span,
+            self.goal_distance / o.distance_scale,
+            third / std::f32::consts::PI,
+        ];
+        obs[np..np + 5].copy_from_slice(&kin);
+        obs[np + 5..].copy_from_slice(&self.lidar_stack);
+    }
+}
+
+/// inv = clip((d_max − d)/(d_max − r), 0, 1): 1 is near, 0 is far or nothing.
+fn normalise_scan(ranges: &[f32], out: &mut [f32], range: f32, robot_radius: f32) {
+    let k = 1.0 / (range - robot_radius);
+    for (o, d) in out.iter_mut().zip(ranges) {
+        *o = ((range - d) * k).clamp(0.0, 1.0);
+    }
+}
