@@ -14,8 +14,6 @@ use crate::geometry::{Circle, OrientedBox, Segment, Vec2, fast_exp, wrap_angle};
 
 /// Waypoints a pedestrian route may hold.
 pub const MAX_WAYPOINTS: usize = 8;
-/// Agents in the force computation: every pedestrian plus the robot.
-const MAX_AGENTS: usize = MAX_PEDESTRIANS + 1;
 /// Guards divisions by a distance (the public code's ε).
 const DIST_EPS: f32 = 1e-3;
 
@@ -179,6 +177,9 @@ pub struct Crowd {
     pub x: [f32; MAX_PEDESTRIANS],
     pub y: [f32; MAX_PEDESTRIANS],
     pub theta: [f32; MAX_PEDESTRIANS],
+    /// cos θ and sin θ, kept in step with `theta`.
+    cos_theta: [f32; MAX_PEDESTRIANS],
+    sin_theta: [f32; MAX_PEDESTRIANS],
     /// Body-frame forward velocity.
     pub u: [f32; MAX_PEDESTRIANS],
     /// Body-frame lateral velocity.
@@ -206,6 +207,8 @@ impl Default for Crowd {
             x: z,
             y: z,
             theta: z,
+            cos_theta: z,
+            sin_theta: z,
             u: z,
             v: z,
             omega: z,
@@ -232,23 +235,174 @@ pub struct RobotAgent {
     pub radius: f32,
 }
 
-/// Scratch space for one sub-step's forces, kept to avoid allocation.
+/// Pedestrian lanes of the force kernels: slots padded to a multiple of the vector width.
+pub const LANES: usize = 32;
+const _: () = assert!(LANES >= MAX_PEDESTRIANS);
+
+/// Scratch space for one sub-step's forces, kept to avoid allocation. The force kernels loop
+/// over the pushed pedestrian `i` (the vector axis) for one source at a time, so every lane
+/// accumulates its own sum in a fixed order: vectorised and bit-reproducible.
 #[derive(Clone, Debug)]
 pub struct ForceScratch {
-    ax: [f32; MAX_AGENTS],
-    ay: [f32; MAX_AGENTS],
-    avx: [f32; MAX_AGENTS],
-    avy: [f32; MAX_AGENTS],
-    ar: [f32; MAX_AGENTS],
-    fx: [f32; MAX_PEDESTRIANS],
-    fy: [f32; MAX_PEDESTRIANS],
+    /// Lanes in use: the pedestrian count rounded up to a multiple of 8.
+    used: usize,
+    x: [f32; LANES],
+    y: [f32; LANES],
+    vx: [f32; LANES],
+    vy: [f32; LANES],
+    /// Σ_j f_ij from agents.
+    fx: [f32; LANES],
+    fy: [f32; LANES],
+    /// Σ_e f_e from obstacles, before the obstacle scale.
+    ox: [f32; LANES],
+    oy: [f32; LANES],
 }
 
 impl Default for ForceScratch {
     fn default() -> Self {
-        let a = [0.0; MAX_AGENTS];
-        let p = [0.0; MAX_PEDESTRIANS];
-        Self { ax: a, ay: a, avx: a, avy: a, ar: a, fx: p, fy: p }
+        let z = [0.0; LANES];
+        Self { used: 0, x: z, y: z, vx: z, vy: z, fx: z, fy: z, ox: z, oy: z }
+    }
+}
+
+impl ForceScratch {
+    /// Loads the pushed pedestrians; padding lanes sit far away from everything.
+    fn load(&mut self, crowd: &Crowd) {
+        self.used = crowd.n.div_ceil(8) * 8;
+        for i in 0..LANES {
+            if i < crowd.n {
+                let vel = crowd.world_velocity(i);
+                self.x[i] = crowd.x[i];
+                self.y[i] = crowd.y[i];
+                self.vx[i] = vel.x;
+                self.vy[i] = vel.y;
+            } else {
+                self.x[i] = 1.0e4 + 10.0 * i as f32;
+                self.y[i] = -1.0e4;
+                self.vx[i] = 0.0;
+                self.vy[i] = 0.0;
+            }
+        }
+        self.fx = [0.0; LANES];
+        self.fy = [0.0; LANES];
+        self.ox = [0.0; LANES];
+        self.oy = [0.0; LANES];
+    }
+
+    /// Adds the force of agent j (position, world velocity, radius) on every lane.
+    #[inline(always)]
+    fn add_agent<const TANGENTIAL: bool>(&mut self, xj: f32, yj: f32, vxj: f32, vyj: f32, radius_sum: f32, p: &HsfmParams) {
+        let (a, inv_b, c, inv_d, k1, k2) = (p.a_agent, p.inv_b_agent, p.c_agent, p.inv_d_agent, p.k1, p.k2);
+        let n = self.used;
+        let (x, y, vx, vy) = (&self.x[..n], &self.y[..n], &self.vx[..n], &self.vy[..n]);
+        let (fxs, fys) = (&mut self.fx[..n], &mut self.fy[..n]);
+        for i in 0..n {
+            let dx = x[i] - xj;
+            let dy = y[i] - yj;
+            let d = (dx * dx + dy * dy).sqrt();
+            // The agent itself (and any coincident agent) is masked out by its zero distance.
+            let mask = if d >= 1e-4 { 1.0 } else { 0.0 };
+            let inv = 1.0 / (d + DIST_EPS);
+            let (nx, ny) = (dx * inv, dy * inv);
+            let (tx, ty) = (-ny, nx);
+            let overlap = radius_sum - d;
+            let g = overlap.max(0.0);
+            let dv_t = (vxj - vx[i]) * tx + (vyj - vy[i]) * ty;
+            let normal = a * fast_exp(overlap * inv_b) + k1 * g;
+            let mut tangential = k2 * g * dv_t;
+            if TANGENTIAL {
+                tangential += c * fast_exp(overlap * inv_d);
+            }
+            fxs[i] += mask * (normal * nx + tangential * tx);
+            fys[i] += mask * (normal * ny + tangential * ty);
+        }
+    }
+
+    /// Adds the force of one obstacle element on every lane; `closest(x, y)` gives the
+    /// element's closest point and whether (x, y) is inside it.
+    #[inline(always)]
+    fn add_element<const JHSFM: bool>(&mut self, k: WallConstants, closest: impl Fn(f32, f32) -> (f32, f32, bool)) {
+        let n = self.used;
+        let (x, y, vx, vy) = (&self.x[..n], &self.y[..n], &self.vx[..n], &self.vy[..n]);
+        let (ox, oy) = (&mut self.ox[..n], &mut self.oy[..n]);
+        for i in 0..n {
+            let (cx, cy, inside) = closest(x[i], y[i]);
+            let (fx, fy) = wall_force::<JHSFM>(x[i], y[i], vx[i], vy[i], cx, cy, inside, k);
+            ox[i] += fx;
+            oy[i] += fy;
+        }
+    }
+
+    #[inline(always)]
+    fn add_obstacles<const JHSFM: bool>(&mut self, o: &ForceObstacles, p: &HsfmParams) {
+        let (w, h) = (o.width, o.height);
+        let p = WallConstants::new(p);
+        if o.room_as_one {
+            self.add_element::<JHSFM>(p, |x, y| {
+                // The nearest of the four walls; ties keep the earlier wall.
+                let (mut best, mut cx, mut cy) = (x, 0.0, y);
+                if w - x < best {
+                    (best, cx, cy) = (w - x, w, y);
+                }
+                if y < best {
+                    (best, cx, cy) = (y, x, 0.0);
+                }
+                if h - y < best {
+                    (cx, cy) = (x, h);
+                }
+                (cx, cy, false)
+            });
+        } else {
+            self.add_element::<JHSFM>(p, |_, y| (0.0, y, false));
+            self.add_element::<JHSFM>(p, |_, y| (w, y, false));
+            self.add_element::<JHSFM>(p, |x, _| (x, 0.0, false));
+            self.add_element::<JHSFM>(p, |x, _| (x, h, false));
+        }
+        for seg in &o.segments {
+            self.add_element::<JHSFM>(p, |x, y| {
+                let c = seg.closest_point(Vec2::new(x, y));
+                (c.x, c.y, false)
+            });
+        }
+        for group in &o.edge_groups {
+            self.add_element::<JHSFM>(p, |x, y| {
+                let q = Vec2::new(x, y);
+                let mut best = group[0].closest_point(q);
+                let mut best_d = (q - best).norm_sq();
+                for e in &group[1..] {
+                    let c = e.closest_point(q);
+                    let d = (q - c).norm_sq();
+                    if d < best_d {
+                        best = c;
+                        best_d = d;
+                    }
+                }
+                (best.x, best.y, false)
+            });
+        }
+        for c in &o.circles {
+            self.add_element::<JHSFM>(p, |x, y| {
+                let (dx, dy) = (x - c.c.x, y - c.c.y);
+                let d = (dx * dx + dy * dy).sqrt();
+                let (ux, uy) = if d > 0.0 { (dx / d, dy / d) } else { (1.0, 0.0) };
+                (c.c.x + ux * c.r, c.c.y + uy * c.r, d < c.r)
+            });
+        }
+        for b in &o.boxes {
+            let (s, co) = b.angle.sin_cos();
+            let (hx, hy) = (b.half.x, b.half.y);
+            self.add_element::<JHSFM>(p, |x, y| {
+                let (dx, dy) = (x - b.c.x, y - b.c.y);
+                let (qx, qy) = (co * dx + s * dy, -s * dx + co * dy);
+                let inside = qx.abs() <= hx && qy.abs() <= hy;
+                let (lx, ly) = if inside {
+                    if hx - qx.abs() < hy - qy.abs() { (hx.copysign(qx), qy) } else { (qx, hy.copysign(qy)) }
+                } else {
+                    (qx.max(-hx).min(hx), qy.max(-hy).min(hy))
+                };
+                (b.c.x + co * lx - s * ly, b.c.y + s * lx + co * ly, inside)
+            });
+        }
     }
 }
 
@@ -275,7 +429,7 @@ impl Crowd {
         self.n += 1;
         self.x[i] = pos.x;
         self.y[i] = pos.y;
-        self.theta[i] = theta;
+        self.set_theta(i, theta);
         self.u[i] = 0.0;
         self.v[i] = 0.0;
         self.omega[i] = 0.0;
@@ -299,8 +453,15 @@ impl Crowd {
     /// World-frame velocity R(θ)·[u, v].
     #[inline]
     pub fn world_velocity(&self, i: usize) -> Vec2 {
-        let (s, c) = self.theta[i].sin_cos();
-        Vec2::new(self.u[i], self.v[i]).rotate_cs(c, s)
+        Vec2::new(self.u[i], self.v[i]).rotate_cs(self.cos_theta[i], self.sin_theta[i])
+    }
+
+    #[inline]
+    fn set_theta(&mut self, i: usize, theta: f32) {
+        let (s, c) = theta.sin_cos();
+        self.theta[i] = theta;
+        self.cos_theta[i] = c;
+        self.sin_theta[i] = s;
     }
 
     #[inline]
@@ -348,42 +509,15 @@ impl Crowd {
         s: &mut ForceScratch,
     ) {
         let n = self.n;
-        for i in 0..n {
-            let vel = self.world_velocity(i);
-            s.ax[i] = self.x[i];
-            s.ay[i] = self.y[i];
-            s.avx[i] = vel.x;
-            s.avy[i] = vel.y;
-            s.ar[i] = p.radius;
-        }
-        let mut agents = n;
-        if let Some((pos, vel, r)) = robot {
-            s.ax[n] = pos.x;
-            s.ay[n] = pos.y;
-            s.avx[n] = vel.x;
-            s.avy[n] = vel.y;
-            s.ar[n] = r;
-            agents += 1;
-        }
-        for i in 0..n {
-            if !self.moves(i) {
-                continue;
-            }
-            let (fx, fy) = agent_forces(i, agents, s, p);
-            let pos = Vec2::new(s.ax[i], s.ay[i]);
-            let vel = Vec2::new(s.avx[i], s.avy[i]);
-            let fo = obstacle_force(pos, vel, obstacles, p) * p.obstacle_scale;
-            s.fx[i] = fx + fo.x;
-            s.fy[i] = fy + fo.y;
-        }
+        accumulate_forces(s, self, robot, obstacles, p);
         let (lo_x, hi_x) = (p.room_margin, obstacles.width - p.room_margin);
         let (lo_y, hi_y) = (p.room_margin, obstacles.height - p.room_margin);
         for i in 0..n {
             if !self.moves(i) {
                 continue;
             }
-            let pos = Vec2::new(s.ax[i], s.ay[i]);
-            let vel = Vec2::new(s.avx[i], s.avy[i]);
+            let pos = Vec2::new(s.x[i], s.y[i]);
+            let vel = Vec2::new(s.vx[i], s.vy[i]);
             let to_goal = self.waypoint(i) - pos;
             let dist = to_goal.norm();
             let goal_force = if dist > p.goal_force_cutoff {
@@ -400,10 +534,11 @@ impl Crowd {
             let steer_mag = steer.norm();
             let k_theta = p.inertia * p.k_lambda * steer_mag;
             let k_omega = p.inertia * (1.0 + p.alpha) * (p.k_lambda * steer_mag / p.alpha).sqrt();
-            let heading_error = if steer_mag > 0.0 { wrap_angle(self.theta[i] - steer.angle()) } else { 0.0 };
+            let fwd = Vec2::new(self.cos_theta[i], self.sin_theta[i]);
+            // wrap(θ − atan2(F)) as the angle from F to the heading, already in (−π, π].
+            let heading_error = fwd.cross(steer).atan2(fwd.dot(steer));
+            let heading_error = if steer_mag > 0.0 { -heading_error } else { 0.0 };
             let torque = (-k_theta * heading_error - k_omega * self.omega[i]).clamp(-p.torque_limit, p.torque_limit);
-            let (st, ct) = self.theta[i].sin_cos();
-            let fwd = Vec2::new(ct, st);
             let f_u = total.dot(fwd);
             let f_v = p.k_o * social.dot(fwd.perp()) - p.k_d * self.v[i];
             let omega = (self.omega[i] + h * torque / p.inertia).clamp(-p.omega_limit, p.omega_limit);
@@ -415,12 +550,10 @@ impl Crowd {
                 u *= k;
                 v *= k;
             }
-            let theta = wrap_angle(self.theta[i] + h * omega);
-            let (st, ct) = theta.sin_cos();
-            let step = Vec2::new(u, v).rotate_cs(ct, st) * h;
+            self.set_theta(i, wrap_angle(self.theta[i] + h * omega));
+            let step = Vec2::new(u, v).rotate_cs(self.cos_theta[i], self.sin_theta[i]) * h;
             self.x[i] = (pos.x + step.x).clamp(lo_x, hi_x);
             self.y[i] = (pos.y + step.y).clamp(lo_y, hi_y);
-            self.theta[i] = theta;
             self.u[i] = u;
             self.v[i] = v;
             self.omega[i] = omega;
@@ -488,7 +621,7 @@ impl Crowd {
         self.x[i] = pos.x;
         self.y[i] = pos.y;
         self.route_idx[i] = 0;
-        self.theta[i] = (self.route[i][0] - pos).angle();
+        self.set_theta(i, (self.route[i][0] - pos).angle());
         self.u[i] = 0.0;
         self.v[i] = 0.0;
         self.omega[i] = 0.0;
@@ -499,102 +632,76 @@ impl Crowd {
     }
 }
 
-/// Σ_j f_ij on agent `i` from every other agent (pedestrians and the robot).
-#[inline]
-fn agent_forces(i: usize, agents: usize, s: &ForceScratch, p: &HsfmParams) -> (f32, f32) {
-    let (xi, yi, vxi, vyi, ri) = (s.ax[i], s.ay[i], s.avx[i], s.avy[i], s.ar[i]);
-    let mut fx = 0.0f32;
-    let mut fy = 0.0f32;
+/// Loads the lanes and sums every force of one sub-step: Σ_j f_ij plus the scaled obstacle
+/// force, into `s.fx`/`s.fy`. Compiled for AVX2+FMA and SSE4.1 with runtime dispatch (the
+/// kernels use no fused operations, so every version gives the same bits).
+#[multiversion::multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+fn accumulate_forces(s: &mut ForceScratch, crowd: &Crowd, robot: Option<(Vec2, Vec2, f32)>, obstacles: &ForceObstacles, p: &HsfmParams) {
+    s.load(crowd);
     let with_tangential = p.c_agent != 0.0;
-    // Branch-free body so that the loop vectorises; the agent itself (and any coincident
-    // agent) is masked out by its zero distance.
-    for j in 0..agents {
-        let dx = xi - s.ax[j];
-        let dy = yi - s.ay[j];
-        let d = (dx * dx + dy * dy).sqrt();
-        let mask = if d >= 1e-4 { 1.0 } else { 0.0 };
-        let inv = 1.0 / (d + DIST_EPS);
-        let nx = dx * inv;
-        let ny = dy * inv;
-        let (tx, ty) = (-ny, nx);
-        let overlap = ri + s.ar[j] - d;
-        let g = overlap.max(0.0);
-        let dv_t = (s.avx[j] - vxi) * tx + (s.avy[j] - vyi) * ty;
-        let normal = p.a_agent * fast_exp(overlap * p.inv_b_agent) + p.k1 * g;
-        let mut tangential = p.k2 * g * dv_t;
+    let r = 2.0 * p.radius;
+    for j in 0..crowd.n {
+        let (xj, yj, vxj, vyj) = (s.x[j], s.y[j], s.vx[j], s.vy[j]);
         if with_tangential {
-            tangential += p.c_agent * fast_exp(overlap * p.inv_d_agent);
+            s.add_agent::<true>(xj, yj, vxj, vyj, r, p);
+        } else {
+            s.add_agent::<false>(xj, yj, vxj, vyj, r, p);
         }
-        fx += mask * (normal * nx + tangential * tx);
-        fy += mask * (normal * ny + tangential * ty);
     }
-    (fx, fy)
+    if let Some((pos, vel, r)) = robot {
+        if with_tangential {
+            s.add_agent::<true>(pos.x, pos.y, vel.x, vel.y, p.radius + r, p);
+        } else {
+            s.add_agent::<false>(pos.x, pos.y, vel.x, vel.y, p.radius + r, p);
+        }
+    }
+    match p.wall_tangential {
+        WallTangential::Friction => s.add_obstacles::<false>(obstacles, p),
+        WallTangential::Jhsfm => s.add_obstacles::<true>(obstacles, p),
+    }
+    for i in 0..crowd.n {
+        s.fx[i] += s.ox[i] * p.obstacle_scale;
+        s.fy[i] += s.oy[i] * p.obstacle_scale;
+    }
 }
 
-/// The force of one obstacle element whose closest point is `cp`; `signed` is the distance
-/// from the pedestrian centre to the surface (negative when the centre is inside).
-#[inline]
-fn wall_force(pos: Vec2, vel: Vec2, cp: Vec2, inside: bool, p: &HsfmParams) -> Vec2 {
-    let diff = pos - cp;
-    let d = diff.norm();
-    let (n, signed) = if inside { (-diff * (1.0 / (d + DIST_EPS)), -d) } else { (diff * (1.0 / (d + DIST_EPS)), d) };
-    let t = n.perp();
-    let penetration = p.radius - signed;
+/// The constants of the obstacle force, copied out of [`HsfmParams`] so that the lane loops
+/// hold them in registers.
+#[derive(Clone, Copy, Debug)]
+struct WallConstants {
+    radius: f32,
+    a: f32,
+    inv_b: f32,
+    c: f32,
+    inv_d: f32,
+    k1: f32,
+    k2: f32,
+}
+
+impl WallConstants {
+    fn new(p: &HsfmParams) -> Self {
+        Self { radius: p.radius, a: p.a_wall, inv_b: p.inv_b_wall, c: p.c_wall, inv_d: p.inv_d_wall, k1: p.k1, k2: p.k2 }
+    }
+}
+
+/// The force of one obstacle element whose closest point is (cx, cy) on a pedestrian at
+/// (x, y) moving at (vx, vy); `inside` when the centre is inside the element. Branch-free, so
+/// that the lane loops vectorise.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn wall_force<const JHSFM: bool>(x: f32, y: f32, vx: f32, vy: f32, cx: f32, cy: f32, inside: bool, k: WallConstants) -> (f32, f32) {
+    let (dx, dy) = (x - cx, y - cy);
+    let d = (dx * dx + dy * dy).sqrt();
+    let sign = if inside { -1.0 } else { 1.0 };
+    let inv = sign / (d + DIST_EPS);
+    let (nx, ny) = (dx * inv, dy * inv);
+    let (tx, ty) = (-ny, nx);
+    let penetration = k.radius - sign * d;
     let g = penetration.max(0.0);
-    let normal = p.a_wall * fast_exp(penetration * p.inv_b_wall) + p.k1 * g;
-    let v_t = vel.dot(t);
-    let tangential = match p.wall_tangential {
-        WallTangential::Friction => -p.k2 * g * v_t,
-        WallTangential::Jhsfm => (p.c_wall * fast_exp(penetration * p.inv_d_wall) + p.k2 * g) * v_t,
-    };
-    n * normal + t * tangential
-}
-
-/// The summed (unscaled) force of all static obstacles on a pedestrian at `pos`.
-fn obstacle_force(pos: Vec2, vel: Vec2, o: &ForceObstacles, p: &HsfmParams) -> Vec2 {
-    let mut f = Vec2::ZERO;
-    let (w, h) = (o.width, o.height);
-    let walls = [
-        (pos.x, Vec2::new(0.0, pos.y)),
-        (w - pos.x, Vec2::new(w, pos.y)),
-        (pos.y, Vec2::new(pos.x, 0.0)),
-        (h - pos.y, Vec2::new(pos.x, h)),
-    ];
-    if o.room_as_one {
-        let nearest = walls.iter().fold(walls[0], |a, b| if b.0 < a.0 { *b } else { a });
-        f = f + wall_force(pos, vel, nearest.1, false, p);
-    } else {
-        for (_, cp) in walls {
-            f = f + wall_force(pos, vel, cp, false, p);
-        }
-    }
-    for s in &o.segments {
-        f = f + wall_force(pos, vel, s.closest_point(pos), false, p);
-    }
-    for group in &o.edge_groups {
-        let mut best = group[0].closest_point(pos);
-        let mut best_d = (pos - best).norm_sq();
-        for e in &group[1..] {
-            let c = e.closest_point(pos);
-            let d = (pos - c).norm_sq();
-            if d < best_d {
-                best = c;
-                best_d = d;
-            }
-        }
-        f = f + wall_force(pos, vel, best, false, p);
-    }
-    for c in &o.circles {
-        let diff = pos - c.c;
-        let d = diff.norm();
-        let dir = if d > 0.0 { diff * (1.0 / d) } else { Vec2::new(1.0, 0.0) };
-        f = f + wall_force(pos, vel, c.c + dir * c.r, d < c.r, p);
-    }
-    for b in &o.boxes {
-        let inside = b.distance(pos) == 0.0;
-        f = f + wall_force(pos, vel, b.closest_boundary_point(pos), inside, p);
-    }
-    f
+    let normal = k.a * fast_exp(penetration * k.inv_b) + k.k1 * g;
+    let v_t = vx * tx + vy * ty;
+    let tangential = if JHSFM { (k.c * fast_exp(penetration * k.inv_d) + k.k2 * g) * v_t } else { -k.k2 * g * v_t };
+    (normal * nx + tangential * tx, normal * ny + tangential * ty)
 }
 
 #[cfg(test)]
@@ -613,21 +720,33 @@ mod tests {
         (p, g, o)
     }
 
+    /// Forces on pedestrian 0 at rest at the origin from a pedestrian at rest at (1, 0).
+    fn pair_force(profile: &str) -> (f32, f32) {
+        let (p, g, o) = setup(profile);
+        let mut rng = Pcg64Mcg::seed_from_u64(0);
+        let mut crowd = Crowd::default();
+        crowd.push(Vec2::ZERO, 0.0, &[Vec2::ZERO], Behaviour::Static, Rect::default(), &g, &mut rng);
+        crowd.push(Vec2::new(1.0, 0.0), 0.0, &[Vec2::ZERO], Behaviour::Static, Rect::default(), &g, &mut rng);
+        let mut s = ForceScratch::default();
+        s.load(&crowd);
+        s.add_agent::<false>(1.0, 0.0, 0.0, 0.0, 0.8, &p);
+        let _ = o;
+        if p.c_agent != 0.0 {
+            s.load(&crowd);
+            s.add_agent::<true>(1.0, 0.0, 0.0, 0.0, 0.8, &p);
+        }
+        (s.fx[0], s.fy[0])
+    }
+
     #[test]
     fn pair_force_by_hand() {
-        // Two agents at rest 1 m apart on the x axis: agent 0 at the origin is pushed along −x,
-        // away from agent 1, by A·e^{(0.8−1)/0.08} (times d/(d+ε) from the guarded normal).
-        let (p, _, _) = setup("paper");
-        let mut s = ForceScratch::default();
-        s.ax[1] = 1.0;
-        s.ar[0] = 0.4;
-        s.ar[1] = 0.4;
-        let (fx, fy) = agent_forces(0, 2, &s, &p);
+        // Agent 0 is pushed along −x, away from agent 1, by A·e^{(0.8−1)/0.08} (times d/(d+ε)
+        // from the guarded normal).
+        let (fx, fy) = pair_force("paper");
         let expected = 2000.0 * (-0.2f32 / 0.08).exp() * (1.0 / 1.001);
         assert!((fx + expected).abs() < 1e-3 && fy.abs() < 1e-6, "{fx} {expected}");
         // JHSFM adds C·e^{(0.8−1)/0.6} along t = (−n_y, n_x) with n = (−1, 0): t = (0, −1).
-        let (p, _, _) = setup("legnav-sim");
-        let (_, fy) = agent_forces(0, 2, &s, &p);
+        let (_, fy) = pair_force("legnav-sim");
         let tangential = 120.0 * (-0.2f32 / 0.6).exp() * (-1.0 / 1.001);
         assert!((fy - tangential).abs() < 1e-2, "{fy} {tangential}");
     }
@@ -636,13 +755,53 @@ mod tests {
     fn wall_force_by_hand() {
         let (p, _, _) = setup("paper");
         // 0.5 m from a wall: A_w·e^{(0.4 − 0.5)/0.08}, pointing away from it.
-        let f = wall_force(Vec2::new(0.5, 6.0), Vec2::ZERO, Vec2::new(0.0, 6.0), false, &p);
+        let (fx, fy) = wall_force::<false>(0.5, 6.0, 0.0, 0.0, 0.0, 6.0, false, WallConstants::new(&p));
         let expected = 2000.0 * (-0.1f32 / 0.08).exp() * (0.5 / 0.501);
-        assert!((f.x - expected).abs() < 1e-2 && f.y.abs() < 1e-6);
+        assert!((fx - expected).abs() < 1e-2 && fy.abs() < 1e-6);
         // In contact (0.3 m) and sliding at 1 m/s along the wall: friction opposes the motion.
-        let f = wall_force(Vec2::new(0.3, 6.0), Vec2::new(0.0, 1.0), Vec2::new(0.0, 6.0), false, &p);
+        let (_, fy) = wall_force::<false>(0.3, 6.0, 0.0, 1.0, 0.0, 6.0, false, WallConstants::new(&p));
         let friction = -2.4e5 * 0.1 * (0.3f32 / 0.301).powi(2);
-        assert!((f.y - friction).abs() < 5.0, "{} vs {friction}", f.y);
+        assert!((fy - friction).abs() < 5.0, "{fy} vs {friction}");
+        // A centre inside an obstacle (which lies at x < 1) leaves through its nearest face.
+        let (fx, _) = wall_force::<false>(0.9, 6.0, 0.0, 0.0, 1.0, 6.0, true, WallConstants::new(&p));
+        assert!(fx > 2000.0, "pushed toward +x, out through the face at x = 1: {fx}");
+    }
+
+    /// The vectorised obstacle kernels agree with the scalar geometry.
+    #[test]
+    fn obstacle_closest_points_match_geometry() {
+        let (p, g, _) = setup("paper");
+        let circles = [Circle::new(Vec2::new(4.0, 4.0), 0.5)];
+        let boxes = [OrientedBox::new(Vec2::new(8.0, 5.0), Vec2::new(0.7, 0.3), 0.6)];
+        let segments = [Segment::new(Vec2::new(2.0, 9.0), Vec2::new(6.0, 10.0))];
+        let mut o = ForceObstacles::default();
+        o.rebuild(12.0, 12.0, &segments, &circles, &boxes, &p);
+        let mut rng = Pcg64Mcg::seed_from_u64(5);
+        let mut crowd = Crowd::default();
+        let spots = [Vec2::new(4.9, 4.2), Vec2::new(8.3, 5.1), Vec2::new(3.0, 9.6), Vec2::new(7.9, 4.9)];
+        for q in spots {
+            crowd.push(q, 0.0, &[q], Behaviour::Static, Rect::default(), &g, &mut rng);
+        }
+        let mut s = ForceScratch::default();
+        s.load(&crowd);
+        s.add_obstacles::<false>(&o, &p);
+        for (i, q) in spots.iter().enumerate() {
+            let mut expected = (0.0, 0.0);
+            let mut add = |c: Vec2, inside: bool| {
+                let f = wall_force::<false>(q.x, q.y, 0.0, 0.0, c.x, c.y, inside, WallConstants::new(&p));
+                expected = (expected.0 + f.0, expected.1 + f.1);
+            };
+            for c in [Vec2::new(0.0, q.y), Vec2::new(12.0, q.y), Vec2::new(q.x, 0.0), Vec2::new(q.x, 12.0)] {
+                add(c, false);
+            }
+            add(segments[0].closest_point(*q), false);
+            let c = circles[0];
+            add(c.c + (*q - c.c) * (c.r / (*q - c.c).norm()), c.signed_distance(*q) < 0.0);
+            add(boxes[0].closest_boundary_point(*q), boxes[0].distance(*q) == 0.0);
+            let tol = 1e-3 * (1.0 + expected.0.abs() + expected.1.abs());
+            assert!((s.ox[i] - expected.0).abs() < tol && (s.oy[i] - expected.1).abs() < tol,
+                "spot {i}: kernel ({}, {}) vs scalar {expected:?}", s.ox[i], s.oy[i]);
+        }
     }
 
     fn walker(crowd: &mut Crowd, from: Vec2, to: Vec2, g: &GaitParams, rng: &mut Pcg64Mcg) {

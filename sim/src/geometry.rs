@@ -92,6 +92,12 @@ impl Neg for Vec2 {
 /// Wraps an angle into (−π, π].
 #[inline]
 pub fn wrap_angle(a: f32) -> f32 {
+    if a > -PI && a <= PI {
+        return a;
+    }
+    if a > -3.0 * PI && a <= 3.0 * PI {
+        return if a > PI { a - TAU } else { a + TAU };
+    }
     let mut w = a % TAU;
     if w > PI {
         w -= TAU;
