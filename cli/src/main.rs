@@ -89,19 +89,24 @@ fn main() -> Result<()> {
         LogFormat::Json => builder.json().init(),
     }
     if let Some(n) = cli.threads {
-        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("configuring the thread pool")?;
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+            .context("configuring the thread pool")?;
     }
     match cli.command {
         Command::Scan { scene } => scan::run(&scene),
-        Command::Step { config, scenario, seed, steps, actions, max_goal_distance, trace } => step::run(&step::StepOptions {
-            cfg: config.load()?,
-            scenario,
-            seed,
-            steps,
-            actions,
-            max_goal_distance,
-            trace,
-        }),
+        Command::Step { config, scenario, seed, steps, actions, max_goal_distance, trace } => {
+            step::run(&step::StepOptions {
+                cfg: config.load()?,
+                scenario,
+                seed,
+                steps,
+                actions,
+                max_goal_distance,
+                trace,
+            })
+        }
         Command::Bench { what: BenchCommand::Sim { config, envs, scenario, seconds, seed, json } } => {
             let cfg = config.load()?;
             let report = bench::run_sim(&cfg, &scenario, &envs, seconds, seed)?;

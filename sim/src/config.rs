@@ -378,11 +378,14 @@ impl SimConfig {
         if !(0.0..=1.0).contains(&self.lidar.salt_pepper_fraction) {
             problems.push("lidar.salt_pepper_fraction must be in [0, 1]".into());
         }
-        if !(self.lidar.gaussian_sigma >= 0.0) {
+        if self.lidar.gaussian_sigma.is_nan() || self.lidar.gaussian_sigma < 0.0 {
             problems.push("lidar.gaussian_sigma must be ≥ 0".into());
         }
         if self.gait.cadence_clip[0] > self.gait.cadence_clip[1] {
             problems.push("gait.cadence_clip must be [low, high] with low ≤ high".into());
+        }
+        if self.gait.f_max * self.gait.cadence_clip[1] * self.dt >= 1.0 {
+            problems.push("gait: f_max · cadence_clip[1] · dt must stay below one cycle per step".into());
         }
         if self.hsfm_substep > self.dt {
             problems.push("hsfm_substep must not exceed dt".into());
@@ -402,7 +405,8 @@ impl SimConfig {
         if let Some([lo, hi]) = self.episode.vmax_override
             && !(lo > 0.0 && lo <= hi && hi.is_finite())
         {
-            problems.push(format!("episode.vmax_override must be [lo, hi] with 0 < lo ≤ hi (got [{lo}, {hi}])"));
+            problems
+                .push(format!("episode.vmax_override must be [lo, hi] with 0 < lo ≤ hi (got [{lo}, {hi}])"));
         }
         if let ObstacleForce::AverageOverSlots { slots: 0 } = self.hsfm.obstacle_force {
             problems.push("hsfm.obstacle_force average-over-slots needs slots ≥ 1".into());
@@ -410,11 +414,7 @@ impl SimConfig {
         if self.max_episode_steps == 0 {
             problems.push("max_episode_steps must be ≥ 1".into());
         }
-        if problems.is_empty() {
-            Ok(())
-        } else {
-            Err(SimError::Config(problems.join("; ")))
-        }
+        if problems.is_empty() { Ok(()) } else { Err(SimError::Config(problems.join("; "))) }
     }
 }
 
@@ -433,7 +433,13 @@ mod tests {
         assert_eq!(c.robot, RobotConfig { radius: 0.2, omega_max: 1.0 });
         assert_eq!(
             c.lidar,
-            LidarConfig { rays: 216, range: 12.0, noise: true, gaussian_sigma: 0.05, salt_pepper_fraction: 0.06 }
+            LidarConfig {
+                rays: 216,
+                range: 12.0,
+                noise: true,
+                gaussian_sigma: 0.05,
+                salt_pepper_fraction: 0.06
+            }
         );
         assert_eq!(
             c.pedestrians,
@@ -487,11 +493,24 @@ mod tests {
         assert_eq!(r.terminal_mode, TerminalMode::Replace);
         assert_eq!(
             r.yield_term,
-            YieldConfig { model: YieldModel::Urgency, coef: 0.1, radius: 1.5, half_angle_deg: 45.0, v_stop: 0.1 }
+            YieldConfig {
+                model: YieldModel::Urgency,
+                coef: 0.1,
+                radius: 1.5,
+                half_angle_deg: 45.0,
+                v_stop: 0.1
+            }
         );
         assert_eq!(
             r.terminal,
-            TerminalRewards { goal: 20.0, obstacle: -30.0, wall: -30.0, active: -50.0, passive: -3.5, timeout: -9.0 }
+            TerminalRewards {
+                goal: 20.0,
+                obstacle: -30.0,
+                wall: -30.0,
+                active: -50.0,
+                passive: -3.5,
+                timeout: -9.0
+            }
         );
         assert_eq!(
             c.observation,
@@ -518,7 +537,13 @@ mod tests {
         assert_eq!(c.robot, RobotConfig { radius: 0.2, omega_max: 1.0 });
         assert_eq!(
             c.lidar,
-            LidarConfig { rays: 216, range: 12.0, noise: true, gaussian_sigma: 0.05, salt_pepper_fraction: 0.03 }
+            LidarConfig {
+                rays: 216,
+                range: 12.0,
+                noise: true,
+                gaussian_sigma: 0.05,
+                salt_pepper_fraction: 0.03
+            }
         );
         assert_eq!(c.pedestrians.model, PedestrianModel::Legs);
         assert_eq!(
@@ -567,11 +592,24 @@ mod tests {
         assert_eq!(r.terminal_mode, TerminalMode::Replace);
         assert_eq!(
             r.yield_term,
-            YieldConfig { model: YieldModel::Quadratic, coef: 10.0, radius: 1.8, half_angle_deg: 90.0, v_stop: 0.1 }
+            YieldConfig {
+                model: YieldModel::Quadratic,
+                coef: 10.0,
+                radius: 1.8,
+                half_angle_deg: 90.0,
+                v_stop: 0.1
+            }
         );
         assert_eq!(
             r.terminal,
-            TerminalRewards { goal: 30.0, obstacle: -30.0, wall: -30.0, active: -50.0, passive: -3.5, timeout: -9.0 }
+            TerminalRewards {
+                goal: 30.0,
+                obstacle: -30.0,
+                wall: -30.0,
+                active: -50.0,
+                passive: -3.5,
+                timeout: -9.0
+            }
         );
         assert_eq!(c.observation.layout, ObservationLayout::LegnavSim);
         assert_eq!((c.observation.frames, c.observation.distance_scale), (3, 16.970563));

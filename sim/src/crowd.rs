@@ -6,9 +6,7 @@
 
 use rand::{Rng, RngExt};
 
-use crate::config::{
-    CircleModel, HeadingTarget, HsfmConfig, MAX_PEDESTRIANS, ObstacleForce, WallTangential,
-};
+use crate::config::{CircleModel, HeadingTarget, HsfmConfig, MAX_PEDESTRIANS, ObstacleForce, WallTangential};
 use crate::gait::{Gait, GaitParams};
 use crate::geometry::{Circle, OrientedBox, Segment, Vec2, fast_exp, wrap_angle};
 
@@ -132,6 +130,8 @@ pub struct ForceObstacles {
     pub edge_groups: Vec<[Segment; 4]>,
     pub circles: Vec<Circle>,
     pub boxes: Vec<OrientedBox>,
+    /// (sin, cos) of each box angle.
+    box_sin_cos: Vec<(f32, f32)>,
 }
 
 impl ForceObstacles {
@@ -152,6 +152,8 @@ impl ForceObstacles {
         self.segments.extend_from_slice(segments);
         self.boxes.clear();
         self.boxes.extend_from_slice(boxes);
+        self.box_sin_cos.clear();
+        self.box_sin_cos.extend(boxes.iter().map(|b| b.angle.sin_cos()));
         self.circles.clear();
         self.edge_groups.clear();
         match p.circle_model {
@@ -291,7 +293,15 @@ impl ForceScratch {
 
     /// Adds the force of agent j (position, world velocity, radius) on every lane.
     #[inline(always)]
-    fn add_agent<const TANGENTIAL: bool>(&mut self, xj: f32, yj: f32, vxj: f32, vyj: f32, radius_sum: f32, p: &HsfmParams) {
+    fn add_agent<const TANGENTIAL: bool>(
+        &mut self,
+        xj: f32,
+        yj: f32,
+        vxj: f32,
+        vyj: f32,
+        radius_sum: f32,
+        p: &HsfmParams,
+    ) {
         let (a, inv_b, c, inv_d, k1, k2) = (p.a_agent, p.inv_b_agent, p.c_agent, p.inv_d_agent, p.k1, p.k2);
         let n = self.used;
         let (x, y, vx, vy) = (&self.x[..n], &self.y[..n], &self.vx[..n], &self.vy[..n]);
@@ -321,7 +331,11 @@ impl ForceScratch {
     /// Adds the force of one obstacle element on every lane; `closest(x, y)` gives the
     /// element's closest point and whether (x, y) is inside it.
     #[inline(always)]
-    fn add_element<const JHSFM: bool>(&mut self, k: WallConstants, closest: impl Fn(f32, f32) -> (f32, f32, bool)) {
+    fn add_element<const JHSFM: bool>(
+        &mut self,
+        k: WallConstants,
+        closest: impl Fn(f32, f32) -> (f32, f32, bool),
+    ) {
         let n = self.used;
         let (x, y, vx, vy) = (&self.x[..n], &self.y[..n], &self.vx[..n], &self.vy[..n]);
         let (ox, oy) = (&mut self.ox[..n], &mut self.oy[..n]);
@@ -388,8 +402,7 @@ impl ForceScratch {
                 (c.c.x + ux * c.r, c.c.y + uy * c.r, d < c.r)
             });
         }
-        for b in &o.boxes {
-            let (s, co) = b.angle.sin_cos();
+        for (b, &(s, co)) in o.boxes.iter().zip(&o.box_sin_cos) {
             let (hx, hy) = (b.half.x, b.half.y);
             self.add_element::<JHSFM>(p, |x, y| {
                 let (dx, dy) = (x - b.c.x, y - b.c.y);
@@ -538,7 +551,8 @@ impl Crowd {
             // wrap(θ − atan2(F)) as the angle from F to the heading, already in (−π, π].
             let heading_error = fwd.cross(steer).atan2(fwd.dot(steer));
             let heading_error = if steer_mag > 0.0 { -heading_error } else { 0.0 };
-            let torque = (-k_theta * heading_error - k_omega * self.omega[i]).clamp(-p.torque_limit, p.torque_limit);
+            let torque =
+                (-k_theta * heading_error - k_omega * self.omega[i]).clamp(-p.torque_limit, p.torque_limit);
             let f_u = total.dot(fwd);
             let f_v = p.k_o * social.dot(fwd.perp()) - p.k_d * self.v[i];
             let omega = (self.omega[i] + h * torque / p.inertia).clamp(-p.omega_limit, p.omega_limit);
@@ -636,7 +650,13 @@ impl Crowd {
 /// force, into `s.fx`/`s.fy`. Compiled for AVX2+FMA and SSE4.1 with runtime dispatch (the
 /// kernels use no fused operations, so every version gives the same bits).
 #[multiversion::multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
-fn accumulate_forces(s: &mut ForceScratch, crowd: &Crowd, robot: Option<(Vec2, Vec2, f32)>, obstacles: &ForceObstacles, p: &HsfmParams) {
+fn accumulate_forces(
+    s: &mut ForceScratch,
+    crowd: &Crowd,
+    robot: Option<(Vec2, Vec2, f32)>,
+    obstacles: &ForceObstacles,
+    p: &HsfmParams,
+) {
     s.load(crowd);
     let with_tangential = p.c_agent != 0.0;
     let r = 2.0 * p.radius;
@@ -680,7 +700,15 @@ struct WallConstants {
 
 impl WallConstants {
     fn new(p: &HsfmParams) -> Self {
-        Self { radius: p.radius, a: p.a_wall, inv_b: p.inv_b_wall, c: p.c_wall, inv_d: p.inv_d_wall, k1: p.k1, k2: p.k2 }
+        Self {
+            radius: p.radius,
+            a: p.a_wall,
+            inv_b: p.inv_b_wall,
+            c: p.c_wall,
+            inv_d: p.inv_d_wall,
+            k1: p.k1,
+            k2: p.k2,
+        }
     }
 }
 
@@ -689,7 +717,16 @@ impl WallConstants {
 /// that the lane loops vectorise.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn wall_force<const JHSFM: bool>(x: f32, y: f32, vx: f32, vy: f32, cx: f32, cy: f32, inside: bool, k: WallConstants) -> (f32, f32) {
+fn wall_force<const JHSFM: bool>(
+    x: f32,
+    y: f32,
+    vx: f32,
+    vy: f32,
+    cx: f32,
+    cy: f32,
+    inside: bool,
+    k: WallConstants,
+) -> (f32, f32) {
     let (dx, dy) = (x - cx, y - cy);
     let d = (dx * dx + dy * dy).sqrt();
     let sign = if inside { -1.0 } else { 1.0 };
@@ -700,7 +737,8 @@ fn wall_force<const JHSFM: bool>(x: f32, y: f32, vx: f32, vy: f32, cx: f32, cy: 
     let g = penetration.max(0.0);
     let normal = k.a * fast_exp(penetration * k.inv_b) + k.k1 * g;
     let v_t = vx * tx + vy * ty;
-    let tangential = if JHSFM { (k.c * fast_exp(penetration * k.inv_d) + k.k2 * g) * v_t } else { -k.k2 * g * v_t };
+    let tangential =
+        if JHSFM { (k.c * fast_exp(penetration * k.inv_d) + k.k2 * g) * v_t } else { -k.k2 * g * v_t };
     (normal * nx + tangential * tx, normal * ny + tangential * ty)
 }
 
@@ -799,8 +837,12 @@ mod tests {
             add(c.c + (*q - c.c) * (c.r / (*q - c.c).norm()), c.signed_distance(*q) < 0.0);
             add(boxes[0].closest_boundary_point(*q), boxes[0].distance(*q) == 0.0);
             let tol = 1e-3 * (1.0 + expected.0.abs() + expected.1.abs());
-            assert!((s.ox[i] - expected.0).abs() < tol && (s.oy[i] - expected.1).abs() < tol,
-                "spot {i}: kernel ({}, {}) vs scalar {expected:?}", s.ox[i], s.oy[i]);
+            assert!(
+                (s.ox[i] - expected.0).abs() < tol && (s.oy[i] - expected.1).abs() < tol,
+                "spot {i}: kernel ({}, {}) vs scalar {expected:?}",
+                s.ox[i],
+                s.oy[i]
+            );
         }
     }
 
@@ -828,7 +870,12 @@ mod tests {
                 min_gap = min_gap.min((crowd.position(0) - crowd.position(1)).norm());
             }
             assert!(min_gap > 0.8, "{profile}: bodies overlapped, closest {min_gap}");
-            assert!(crowd.x[0] > 8.0 && crowd.x[1] < 4.0, "{profile}: they passed each other: {} {}", crowd.x[0], crowd.x[1]);
+            assert!(
+                crowd.x[0] > 8.0 && crowd.x[1] < 4.0,
+                "{profile}: they passed each other: {} {}",
+                crowd.x[0],
+                crowd.x[1]
+            );
         }
     }
 
@@ -846,7 +893,12 @@ mod tests {
                 crowd.push(a, 0.0, &[b, a], Behaviour::Patrol, Rect::default(), &g, &mut rng);
             }
             let mut s = ForceScratch::default();
-            let robot = RobotAgent { from: Vec2::new(6.0, 6.0), to: Vec2::new(6.0, 6.0), velocity: Vec2::ZERO, radius: 0.2 };
+            let robot = RobotAgent {
+                from: Vec2::new(6.0, 6.0),
+                to: Vec2::new(6.0, 6.0),
+                velocity: Vec2::ZERO,
+                radius: 0.2,
+            };
             for _ in 0..10_000 / 15 {
                 crowd.step(15, 0.01, Some(robot), &o, &p, &g, &mut s, &mut rng);
                 for i in 0..crowd.n {
@@ -870,7 +922,15 @@ mod tests {
         crowd.push(a, std::f32::consts::FRAC_PI_2, &[b, a], Behaviour::Patrol, Rect::default(), &g, &mut rng);
         let spawn = Rect { min: Vec2::new(9.0, 1.0), max: Vec2::new(10.0, 1.5) };
         crowd.push(Vec2::new(9.5, 1.2), 1.57, &[Vec2::new(9.5, 9.0)], Behaviour::Stream, spawn, &g, &mut rng);
-        crowd.push(Vec2::new(6.0, 6.0), 0.0, &[Vec2::new(6.0, 11.0)], Behaviour::Static, Rect::default(), &g, &mut rng);
+        crowd.push(
+            Vec2::new(6.0, 6.0),
+            0.0,
+            &[Vec2::new(6.0, 11.0)],
+            Behaviour::Static,
+            Rect::default(),
+            &g,
+            &mut rng,
+        );
         let mut s = ForceScratch::default();
         let (mut turns, mut respawns, mut last_id) = (0, 0, crowd.id[1]);
         let mut last_idx = crowd.route_idx[0];
@@ -908,7 +968,12 @@ mod tests {
         let (p, g, o) = setup("paper");
         let mut rng = Pcg64Mcg::seed_from_u64(4);
         let mut s = ForceScratch::default();
-        let robot = RobotAgent { from: Vec2::new(6.0, 6.0), to: Vec2::new(6.0, 6.0), velocity: Vec2::ZERO, radius: 0.2 };
+        let robot = RobotAgent {
+            from: Vec2::new(6.0, 6.0),
+            to: Vec2::new(6.0, 6.0),
+            velocity: Vec2::ZERO,
+            radius: 0.2,
+        };
         let mut gaps = Vec::new();
         for seen in [Some(robot), None] {
             let mut crowd = Crowd { stop_and_go: false, ..Default::default() };

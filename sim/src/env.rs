@@ -25,13 +25,22 @@ pub struct SimModel {
 }
 
 impl SimModel {
+    /// The model with the built-in scenarios.
     pub fn new(cfg: SimConfig) -> Result<Arc<Self>, SimError> {
+        Self::with_scenarios(cfg, builtin_scenarios())
+    }
+
+    /// The model with a custom scenario registry (user scenarios, tests).
+    pub fn with_scenarios(cfg: SimConfig, scenarios: Vec<Box<dyn Scenario>>) -> Result<Arc<Self>, SimError> {
         cfg.validate()?;
+        if scenarios.is_empty() {
+            return Err(SimError::UnknownScenario("the scenario registry is empty".into()));
+        }
         Ok(Arc::new(Self {
             lidar: Lidar::new(cfg.lidar.rays, cfg.lidar.range),
             hsfm: HsfmParams::new(&cfg.hsfm, cfg.pedestrians.body_radius),
             gait: GaitParams::new(&cfg.gait, &cfg.pedestrians),
-            scenarios: builtin_scenarios(),
+            scenarios,
             cfg,
         }))
     }
@@ -47,7 +56,11 @@ impl SimModel {
     /// Settings for the named scenarios with the profile's ghost probability.
     pub fn settings_for(&self, names: &[&str], max_goal_distance: f32) -> Result<EpisodeSettings, SimError> {
         let scenarios = names.iter().map(|n| self.scenario_index(n)).collect::<Result<Vec<_>, _>>()?;
-        Ok(EpisodeSettings { scenarios, max_goal_distance, ghost_probability: self.cfg.episode.ghost_probability })
+        Ok(EpisodeSettings {
+            scenarios,
+            max_goal_distance,
+            ghost_probability: self.cfg.episode.ghost_probability,
+        })
     }
 }
 
@@ -231,7 +244,14 @@ impl Env {
         })?;
         let [lo, hi] = cfg.episode.vmax_override.unwrap_or(self.spec.vmax_range);
         let v_max = lo + (hi - lo) * self.rng.random::<f32>();
-        self.robot = RobotState { x: self.spec.robot.x, y: self.spec.robot.y, theta: self.spec.robot_theta, v: 0.0, omega: 0.0, v_max };
+        self.robot = RobotState {
+            x: self.spec.robot.x,
+            y: self.spec.robot.y,
+            theta: self.spec.robot_theta,
+            v: 0.0,
+            omega: 0.0,
+            v_max,
+        };
         self.ghost = self.rng.random::<f32>() < settings.ghost_probability;
         self.waypoint = 0;
         self.step = 0;
@@ -246,7 +266,15 @@ impl Env {
         self.crowd.clear();
         self.crowd.stop_and_go = self.spec.stop_and_go;
         for ped in &self.spec.peds {
-            self.crowd.push(ped.pos, ped.theta, ped.route(), ped.behaviour, ped.respawn, &model.gait, &mut self.rng);
+            self.crowd.push(
+                ped.pos,
+                ped.theta,
+                ped.route(),
+                ped.behaviour,
+                ped.respawn,
+                &model.gait,
+                &mut self.rng,
+            );
         }
         self.goal_distance = (self.goal() - self.position()).norm();
         self.sense();
@@ -286,18 +314,18 @@ impl Env {
         let from = self.position();
         let (nx, ny, theta) = unicycle_step(self.robot.x, self.robot.y, self.robot.theta, v, omega, cfg.dt);
         let (w, h) = (self.spec.width, self.spec.height);
-        let mut events = Events {
-            wall: nx < r || nx > w - r || ny < r || ny > h - r,
-            ..Events::default()
+        let mut events = Events { wall: nx < r || nx > w - r || ny < r || ny > h - r, ..Events::default() };
+        self.robot = RobotState {
+            x: nx.clamp(r, w - r),
+            y: ny.clamp(r, h - r),
+            theta,
+            v,
+            omega,
+            v_max: self.robot.v_max,
         };
-        self.robot = RobotState { x: nx.clamp(r, w - r), y: ny.clamp(r, h - r), theta, v, omega, v_max: self.robot.v_max };
         let to = self.position();
-        let agent = (!self.ghost).then(|| RobotAgent {
-            from,
-            to,
-            velocity: Vec2::from_angle(theta) * v,
-            radius: r,
-        });
+        let agent =
+            (!self.ghost).then(|| RobotAgent { from, to, velocity: Vec2::from_angle(theta) * v, radius: r });
         self.crowd.step(
             cfg.substeps(),
             cfg.hsfm_substep,
@@ -375,7 +403,8 @@ impl Env {
         self.peds_view.clear();
         for i in 0..self.crowd.n {
             let d = self.crowd.position(i) - p;
-            self.peds_view.push(PedView { distance: d.norm(), bearing: wrap_angle(d.angle() - self.robot.theta) });
+            self.peds_view
+                .push(PedView { distance: d.norm(), bearing: wrap_angle(d.angle() - self.robot.theta) });
         }
     }
 
@@ -436,7 +465,10 @@ impl Env {
             match cfg.pedestrians.model {
                 PedestrianModel::Legs => {
                     for foot in [LEFT, RIGHT] {
-                        self.legs.push(Circle::new(self.crowd.gait.heel(i, foot, &model.gait), cfg.pedestrians.leg_radius));
+                        self.legs.push(Circle::new(
+                            self.crowd.gait.heel(i, foot, &model.gait),
+                            cfg.pedestrians.leg_radius,
+                        ));
                     }
                 }
                 PedestrianModel::Discs => {
@@ -525,5 +557,220 @@ fn normalise_scan(ranges: &[f32], out: &mut [f32], range: f32, robot_radius: f32
     let k = 1.0 / (range - robot_radius);
     for (o, d) in out.iter_mut().zip(ranges) {
         *o = ((range - d) * k).clamp(0.0, 1.0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::PedestrianModel;
+    use crate::crowd::{Behaviour, Rect};
+    use crate::geometry::Circle;
+    use crate::scenario::{ScenarioKind, SpawnError};
+    use std::f32::consts::{FRAC_PI_2, PI};
+
+    /// A scenario that builds one hand-made scene.
+    struct Fixed(Box<dyn Fn(&mut EpisodeSpec) + Send + Sync>);
+
+    impl Scenario for Fixed {
+        fn name(&self) -> &str {
+            "fixed"
+        }
+        fn kind(&self) -> ScenarioKind {
+            ScenarioKind::Test
+        }
+        fn summary(&self) -> &str {
+            "a hand-made scene"
+        }
+        fn generate(
+            &self,
+            spec: &mut EpisodeSpec,
+            _: &mut dyn rand::Rng,
+            _: &EpisodeSettings,
+        ) -> Result<(), SpawnError> {
+            spec.clear(12.0, 12.0);
+            (self.0)(spec);
+            Ok(())
+        }
+    }
+
+    /// An env in a noiseless copy of `profile` with v_max fixed to 1.1 and humans reacting.
+    fn env_with(
+        profile: &str,
+        tweak: impl Fn(&mut SimConfig),
+        scene: impl Fn(&mut EpisodeSpec) + Send + Sync + 'static,
+    ) -> (Env, Vec<f32>) {
+        let mut cfg = SimConfig::profile(profile).unwrap();
+        cfg.lidar.noise = false;
+        cfg.episode.vmax_override = Some([1.1, 1.1]);
+        tweak(&mut cfg);
+        let model = SimModel::with_scenarios(cfg, vec![Box::new(Fixed(Box::new(scene)))]).unwrap();
+        let settings = EpisodeSettings { scenarios: vec![0], max_goal_distance: 9.0, ghost_probability: 0.0 };
+        let mut env = Env::new(model.clone(), 7, 0);
+        let mut obs = vec![0.0; model.cfg.observation_len()];
+        env.reset(&settings, &mut obs).unwrap();
+        (env, obs)
+    }
+
+    fn robot_at(x: f32, y: f32, theta: f32, goal: Vec2) -> impl Fn(&mut EpisodeSpec) + Send + Sync + 'static {
+        move |s: &mut EpisodeSpec| {
+            s.robot = Vec2::new(x, y);
+            s.robot_theta = theta;
+            s.waypoints.push(goal);
+        }
+    }
+
+    fn close(a: f32, b: f32) -> bool {
+        (a - b).abs() < 1e-5
+    }
+
+    /// Robot at (2, 3) facing +y, goal at (5, 7): offset (3, 4), ego (4, −3), d = 5,
+    /// ρ = atan2(4, 3) − π/2.
+    #[test]
+    fn observation_layouts_by_hand() {
+        let rho = 4f32.atan2(3.0) - FRAC_PI_2;
+        let scale = 16.970563;
+        for profile in ["paper", "legnav-sim"] {
+            let (_, obs) = env_with(profile, |_| {}, robot_at(2.0, 3.0, FRAC_PI_2, Vec2::new(5.0, 7.0)));
+            assert_eq!(obs.len(), 662);
+            for f in 0..3 {
+                assert!(close(obs[3 * f], 4.0 / scale) && close(obs[3 * f + 1], -3.0 / scale));
+            }
+            let (third_p, last_k) = if profile == "paper" { (rho / PI, 0.5) } else { (0.5, rho / PI) };
+            assert!(close(obs[8], third_p), "{profile}: third goal-vector entry {}", obs[8]);
+            let k = &obs[9..14];
+            assert_eq!((k[0], k[1]), (0.0, 0.0), "no command yet");
+            assert!(close(k[2], 0.5), "(1.1 − 0.2)/1.8");
+            assert!(close(k[3], 5.0 / scale));
+            assert!(close(k[4], last_k), "{profile}: last kin entry {}", k[4]);
+            // Newest scan: ray 108 looks ahead to the wall 9 m away, ray 0 back 3 m.
+            let newest = &obs[14 + 2 * 216..];
+            assert!(close(newest[108], 3.0 / 11.8) && close(newest[0], 9.0 / 11.8));
+            assert_eq!(&obs[14..14 + 216], newest, "reset fills the stack with copies");
+        }
+    }
+
+    #[test]
+    fn stacks_are_fifo_and_kinematics_exact() {
+        let (mut env, first) = env_with("paper", |_| {}, robot_at(2.0, 3.0, FRAC_PI_2, Vec2::new(5.0, 7.0)));
+        let mut obs = first.clone();
+        env.step([1.0, 0.0], &mut obs);
+        let r = env.robot();
+        assert!(close(r.x, 2.0) && close(r.y, 3.15) && close(r.theta, FRAC_PI_2));
+        assert!(close(obs[9], 1.0 / 1.1), "v/v_max of the applied command");
+        let mut obs2 = obs.clone();
+        env.step([0.5, 0.4], &mut obs2);
+        // FIFO: frame t−1 of the new stack is frame t of the previous one.
+        assert_eq!(&obs2[0..6], &obs[3..9]);
+        assert_eq!(&obs2[14..14 + 432], &obs[14 + 216..]);
+        assert!(close(obs2[10], 0.4));
+    }
+
+    type SceneFn = Box<dyn Fn(&mut EpisodeSpec) + Send + Sync>;
+
+    #[test]
+    fn terminal_events_in_the_step() {
+        let cases: [(&str, SceneFn, [f32; 2], Outcome, f32); 3] = [
+            (
+                "wall",
+                Box::new(robot_at(0.25, 6.0, PI, Vec2::new(6.0, 6.0))),
+                [1.0, 0.0],
+                Outcome::Wall,
+                -30.0,
+            ),
+            (
+                "obstacle",
+                Box::new(|s: &mut EpisodeSpec| {
+                    robot_at(2.2, 6.0, 0.0, Vec2::new(9.0, 6.0))(s);
+                    s.circles.push(Circle::new(Vec2::new(3.0, 6.0), 0.5));
+                }),
+                [1.0, 0.0],
+                Outcome::Obstacle,
+                -30.0,
+            ),
+            ("goal", Box::new(robot_at(2.0, 3.0, 0.0, Vec2::new(2.0, 3.1))), [0.0, 0.0], Outcome::Goal, 20.0),
+        ];
+        for (name, scene, action, outcome, reward) in cases {
+            let (mut env, mut obs) = env_with("paper", |_| {}, scene);
+            let info = *env.step(action, &mut obs);
+            assert_eq!(info.outcome, Some(outcome), "{name}");
+            assert_eq!(info.reward.total, reward, "{name}");
+        }
+        let (mut env, mut obs) =
+            env_with("paper", |c| c.max_episode_steps = 3, robot_at(2.0, 3.0, 0.0, Vec2::new(9.0, 9.0)));
+        for _ in 0..2 {
+            assert_eq!(env.step([0.0, 0.0], &mut obs).outcome, None);
+        }
+        let info = *env.step([0.0, 0.0], &mut obs);
+        assert_eq!((info.outcome, info.reward.total), (Some(Outcome::Timeout), -9.0));
+    }
+
+    #[test]
+    fn active_and_passive_contacts_in_the_step() {
+        // Driving at 1 m/s into a standing pedestrian straight ahead: active, −50.
+        let (mut env, mut obs) = env_with(
+            "paper",
+            |_| {},
+            |s: &mut EpisodeSpec| {
+                robot_at(2.0, 3.0, FRAC_PI_2, Vec2::new(2.0, 11.0))(s);
+                s.push_ped(Vec2::new(2.0, 3.6), &[Vec2::new(2.0, 0.0)], Behaviour::Static, Rect::default());
+            },
+        );
+        let mut outcome = None;
+        for _ in 0..5 {
+            outcome = env.step([1.0, 0.0], &mut obs).outcome;
+            if outcome.is_some() {
+                break;
+            }
+        }
+        assert_eq!(outcome, Some(Outcome::ActiveCollision));
+        assert_eq!(env.info().reward.total, -50.0);
+        // Standing still while a pedestrian (ghost mode: it ignores the robot) walks in: passive.
+        let (mut env, mut obs) = env_with(
+            "paper",
+            |_| {},
+            |s: &mut EpisodeSpec| {
+                robot_at(2.0, 3.0, FRAC_PI_2, Vec2::new(2.0, 11.0))(s);
+                s.push_ped(Vec2::new(2.0, 6.0), &[Vec2::new(2.0, 0.5)], Behaviour::Patrol, Rect::default());
+                s.stop_and_go = false;
+            },
+        );
+        env.ghost = true;
+        let mut outcome = None;
+        for _ in 0..100 {
+            outcome = env.step([0.0, 0.0], &mut obs).outcome;
+            if outcome.is_some() {
+                break;
+            }
+        }
+        assert_eq!(outcome, Some(Outcome::PassiveCollision));
+        assert_eq!(env.info().reward.total, -3.5);
+    }
+
+    /// The LiDAR sees two leg discs (a ray between them passes), or one 0.4 m body disc in
+    /// the ablation.
+    #[test]
+    fn legs_versus_discs_in_the_scan() {
+        let scene = |s: &mut EpisodeSpec| {
+            robot_at(2.0, 3.0, FRAC_PI_2, Vec2::new(9.0, 9.0))(s);
+            s.push_ped(Vec2::new(2.0, 6.0), &[Vec2::new(2.0, 0.0)], Behaviour::Static, Rect::default());
+        };
+        let (legs, _) = env_with("paper", |_| {}, scene);
+        assert!(
+            close(legs.ranges()[108], 9.0),
+            "the ray between the legs reaches the wall: {}",
+            legs.ranges()[108]
+        );
+        assert_eq!(legs.sensed_discs().len(), 2);
+        // Heels: the shoe centres at the hips (2 ± 0.15, 6), moved back by half a shoe along
+        // the heading −y, i.e. (2 ± 0.15, 6.15), radius 0.08.
+        let heel = legs.sensed_discs()[0];
+        assert!(close(heel.c.y, 6.15) && close((heel.c.x - 2.0).abs(), 0.15) && heel.r == 0.08);
+        let (discs, _) = env_with("paper", |c| c.pedestrians.model = PedestrianModel::Discs, scene);
+        assert!(
+            close(discs.ranges()[108], 2.6),
+            "3 m to the centre minus the 0.4 m body: {}",
+            discs.ranges()[108]
+        );
     }
 }

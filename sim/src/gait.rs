@@ -82,14 +82,7 @@ pub struct Gait {
 impl Default for Gait {
     fn default() -> Self {
         let z = [0.0; MAX_PEDESTRIANS];
-        Self {
-            phase: z,
-            foot_x: [z; 2],
-            foot_y: [z; 2],
-            anchor_x: [z; 2],
-            anchor_y: [z; 2],
-            heading: [z; 2],
-        }
+        Self { phase: z, foot_x: [z; 2], foot_y: [z; 2], anchor_x: [z; 2], anchor_y: [z; 2], heading: [z; 2] }
     }
 }
 
@@ -289,7 +282,11 @@ mod tests {
                 let xs: Vec<f32> = landings.iter().filter(|l| l.0 == foot).map(|l| l.2.x).collect();
                 assert!(xs.len() > 20);
                 for w in xs.windows(2) {
-                    assert!((w[1] - w[0] - stride).abs() < 2e-3, "speed {speed}: advance {} vs stride {stride}", w[1] - w[0]);
+                    assert!(
+                        (w[1] - w[0] - stride).abs() < 2e-3,
+                        "speed {speed}: advance {} vs stride {stride}",
+                        w[1] - w[0]
+                    );
                 }
                 for &(f, _, q) in landings.iter().filter(|l| l.0 == foot) {
                     let lat = if f == LEFT { 0.15 } else { -0.15 };
@@ -301,7 +298,12 @@ mod tests {
             let rights: Vec<f32> = landings.iter().filter(|l| l.0 == RIGHT).map(|l| l.2.x).collect();
             for (n, x) in rights.iter().enumerate() {
                 let body = speed * (0.4 + n as f32) / c;
-                assert!((x - body - stride / 4.0).abs() < 2e-3, "lands s/4 ahead: {} vs {}", x - body, stride / 4.0);
+                assert!(
+                    (x - body - stride / 4.0).abs() < 2e-3,
+                    "lands s/4 ahead: {} vs {}",
+                    x - body,
+                    stride / 4.0
+                );
             }
         }
     }

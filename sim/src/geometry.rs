@@ -127,7 +127,7 @@ pub fn fast_exp(x: f32) -> f32 {
     let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
         + 1.666_666_5e-1)
         * r
-        + 5.000_000_1e-1;
+        + 0.5;
     let y = p * r2 + r + 1.0;
     let scale = f32::from_bits(((n + 127) as u32) << 23);
     if underflow { 0.0 } else { y * scale }
@@ -224,26 +224,26 @@ impl OrientedBox {
     }
     /// `p` in the box frame.
     #[inline]
-    fn to_local(&self, p: Vec2) -> Vec2 {
+    fn local_point(&self, p: Vec2) -> Vec2 {
         let (s, c) = self.angle.sin_cos();
         (p - self.c).rotate_cs(c, -s)
     }
     #[inline]
-    fn to_world(&self, q: Vec2) -> Vec2 {
+    fn world_point(&self, q: Vec2) -> Vec2 {
         let (s, c) = self.angle.sin_cos();
         q.rotate_cs(c, s) + self.c
     }
     /// Distance from `p` to the box (0 inside).
     #[inline]
     pub fn distance(&self, p: Vec2) -> f32 {
-        let q = self.to_local(p);
+        let q = self.local_point(p);
         let dx = (q.x.abs() - self.half.x).max(0.0);
         let dy = (q.y.abs() - self.half.y).max(0.0);
         (dx * dx + dy * dy).sqrt()
     }
     /// The closest point on the box's boundary to `p` (from inside: the nearest face).
     pub fn closest_boundary_point(&self, p: Vec2) -> Vec2 {
-        let q = self.to_local(p);
+        let q = self.local_point(p);
         let inside = q.x.abs() <= self.half.x && q.y.abs() <= self.half.y;
         let local = if inside {
             if self.half.x - q.x.abs() < self.half.y - q.y.abs() {
@@ -254,7 +254,7 @@ impl OrientedBox {
         } else {
             Vec2::new(q.x.clamp(-self.half.x, self.half.x), q.y.clamp(-self.half.y, self.half.y))
         };
-        self.to_world(local)
+        self.world_point(local)
     }
     /// Ray parameter of the first hit: 0 when the origin is inside, +∞ on a miss (slab method).
     #[inline]
@@ -288,7 +288,7 @@ impl OrientedBox {
     pub fn corners(&self) -> [Vec2; 4] {
         let h = self.half;
         [Vec2::new(-h.x, -h.y), Vec2::new(h.x, -h.y), Vec2::new(h.x, h.y), Vec2::new(-h.x, h.y)]
-            .map(|q| self.to_world(q))
+            .map(|q| self.world_point(q))
     }
     pub fn bounding_radius(&self) -> f32 {
         self.half.norm()

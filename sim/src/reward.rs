@@ -69,7 +69,8 @@ pub fn dense_reward(cfg: &RewardConfig, x: &RewardInputs<'_>) -> (RewardParts, b
     let y = &cfg.yield_term;
     let half = y.half_angle_deg.to_radians();
     let in_zone = |p: &PedView| p.distance < y.radius && p.bearing.abs() < half;
-    let nearest_in_zone = x.peds.iter().filter(|p| in_zone(p)).map(|p| p.distance).fold(f32::INFINITY, f32::min);
+    let nearest_in_zone =
+        x.peds.iter().filter(|p| in_zone(p)).map(|p| p.distance).fold(f32::INFINITY, f32::min);
     let occupied = nearest_in_zone.is_finite();
     let yield_ = match y.model {
         YieldModel::Urgency if occupied => {
@@ -87,8 +88,7 @@ pub fn dense_reward(cfg: &RewardConfig, x: &RewardInputs<'_>) -> (RewardParts, b
             -y.coef * x.v * worst
         }
     };
-    let comfort_sum: f32 =
-        x.peds.iter().map(|p| (1.0 - p.distance / cfg.comfort_distance).max(0.0)).sum();
+    let comfort_sum: f32 = x.peds.iter().map(|p| (1.0 - p.distance / cfg.comfort_distance).max(0.0)).sum();
     let parts = RewardParts {
         progress: cfg.progress * (x.goal_distance_before - x.goal_distance),
         step: -cfg.step,
@@ -213,7 +213,8 @@ pub fn finish(cfg: &RewardConfig, parts: &mut RewardParts, outcome: Option<Outco
 /// Whether a contact with a pedestrian at `distance`/`bearing` is the robot's fault: the robot
 /// was moving and the pedestrian was in its frontal zone.
 pub fn is_active_contact(cfg: &CollisionConfig, v: f32, distance: f32, bearing: f32) -> bool {
-    let moving = if cfg.active_speed_inclusive { v >= cfg.active_min_speed } else { v > cfg.active_min_speed };
+    let moving =
+        if cfg.active_speed_inclusive { v >= cfg.active_min_speed } else { v > cfg.active_min_speed };
     moving && distance < cfg.active_radius && bearing.abs() < cfg.active_half_angle_deg.to_radians()
 }
 
@@ -301,11 +302,31 @@ mod tests {
         for (profile, goal) in [("paper", 20.0), ("legnav-sim", 30.0)] {
             let c = cfg(profile);
             let expect = [
-                (Events { goal: true, obstacle: true, active: true, ..Default::default() }, Outcome::Goal, goal),
-                (Events { obstacle: true, wall: true, active: true, ..Default::default() }, Outcome::Obstacle, -30.0),
-                (Events { wall: true, active: true, passive: true, ..Default::default() }, Outcome::Wall, -30.0),
-                (Events { active: true, passive: true, timeout: true, ..Default::default() }, Outcome::ActiveCollision, -50.0),
-                (Events { passive: true, timeout: true, ..Default::default() }, Outcome::PassiveCollision, -3.5),
+                (
+                    Events { goal: true, obstacle: true, active: true, ..Default::default() },
+                    Outcome::Goal,
+                    goal,
+                ),
+                (
+                    Events { obstacle: true, wall: true, active: true, ..Default::default() },
+                    Outcome::Obstacle,
+                    -30.0,
+                ),
+                (
+                    Events { wall: true, active: true, passive: true, ..Default::default() },
+                    Outcome::Wall,
+                    -30.0,
+                ),
+                (
+                    Events { active: true, passive: true, timeout: true, ..Default::default() },
+                    Outcome::ActiveCollision,
+                    -50.0,
+                ),
+                (
+                    Events { passive: true, timeout: true, ..Default::default() },
+                    Outcome::PassiveCollision,
+                    -3.5,
+                ),
                 (Events { timeout: true, ..Default::default() }, Outcome::Timeout, -9.0),
             ];
             for (events, outcome, value) in expect {

@@ -212,11 +212,16 @@ impl Scenario for RandomScenario {
             spec.boxes.push(OrientedBox::axis_aligned(c, half));
         }
         let (inner_lo, inner_hi) = (Vec2::new(1.0, 1.0), Vec2::new(room - 1.0, room - 1.0));
-        let inside = |p: Vec2| p.x >= inner_lo.x && p.x <= inner_hi.x && p.y >= inner_lo.y && p.y <= inner_hi.y;
+        let inside =
+            |p: Vec2| p.x >= inner_lo.x && p.x <= inner_hi.x && p.y >= inner_lo.y && p.y <= inner_hi.y;
         let s = &*spec;
-        let robot = draw_until(name, || "the robot".into(), rng, |r| uniform_in(r, inner_lo, inner_hi), |p| {
-            s.clearance(p) >= Self::ROBOT_CLEARANCE
-        })?;
+        let robot = draw_until(
+            name,
+            || "the robot".into(),
+            rng,
+            |r| uniform_in(r, inner_lo, inner_hi),
+            |p| s.clearance(p) >= Self::ROBOT_CLEARANCE,
+        )?;
         let max_d = settings.max_goal_distance.max(Self::GOAL_MIN_DISTANCE);
         let goal = draw_until(
             name,
@@ -234,12 +239,18 @@ impl Scenario for RandomScenario {
         spec.vmax_range = [0.2, 2.0];
         for k in 0..self.pedestrians {
             let s = &*spec;
-            let pos = draw_until(name, || format!("pedestrian {k}"), rng, |r| uniform_in(r, inner_lo, inner_hi), |p| {
-                s.clearance(p) >= Self::PED_CLEARANCE
-                    && (p - robot).norm() >= Self::PED_FROM_ROBOT
-                    && (p - goal).norm() >= Self::PED_FROM_GOAL
-                    && s.peds.iter().all(|q| (q.pos - p).norm() >= Self::PED_SPACING)
-            })?;
+            let pos = draw_until(
+                name,
+                || format!("pedestrian {k}"),
+                rng,
+                |r| uniform_in(r, inner_lo, inner_hi),
+                |p| {
+                    s.clearance(p) >= Self::PED_CLEARANCE
+                        && (p - robot).norm() >= Self::PED_FROM_ROBOT
+                        && (p - goal).norm() >= Self::PED_FROM_GOAL
+                        && s.peds.iter().all(|q| (q.pos - p).norm() >= Self::PED_SPACING)
+                },
+            )?;
             let a = uniform_in(rng, inner_lo, inner_hi);
             let b = uniform_in(rng, inner_lo, inner_hi);
             spec.push_ped(pos, &[a, b], Behaviour::Patrol, Rect::default());
@@ -299,9 +310,13 @@ mod tests {
         let mut rng = Pcg64Mcg::seed_from_u64(1);
         // A robot clearance that nothing in the room can satisfy.
         spec.clear(12.0, 12.0);
-        let err = draw_until("random", || "the robot".into(), &mut rng, |r| uniform_in(r, Vec2::ZERO, Vec2::new(12.0, 12.0)), |p| {
-            spec.clearance(p) > 7.0
-        })
+        let err = draw_until(
+            "random",
+            || "the robot".into(),
+            &mut rng,
+            |r| uniform_in(r, Vec2::ZERO, Vec2::new(12.0, 12.0)),
+            |p| spec.clearance(p) > 7.0,
+        )
         .unwrap_err();
         assert_eq!(err.tries, SPAWN_TRIES);
         assert!(err.to_string().contains("random") && err.to_string().contains("the robot"));

@@ -28,7 +28,12 @@ pub struct VecEnv {
 
 impl VecEnv {
     /// `num_envs` environments; environment i draws from the stream (seed, i).
-    pub fn new(cfg: SimConfig, num_envs: usize, seed: u64, settings: EpisodeSettings) -> Result<Self, SimError> {
+    pub fn new(
+        cfg: SimConfig,
+        num_envs: usize,
+        seed: u64,
+        settings: EpisodeSettings,
+    ) -> Result<Self, SimError> {
         let model = SimModel::new(cfg)?;
         Self::with_model(model, num_envs, seed, settings)
     }

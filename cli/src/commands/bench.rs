@@ -29,7 +29,13 @@ pub struct SimBench {
 /// Number of pre-drawn action batches cycled through, so that drawing actions is not timed.
 const ACTION_BATCHES: usize = 16;
 
-pub fn run_sim(cfg: &SimConfig, scenario: &str, env_counts: &[usize], seconds: f64, seed: u64) -> Result<SimBench> {
+pub fn run_sim(
+    cfg: &SimConfig,
+    scenario: &str,
+    env_counts: &[usize],
+    seconds: f64,
+    seed: u64,
+) -> Result<SimBench> {
     if env_counts.is_empty() {
         bail!("--envs needs at least one batch size");
     }

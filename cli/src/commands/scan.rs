@@ -57,7 +57,11 @@ impl SceneFile {
             bail!("\"robot\" must have finite x, y and theta");
         }
         let finite = |name: &str, k: usize, v: &[f32]| -> Result<()> {
-            if v.iter().all(|x| x.is_finite()) { Ok(()) } else { bail!("{name}[{k}] has a non-finite number") }
+            if v.iter().all(|x| x.is_finite()) {
+                Ok(())
+            } else {
+                bail!("{name}[{k}] has a non-finite number")
+            }
         };
         for (k, w) in self.walls.iter().enumerate() {
             finite("walls", k, w)?;
@@ -90,9 +94,15 @@ impl SceneFile {
             .iter()
             .map(|b| OrientedBox::new(Vec2::new(b[0], b[1]), Vec2::new(b[2], b[3]), b[4]))
             .collect();
-        let scene = LidarScene { room: None, segments: &walls, circles: &circles, boxes: &boxes, legs: &legs };
+        let scene =
+            LidarScene { room: None, segments: &walls, circles: &circles, boxes: &boxes, legs: &legs };
         let mut ranges = vec![0.0; self.rays];
-        Lidar::new(self.rays, self.range).cast(Vec2::new(self.robot.x, self.robot.y), self.robot.theta, &scene, &mut ranges);
+        Lidar::new(self.rays, self.range).cast(
+            Vec2::new(self.robot.x, self.robot.y),
+            self.robot.theta,
+            &scene,
+            &mut ranges,
+        );
         ScanOutput { ranges }
     }
 }

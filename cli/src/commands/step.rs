@@ -36,10 +36,9 @@ impl ActionSampler {
     pub fn sample(&mut self, v_max: f32, omega_max: f32) -> [f32; 2] {
         match self.mode {
             ActionMode::Zero => [0.0, 0.0],
-            ActionMode::Random => [
-                v_max * self.rng.random::<f32>(),
-                omega_max * (2.0 * self.rng.random::<f32>() - 1.0),
-            ],
+            ActionMode::Random => {
+                [v_max * self.rng.random::<f32>(), omega_max * (2.0 * self.rng.random::<f32>() - 1.0)]
+            }
         }
     }
 }
@@ -126,7 +125,8 @@ pub fn run(opts: &StepOptions) -> Result<()> {
     let mut env = Env::new(model.clone(), opts.seed, 0);
     let mut obs = vec![0.0; opts.cfg.observation_len()];
     env.reset(&settings, &mut obs)?;
-    let file = std::fs::File::create(&opts.trace).with_context(|| format!("creating {}", opts.trace.display()))?;
+    let file =
+        std::fs::File::create(&opts.trace).with_context(|| format!("creating {}", opts.trace.display()))?;
     let mut out = BufWriter::new(file);
     let mut actions = ActionSampler::new(opts.actions, opts.seed, 0);
     write_line(&mut out, &record(&env, 0, true))?;

@@ -1,0 +1,154 @@
+//! The `legnav` binary as a user runs it.
+#![allow(clippy::unwrap_used)]
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+fn legnav(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_legnav")).args(args).output().expect("legnav runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p.to_str().unwrap().to_string()
+}
+
+#[test]
+fn scan_matches_hand_computed_ranges() {
+    let dir = tempfile::tempdir().unwrap();
+    // Robot at the origin facing +x: ray 4 (of 8) looks ahead at a wall 3 m away, ray 6 looks
+    // left (+y) at a disc of radius 0.5 centred 2 m away, ray 0 looks back at a box whose
+    // face is 1 m away; ray 2 (looking −y) sees a leg disc 4 m away.
+    let scene = r#"{"rays": 8, "range": 12.0, "robot": {"x": 0, "y": 0, "theta": 0},
+        "walls": [[3, -1, 3, 1]], "circles": [[0, 2, 0.5]], "boxes": [[-1.5, 0, 0.5, 0.5, 0]],
+        "legs": [[0, -4.08, 0.08]]}"#;
+    let path = write(dir.path(), "scene.json", scene);
+    let out = legnav(&["scan", "--scene", &path]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let r: Vec<f64> = v["ranges"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    assert_eq!(r.len(), 8);
+    let expect = [(4, 3.0), (6, 1.5), (0, 1.0), (2, 4.0), (1, 12.0)];
+    for (i, d) in expect {
+        assert!((r[i] - d).abs() < 1e-4, "ray {i}: {} vs {d}", r[i]);
+    }
+}
+
+#[test]
+fn scan_rejects_bad_scene_files_with_a_clear_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases = [
+        ("truncated.json", r#"{"rays": 8, "range": 12.0, "robot": {"#, "not a valid scene"),
+        (
+            "unknown.json",
+            r#"{"rays": 8, "range": 12.0, "robot": {"x":0,"y":0,"theta":0}, "wals": []}"#,
+            "wals",
+        ),
+        ("rays.json", r#"{"rays": 0, "range": 12.0, "robot": {"x":0,"y":0,"theta":0}}"#, "\"rays\""),
+        (
+            "radius.json",
+            r#"{"rays": 8, "range": 12.0, "robot": {"x":0,"y":0,"theta":0}, "circles": [[1,1,-2]]}"#,
+            "circles[0]",
+        ),
+        (
+            "shape.json",
+            r#"{"rays": 8, "range": 12.0, "robot": {"x":0,"y":0,"theta":0}, "boxes": [[1,1,1]]}"#,
+            "not a valid scene",
+        ),
+    ];
+    for (name, text, needle) in cases {
+        let path = write(dir.path(), name, text);
+        let out = legnav(&["scan", "--scene", &path]);
+        assert!(!out.status.success(), "{name} was accepted");
+        assert_eq!(out.status.code(), Some(1), "{name}: an error exit, not a panic");
+        let err = stderr(&out);
+        assert!(err.contains(needle) && err.contains(name), "{name}: {err}");
+        assert!(!err.contains("panicked"), "{name}: {err}");
+    }
+    let out = legnav(&["scan", "--scene", "/nonexistent/scene.json"]);
+    assert!(!out.status.success() && stderr(&out).contains("reading scene"));
+}
+
+#[test]
+fn step_writes_a_trace_and_its_resolved_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let trace = dir.path().join("t.jsonl");
+    let t = trace.to_str().unwrap();
+    let out = legnav(&[
+        "step",
+        "--scenario",
+        "random",
+        "--seed",
+        "3",
+        "--steps",
+        "50",
+        "--actions",
+        "random",
+        "--trace",
+        t,
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = std::fs::read_to_string(&trace).unwrap();
+    let lines: Vec<Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let ends = lines.iter().filter(|l| !l["outcome"].is_null()).count();
+    assert_eq!(lines.len(), 51 + ends, "reset state, one line per step, one per auto-reset");
+    let first = &lines[0];
+    assert_eq!(first["t"], 0);
+    assert!(first["layout"]["circles"].as_array().unwrap().len() == 6);
+    let ped = &lines[10]["peds"][0];
+    for key in ["id", "x", "y", "heading", "speed", "phase"] {
+        assert!(ped[key].is_number(), "pedestrian field {key}");
+    }
+    assert_eq!(ped["feet"].as_array().unwrap().len(), 2);
+    assert!(ped["feet"][0]["stance"].is_boolean() && ped["feet"][1]["x"].is_number());
+    assert_eq!(lines[10]["peds"].as_array().unwrap().len(), 12);
+    for key in ["progress", "step", "smooth", "speed", "heading", "comfort", "yield", "terminal", "total"] {
+        assert!(lines[10]["reward"][key].is_number(), "reward term {key}");
+    }
+    for key in ["x", "y", "theta", "v", "omega"] {
+        assert!(lines[10]["robot"][key].is_number(), "robot field {key}");
+    }
+    assert!(lines[10]["events"].is_array());
+    let config = dir.path().join("t.jsonl.config.toml");
+    let resolved = std::fs::read_to_string(config).unwrap();
+    assert!(resolved.contains("profile = \"paper\""));
+    // The same seed gives the same trace.
+    let again = dir.path().join("u.jsonl");
+    let out = legnav(&["step", "--seed", "3", "--steps", "50", "--trace", again.to_str().unwrap()]);
+    assert!(out.status.success());
+    assert_eq!(std::fs::read_to_string(again).unwrap(), text);
+}
+
+#[test]
+fn step_rejects_unknown_scenarios_and_bad_configs() {
+    let dir = tempfile::tempdir().unwrap();
+    let t = dir.path().join("t.jsonl");
+    let out = legnav(&["step", "--scenario", "nowhere", "--trace", t.to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("nowhere") && stderr(&out).contains("random"), "{}", stderr(&out));
+    let cfg = write(dir.path(), "bad.toml", "profile = \"paper\"\ndt = 0.15\n");
+    let out = legnav(&["step", "--config", &cfg, "--trace", t.to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("bad.toml") && stderr(&out).contains("missing field"), "{}", stderr(&out));
+}
+
+#[test]
+fn bench_sim_prints_the_documented_json() {
+    let out = legnav(&["bench", "sim", "--envs", "1,8", "--seconds", "0.2", "--json"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["bench"], "sim");
+    let results = v["results"].as_array().unwrap();
+    assert_eq!(results.len(), 2);
+    assert_eq!(results[1]["envs"], 8);
+    assert!(results[1]["threads"].as_u64().unwrap() >= 1);
+    assert!(results[1]["env_steps_per_s"].as_f64().unwrap() > 0.0);
+    assert_eq!(results[0]["pedestrians"], 12);
+}
