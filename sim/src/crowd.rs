@@ -879,8 +879,56 @@ mod tests {
         }
     }
 
-    /// A dense crowd in a closed room over 10 000 sub-steps: no energy blow-up, everybody
-    /// stays in the room, speeds stay bounded by v⁰ and turn rates by the limit.
+    /// One sub-step of a lone pedestrian at rest at the room centre whose goal lies 10° to its
+    /// left (walls are 6 m away: their force underflows to 0). By hand, with m = 75, τ = 0.5,
+    /// v⁰ = 1, I = ½·75·0.4² = 6, k_λ = 0.3, α = 3, h = 0.01:
+    /// F = m·v⁰·e/τ = 150 N along 10°; k_θ = I·k_λ·|F| = 270; τ_z = −k_θ·(0 − 10°) = 47.12;
+    /// ω' = h·τ_z/I = 0.078540; u' = h·|F|·cos 10°/m = 0.0196962; v' = 0 (no interaction);
+    /// θ' = h·ω'; p' = p + h·R(θ')·(u', 0).
+    #[test]
+    fn single_substep_by_hand() {
+        let (p, g, o) = setup("paper");
+        let mut rng = Pcg64Mcg::seed_from_u64(0);
+        let mut crowd = Crowd { stop_and_go: false, ..Default::default() };
+        let a = 10f32.to_radians();
+        let start = Vec2::new(6.0, 6.0);
+        crowd.push(
+            start,
+            0.0,
+            &[start + Vec2::from_angle(a) * 3.0],
+            Behaviour::Patrol,
+            Rect::default(),
+            &g,
+            &mut rng,
+        );
+        let mut s = ForceScratch::default();
+        crowd.substep(0.01, None, &o, &p, &mut s);
+        let torque = 270.0 * a;
+        let omega = 0.01 * torque / 6.0;
+        let u = 0.01 * 150.0 * a.cos() / 75.0;
+        let theta = 0.01 * omega;
+        assert!((crowd.omega[0] - omega).abs() < 1e-6, "{} vs {omega}", crowd.omega[0]);
+        assert!((crowd.u[0] - u).abs() < 1e-7 && crowd.v[0].abs() < 1e-9);
+        assert!((crowd.theta[0] - theta).abs() < 1e-8);
+        assert!((crowd.x[0] - (6.0 + 0.01 * u * theta.cos())).abs() < 1e-6);
+        assert!((crowd.y[0] - (6.0 + 0.01 * u * theta.sin())).abs() < 1e-7);
+        // The next sub-step adds the damping k_ω = I·(1 + α)·sqrt(k_λ·|F|/α), with F from the
+        // new position and velocity: τ_z = −I·k_λ·|F|·(θ' − ∠F) − k_ω·ω'.
+        let goal = start + Vec2::from_angle(a) * 3.0;
+        let to_goal = goal - crowd.position(0);
+        let vel = Vec2::new(u, 0.0).rotate_cs(theta.cos(), theta.sin());
+        let f = (to_goal * (1.0 / to_goal.norm()) - vel) * (75.0 / 0.5);
+        let k_omega = 6.0 * 4.0 * (0.3 * f.norm() / 3.0).sqrt();
+        let torque2 = -0.3 * 6.0 * f.norm() * (theta - f.angle()) - k_omega * omega;
+        crowd.substep(0.01, None, &o, &p, &mut s);
+        let omega2 = omega + 0.01 * torque2 / 6.0;
+        assert!((crowd.omega[0] - omega2).abs() < 1e-5, "{} vs {omega2}", crowd.omega[0]);
+    }
+
+    /// A dense crowd in a closed room over 10 000 sub-steps: no energy blow-up. The integrator
+    /// clamps speed and turn rate, so the checks are on what the clamps do not bound: bodies do
+    /// not interpenetrate, the turn rate does not sit at its limit (a sign of the heading loop
+    /// ringing), the mean speed stays below v⁰ and everything stays finite and in the room.
     #[test]
     fn dense_crowd_stays_bounded() {
         for profile in ["paper", "legnav-sim"] {
@@ -899,16 +947,34 @@ mod tests {
                 velocity: Vec2::ZERO,
                 radius: 0.2,
             };
+            let (mut saturated, mut samples, mut speed_sum) = (0usize, 0usize, 0.0f64);
+            let mut min_gap = f32::INFINITY;
             for _ in 0..10_000 / 15 {
                 crowd.step(15, 0.01, Some(robot), &o, &p, &g, &mut s, &mut rng);
                 for i in 0..crowd.n {
                     let speed = (crowd.u[i].powi(2) + crowd.v[i].powi(2)).sqrt();
                     assert!(speed <= p.v0 * 1.0001, "{profile}: speed {speed}");
-                    assert!(crowd.omega[i].abs() <= p.omega_limit);
                     assert!((0.1..=11.9).contains(&crowd.x[i]) && (0.1..=11.9).contains(&crowd.y[i]));
-                    assert!(crowd.x[i].is_finite() && crowd.theta[i].is_finite());
+                    assert!(
+                        crowd.x[i].is_finite() && crowd.theta[i].is_finite() && crowd.omega[i].is_finite()
+                    );
+                    saturated += (crowd.omega[i].abs() >= p.omega_limit * 0.999) as usize;
+                    samples += 1;
+                    speed_sum += speed as f64;
+                    for j in 0..i {
+                        min_gap = min_gap.min((crowd.position(i) - crowd.position(j)).norm());
+                    }
                 }
             }
+            assert!(min_gap > 0.5, "{profile}: bodies interpenetrated to {min_gap} m (contact at 0.8)");
+            assert!(
+                (saturated as f64) < 0.01 * samples as f64,
+                "{profile}: turn rate saturated {saturated}/{samples}"
+            );
+            assert!(
+                speed_sum / (samples as f64) < 0.95 * p.v0 as f64,
+                "{profile}: crowding slows people down"
+            );
         }
     }
 

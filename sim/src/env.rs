@@ -747,6 +747,49 @@ mod tests {
         assert_eq!(env.info().reward.total, -3.5);
     }
 
+    #[test]
+    fn vmax_and_ghost_are_drawn_per_episode() {
+        for (profile, lo, hi) in [("paper", 0.2, 2.0), ("legnav-sim", 0.2, 2.0)] {
+            let mut cfg = SimConfig::profile(profile).unwrap();
+            cfg.episode.ghost_probability = 0.3;
+            let model = SimModel::new(cfg).unwrap();
+            let mut settings = model.settings_for(&["random"], 3.0).unwrap();
+            settings.ghost_probability = 0.3;
+            let mut env = Env::new(model.clone(), 11, 0);
+            let mut obs = vec![0.0; model.cfg.observation_len()];
+            let (mut vmin, mut vmax, mut ghosts) = (f32::INFINITY, 0.0f32, 0);
+            for _ in 0..400 {
+                env.reset(&settings, &mut obs).unwrap();
+                let v = env.robot().v_max;
+                assert!((lo..=hi).contains(&v));
+                vmin = vmin.min(v);
+                vmax = vmax.max(v);
+                ghosts += env.is_ghost() as usize;
+            }
+            assert!(vmin < lo + 0.1 && vmax > hi - 0.1, "{profile}: v_max spans [{vmin}, {vmax}]");
+            assert!((90..=150).contains(&ghosts), "{profile}: {ghosts}/400 ghost episodes at p = 0.3");
+        }
+        // Outside Random the public code draws v_max from U[0.5, 1.5]; the paper overrides it.
+        let mut cfg = SimConfig::profile("legnav-sim").unwrap();
+        cfg.lidar.noise = false;
+        let model = SimModel::with_scenarios(
+            cfg,
+            vec![Box::new(Fixed(Box::new(|s: &mut EpisodeSpec| {
+                s.robot = Vec2::new(2.0, 2.0);
+                s.waypoints.push(Vec2::new(9.0, 9.0));
+                s.vmax_range = [0.5, 1.5];
+            })))],
+        )
+        .unwrap();
+        let settings = EpisodeSettings { scenarios: vec![0], max_goal_distance: 9.0, ghost_probability: 0.0 };
+        let mut env = Env::new(model.clone(), 1, 0);
+        let mut obs = vec![0.0; model.cfg.observation_len()];
+        for _ in 0..100 {
+            env.reset(&settings, &mut obs).unwrap();
+            assert!((0.5..=1.5).contains(&env.robot().v_max));
+        }
+    }
+
     /// The LiDAR sees two leg discs (a ray between them passes), or one 0.4 m body disc in
     /// the ablation.
     #[test]
