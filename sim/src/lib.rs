@@ -13,12 +13,14 @@
 pub mod config;
 pub mod crowd;
 pub mod env;
+pub mod expr;
 pub mod gait;
 pub mod geometry;
 pub mod lidar;
 pub mod reward;
 pub mod robot;
 pub mod scenario;
+pub mod scenario_file;
 pub mod vec_env;
 
 pub use config::SimConfig;
