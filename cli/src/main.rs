@@ -2,8 +2,8 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use legnav::commands::{bench, scan, step};
-use legnav::profile::ConfigArgs;
+use legnav::commands::{bench, render, scan, scenarios, step};
+use legnav::profile::{ConfigArgs, ScenarioArgs};
 
 /// LegNav: train and evaluate robots that navigate among pedestrians seen as legs by a 2D LiDAR.
 #[derive(Parser)]
@@ -36,8 +36,8 @@ enum Command {
     Step {
         #[command(flatten)]
         config: ConfigArgs,
-        #[arg(long, default_value = "random")]
-        scenario: String,
+        #[command(flatten)]
+        scenario: ScenarioArgs,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long, default_value_t = 200)]
@@ -50,11 +50,56 @@ enum Command {
         #[arg(long, value_name = "FILE", default_value = "trace.jsonl")]
         trace: PathBuf,
     },
+    /// Draw an episode (live, or replayed from a `legnav step` trace) as a GIF, a PNG or PNG frames.
+    Render {
+        #[command(flatten)]
+        config: ConfigArgs,
+        #[command(flatten)]
+        scenario: ScenarioArgs,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The robot's policy (trained checkpoints come with the learner).
+        #[arg(long, value_enum, default_value = "random")]
+        policy: step::ActionMode,
+        #[arg(long, default_value_t = 200)]
+        steps: u64,
+        #[arg(long, default_value_t = 9.0)]
+        max_goal_distance: f32,
+        /// Replay this trace instead of simulating.
+        #[arg(long, value_name = "FILE")]
+        trace: Option<PathBuf>,
+        /// `.gif` for the animation, `.png` for the last frame.
+        #[arg(long, value_name = "FILE")]
+        out: Option<PathBuf>,
+        /// Also write every frame as DIR/frame_NNNNN.png.
+        #[arg(long, value_name = "DIR")]
+        frames: Option<PathBuf>,
+        #[arg(long, default_value_t = 720)]
+        width: u32,
+        #[arg(long, default_value_t = 480)]
+        height: u32,
+        /// Hide the pedestrians' body rings and headings.
+        #[arg(long)]
+        no_bodies: bool,
+    },
+    /// The built-in scenarios.
+    Scenarios {
+        #[command(subcommand)]
+        what: ScenariosCommand,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
         what: BenchCommand,
     },
+}
+
+#[derive(Subcommand)]
+enum ScenariosCommand {
+    /// One line per scenario: name, kind (train/test), registry index, summary.
+    List,
+    /// Print a scenario's file.
+    Show { name: String },
 }
 
 #[derive(Subcommand)]
@@ -66,8 +111,8 @@ enum BenchCommand {
         /// Comma-separated batch sizes.
         #[arg(long, value_delimiter = ',', default_value = "1,64,1024,4096")]
         envs: Vec<usize>,
-        #[arg(long, default_value = "random")]
-        scenario: String,
+        #[command(flatten)]
+        scenario: ScenarioArgs,
         /// Seconds timed per batch size.
         #[arg(long, default_value_t = 3.0)]
         seconds: f64,
@@ -79,8 +124,18 @@ enum BenchCommand {
     },
 }
 
-fn main() -> Result<()> {
-    let cli = Cli::parse();
+fn main() -> std::process::ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            // The whole cause chain on one line; no backtrace for user errors.
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
@@ -99,13 +154,48 @@ fn main() -> Result<()> {
         Command::Step { config, scenario, seed, steps, actions, max_goal_distance, trace } => {
             step::run(&step::StepOptions {
                 cfg: config.load()?,
-                scenario,
+                scenarios: scenario,
                 seed,
                 steps,
                 actions,
                 max_goal_distance,
                 trace,
             })
+        }
+        Command::Render {
+            config,
+            scenario,
+            seed,
+            policy,
+            steps,
+            max_goal_distance,
+            trace,
+            out,
+            frames,
+            width,
+            height,
+            no_bodies,
+        } => render::run(&render::RenderOptions {
+            cfg: config.load()?,
+            scenarios: scenario,
+            seed,
+            policy,
+            steps,
+            max_goal_distance,
+            trace,
+            out,
+            frames,
+            width,
+            height,
+            bodies: !no_bodies,
+        }),
+        Command::Scenarios { what: ScenariosCommand::List } => {
+            print!("{}", scenarios::list()?);
+            Ok(())
+        }
+        Command::Scenarios { what: ScenariosCommand::Show { name } } => {
+            print!("{}", scenarios::show(&name)?);
+            Ok(())
         }
         Command::Bench { what: BenchCommand::Sim { config, envs, scenario, seconds, seed, json } } => {
             let cfg = config.load()?;

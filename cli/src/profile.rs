@@ -37,3 +37,40 @@ pub fn write_resolved_config(cfg: &SimConfig, output: &Path) -> Result<PathBuf> 
     std::fs::write(&path, cfg.to_toml_string()).with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
 }
+
+/// Which scenario to run, from the built-ins or from user files.
+#[derive(Clone, Debug, clap::Args)]
+pub struct ScenarioArgs {
+    /// Scenario name (see `legnav scenarios list`); defaults to the first --scenario-file, else `random`.
+    #[arg(long)]
+    pub scenario: Option<String>,
+    /// A scenario file (TOML) to add to the built-ins; may be given several times.
+    #[arg(long, value_name = "FILE")]
+    pub scenario_file: Vec<PathBuf>,
+}
+
+impl ScenarioArgs {
+    /// The model with the built-in and user scenarios, and the name to run.
+    pub fn model(&self, cfg: SimConfig) -> Result<(std::sync::Arc<legnav_sim::SimModel>, String)> {
+        let mut scenarios = legnav_sim::scenario::builtin_scenarios();
+        let mut first_user = None;
+        for path in &self.scenario_file {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading scenario file {}", path.display()))?;
+            let s = legnav_sim::scenario_file::FileScenario::from_toml(&text, &path.display().to_string())?;
+            if scenarios.iter().any(|b| b.name() == legnav_sim::Scenario::name(&s)) {
+                anyhow::bail!(
+                    "scenario file {}: the name {:?} is already taken",
+                    path.display(),
+                    legnav_sim::Scenario::name(&s)
+                );
+            }
+            first_user.get_or_insert_with(|| legnav_sim::Scenario::name(&s).to_string());
+            scenarios.push(Box::new(s));
+        }
+        let name = self.scenario.clone().or(first_user).unwrap_or_else(|| "random".to_string());
+        let model = legnav_sim::SimModel::with_scenarios(cfg, scenarios)?;
+        model.scenario_index(&name)?;
+        Ok((model, name))
+    }
+}

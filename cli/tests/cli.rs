@@ -152,3 +152,116 @@ fn bench_sim_prints_the_documented_json() {
     assert!(results[1]["env_steps_per_s"].as_f64().unwrap() > 0.0);
     assert_eq!(results[0]["pedestrians"], 12);
 }
+
+#[test]
+fn scenarios_list_show_and_user_files() {
+    let out = legnav(&["scenarios", "list"]);
+    assert!(out.status.success());
+    let text = String::from_utf8(out.stdout).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 13);
+    assert!(lines[7].starts_with("s-corridor ") && lines[7].contains(" test "), "{}", lines[7]);
+    assert!(lines[0].starts_with("random ") && lines[0].contains(" train "));
+    let out = legnav(&["scenarios", "show", "bottleneck"]);
+    assert!(out.status.success());
+    let shown = String::from_utf8(out.stdout).unwrap();
+    assert!(shown.contains("name = \"bottleneck\"") && shown.contains("gx = U(2.5, 9.5)"));
+    let out = legnav(&["scenarios", "show", "nope"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(stderr(&out).contains("no built-in scenario \"nope\"") && !stderr(&out).contains("backtrace"));
+
+    // A user file: the bottleneck with a wider gap, under its own name.
+    let dir = tempfile::tempdir().unwrap();
+    let user = shown.replace("name = \"bottleneck\"", "name = \"wide-gap\"").replace("1.4", "2.0");
+    let path = write(dir.path(), "wide.toml", &user);
+    let trace = dir.path().join("t.jsonl");
+    let out = legnav(&["step", "--scenario-file", &path, "--steps", "5", "--trace", trace.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let first: Value =
+        serde_json::from_str(std::fs::read_to_string(&trace).unwrap().lines().next().unwrap()).unwrap();
+    assert_eq!(first["scenario"], "wide-gap");
+    // A broken user file names itself and the problem.
+    let broken = write(dir.path(), "broken.toml", &user.replace("count = 5", "count = 50"));
+    let out = legnav(&["step", "--scenario-file", &broken, "--trace", trace.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(stderr(&out).contains("broken.toml") && stderr(&out).contains("slots"), "{}", stderr(&out));
+    // A user file may not shadow a built-in.
+    let clash = write(dir.path(), "clash.toml", &shown);
+    let out = legnav(&["step", "--scenario-file", &clash, "--trace", trace.to_str().unwrap()]);
+    assert!(!out.status.success() && stderr(&out).contains("already taken"));
+}
+
+fn gif_frames(path: &Path) -> usize {
+    let file = std::fs::File::open(path).unwrap();
+    let mut decoder = gif::DecodeOptions::new().read_info(file).unwrap();
+    let mut n = 0;
+    while decoder.read_next_frame().unwrap().is_some() {
+        n += 1;
+    }
+    n
+}
+
+#[test]
+fn render_live_replay_and_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let gif = dir.path().join("ep.gif");
+    let out = legnav(&[
+        "render",
+        "--scenario",
+        "s-corridor",
+        "--seed",
+        "2",
+        "--steps",
+        "20",
+        "--width",
+        "360",
+        "--height",
+        "240",
+        "--out",
+        gif.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(gif_frames(&gif), 21, "the reset state and one frame per step");
+
+    // Replay a trace: one frame per record.
+    let trace = dir.path().join("t.jsonl");
+    let out =
+        legnav(&["step", "--scenario", "bottleneck", "--steps", "30", "--trace", trace.to_str().unwrap()]);
+    assert!(out.status.success());
+    let records = std::fs::read_to_string(&trace).unwrap().lines().count();
+    let replay = dir.path().join("replay.gif");
+    let frames = dir.path().join("frames");
+    let out = legnav(&[
+        "render",
+        "--trace",
+        trace.to_str().unwrap(),
+        "--width",
+        "360",
+        "--height",
+        "240",
+        "--out",
+        replay.to_str().unwrap(),
+        "--frames",
+        frames.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(gif_frames(&replay), records);
+    assert_eq!(std::fs::read_dir(&frames).unwrap().count(), records);
+    let png = std::fs::read(frames.join("frame_00000.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+
+    // One frame.
+    let one = dir.path().join("one.png");
+    let out = legnav(&["render", "--steps", "3", "--out", one.to_str().unwrap()]);
+    assert!(out.status.success());
+    assert_eq!(&std::fs::read(&one).unwrap()[1..4], b"PNG");
+
+    // Bad arguments and bad traces are errors, not panics.
+    let out = legnav(&["render", "--out", dir.path().join("x.bmp").to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(stderr(&out).contains(".gif") && stderr(&out).contains(".png"));
+    let bad = write(dir.path(), "bad.jsonl", "{\"t\": 0}\n");
+    let out = legnav(&["render", "--trace", &bad, "--out", replay.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(stderr(&out).contains("bad.jsonl line 1") && stderr(&out).contains("layout"), "{}", stderr(&out));
+}

@@ -812,15 +812,15 @@ mod tests {
             for _ in 0..1500 {
                 env.step([0.0, 0.0], &mut obs);
                 let c = env.crowd();
-                for i in 0..c.n {
+                for (i, last) in last_idx.iter_mut().enumerate() {
                     let p = c.position(i);
                     assert!(
                         env.spec().clearance(p) > 0.1,
                         "{name}: pedestrian {i} inside an obstacle at {p:?}"
                     );
-                    if c.route_idx[i] != last_idx[i] {
+                    if c.route_idx[i] != *last {
                         turns += 1;
-                        last_idx[i] = c.route_idx[i];
+                        *last = c.route_idx[i];
                     }
                 }
             }

@@ -31,7 +31,7 @@ const ACTION_BATCHES: usize = 16;
 
 pub fn run_sim(
     cfg: &SimConfig,
-    scenario: &str,
+    scenarios: &crate::profile::ScenarioArgs,
     env_counts: &[usize],
     seconds: f64,
     seed: u64,
@@ -40,9 +40,10 @@ pub fn run_sim(
         bail!("--envs needs at least one batch size");
     }
     let mut results = Vec::new();
+    let (model, scenario) = scenarios.model(cfg.clone())?;
     for &n in env_counts {
-        let model = legnav_sim::SimModel::new(cfg.clone())?;
-        let settings = model.settings_for(&[scenario], 9.0)?;
+        let settings = model.settings_for(&[scenario.as_str()], 9.0)?;
+        let model = model.clone();
         let mut venv = VecEnv::with_model(model, n, seed, settings)?;
         venv.reset()?;
         let omega_max = cfg.robot.omega_max;
@@ -78,5 +79,5 @@ pub fn run_sim(
             pedestrians,
         });
     }
-    Ok(SimBench { bench: "sim", profile: cfg.profile.clone(), scenario: scenario.to_string(), results })
+    Ok(SimBench { bench: "sim", profile: cfg.profile.clone(), scenario, results })
 }

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use legnav_sim::config::MAX_PEDESTRIANS;
 use legnav_sim::gait::{LEFT, RIGHT};
-use legnav_sim::{Env, SimConfig, SimModel, derive_seed};
+use legnav_sim::{Env, SimConfig, derive_seed};
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use serde_json::{Value, json};
@@ -45,7 +45,7 @@ impl ActionSampler {
 
 pub struct StepOptions {
     pub cfg: SimConfig,
-    pub scenario: String,
+    pub scenarios: crate::profile::ScenarioArgs,
     pub seed: u64,
     pub steps: u64,
     pub actions: ActionMode,
@@ -108,6 +108,9 @@ pub fn record(env: &Env, t: u64, episode_start: bool) -> Value {
             "waypoints": env.remaining_waypoints().iter().map(|w| [w.x, w.y]).collect::<Vec<_>>(),
             "rays": cfg.lidar.rays, "range": cfg.lidar.range,
             "pedestrian_slots": MAX_PEDESTRIANS,
+            "dt": cfg.dt, "robot_radius": cfg.robot.radius, "body_radius": cfg.pedestrians.body_radius,
+            "leg_radius": cfg.pedestrians.leg_radius,
+            "shoe_size": [cfg.pedestrians.shoe_length, cfg.pedestrians.shoe_width],
         });
     }
     rec
@@ -120,8 +123,8 @@ fn finite_or_null(x: f32) -> Value {
 /// Runs the episode(s) and writes `steps + 1` records: the reset state (t = 0), then one per
 /// step. An ended episode is followed by a reset, whose record carries `"layout"` again.
 pub fn run(opts: &StepOptions) -> Result<()> {
-    let model = SimModel::new(opts.cfg.clone())?;
-    let settings = model.settings_for(&[opts.scenario.as_str()], opts.max_goal_distance)?;
+    let (model, scenario) = opts.scenarios.model(opts.cfg.clone())?;
+    let settings = model.settings_for(&[scenario.as_str()], opts.max_goal_distance)?;
     let mut env = Env::new(model.clone(), opts.seed, 0);
     let mut obs = vec![0.0; opts.cfg.observation_len()];
     env.reset(&settings, &mut obs)?;
