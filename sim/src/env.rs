@@ -45,8 +45,18 @@ impl SimModel {
         }))
     }
 
-    /// Registry index of a scenario by name.
+    /// Registry index of a scenario by name, or by its index written as a number.
     pub fn scenario_index(&self, name: &str) -> Result<usize, SimError> {
+        if let Ok(i) = name.parse::<usize>() {
+            return if i < self.scenarios.len() {
+                Ok(i)
+            } else {
+                Err(SimError::UnknownScenario(format!(
+                    "index {i}; there are {} scenarios",
+                    self.scenarios.len()
+                )))
+            };
+        }
         self.scenarios.iter().position(|s| s.name() == name).ok_or_else(|| {
             let known: Vec<&str> = self.scenarios.iter().map(|s| s.name()).collect();
             SimError::UnknownScenario(format!("{name:?}; known: {}", known.join(", ")))
@@ -745,6 +755,27 @@ mod tests {
         }
         assert_eq!(outcome, Some(Outcome::PassiveCollision));
         assert_eq!(env.info().reward.total, -3.5);
+    }
+
+    #[test]
+    fn scenarios_by_name_or_index() {
+        let model = SimModel::new(SimConfig::default()).unwrap();
+        assert_eq!(model.scenario_index("s-corridor").unwrap(), 7);
+        assert_eq!(model.scenario_index("7").unwrap(), 7);
+        assert_eq!(model.scenario_index("0").unwrap(), model.scenario_index("random").unwrap());
+        assert!(model.scenario_index("13").unwrap_err().to_string().contains("13 scenarios"));
+        assert!(model.scenario_index("nowhere").unwrap_err().to_string().contains("s-corridor"));
+        // The curriculum's unlocked set: resets draw uniformly from it.
+        let settings =
+            EpisodeSettings { scenarios: vec![0, 1, 2], max_goal_distance: 3.0, ghost_probability: 1.0 };
+        let mut env = Env::new(model.clone(), 3, 0);
+        let mut obs = vec![0.0; model.cfg.observation_len()];
+        let mut seen = [0usize; 3];
+        for _ in 0..300 {
+            env.reset(&settings, &mut obs).unwrap();
+            seen[model.scenario_index(env.scenario_name()).unwrap()] += 1;
+        }
+        assert!(seen.iter().all(|&n| n > 70), "{seen:?}");
     }
 
     #[test]
