@@ -104,6 +104,22 @@ enum ScenariosCommand {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Train a learner from scratch on a small problem and evaluate it.
+    Rl {
+        #[arg(long, value_enum, default_value = "pendulum")]
+        env: bench::RlEnv,
+        #[arg(long, value_enum, default_value = "sac")]
+        algo: bench::RlAlgo,
+        #[arg(long, default_value_t = 20_000)]
+        steps: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Deterministic evaluation episodes after training.
+        #[arg(long, default_value_t = 30)]
+        episodes: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Env-steps/s of the batched simulator with random actions.
     Sim {
         #[command(flatten)]
@@ -195,6 +211,25 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Scenarios { what: ScenariosCommand::Show { name } } => {
             print!("{}", scenarios::show(&name)?);
+            Ok(())
+        }
+        Command::Bench { what: BenchCommand::Rl { env, algo, steps, seed, episodes, json } } => {
+            let r = bench::run_rl(env, algo, steps, seed, episodes)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{} {} steps {} seed {}: mean return {:.1} ± {:.1} over {} episodes, {:.0} env-steps/s",
+                    r.algo,
+                    r.env,
+                    r.steps,
+                    r.seed,
+                    r.mean_return,
+                    r.std_return,
+                    r.episodes,
+                    r.env_steps_per_s
+                );
+            }
             Ok(())
         }
         Command::Bench { what: BenchCommand::Sim { config, envs, scenario, seconds, seed, json } } => {

@@ -10,6 +10,7 @@
 //!
 //! The crate knows nothing of networks, learners or rendering.
 
+pub mod batch;
 pub mod config;
 pub mod crowd;
 pub mod env;
@@ -17,6 +18,7 @@ pub mod expr;
 pub mod gait;
 pub mod geometry;
 pub mod lidar;
+pub mod pendulum;
 pub mod reward;
 pub mod robot;
 pub mod scenario;

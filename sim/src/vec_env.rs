@@ -24,6 +24,8 @@ pub struct VecEnv {
     terminated: Vec<bool>,
     truncated: Vec<bool>,
     infos: Vec<StepInfo>,
+    /// Env-unit actions converted from normalised ones, reused across steps.
+    scaled: Vec<f32>,
 }
 
 impl VecEnv {
@@ -60,6 +62,7 @@ impl VecEnv {
             terminated: vec![false; num_envs],
             truncated: vec![false; num_envs],
             infos: vec![StepInfo::default(); num_envs],
+            scaled: vec![0.0; 2 * num_envs],
         })
     }
 
@@ -170,5 +173,55 @@ impl VecEnv {
                 }
                 Ok(())
             })
+    }
+}
+
+impl crate::batch::BatchEnv for VecEnv {
+    fn num_envs(&self) -> usize {
+        self.envs.len()
+    }
+    fn observation_len(&self) -> usize {
+        self.obs_len
+    }
+    fn action_len(&self) -> usize {
+        2
+    }
+    fn reset_all(&mut self) -> Result<(), SimError> {
+        self.reset()
+    }
+    /// a ∈ [−1, 1]²: v = (a₀ + 1)/2 · v_max of each env's episode, ω = a₁ · ω_max.
+    fn step_normalised(&mut self, actions: &[f32]) -> Result<(), SimError> {
+        if actions.len() != 2 * self.envs.len() {
+            return Err(SimError::Shape(format!(
+                "actions: expected {} values (2 per environment), got {}",
+                2 * self.envs.len(),
+                actions.len()
+            )));
+        }
+        let omega_max = self.model.cfg.robot.omega_max;
+        let mut scaled = std::mem::take(&mut self.scaled);
+        for ((out, a), env) in scaled.chunks_mut(2).zip(actions.chunks(2)).zip(&self.envs) {
+            let clip = |x: f32| if x.is_nan() { 0.0 } else { x.clamp(-1.0, 1.0) };
+            out[0] = 0.5 * (clip(a[0]) + 1.0) * env.robot().v_max;
+            out[1] = clip(a[1]) * omega_max;
+        }
+        let result = self.step(&scaled);
+        self.scaled = scaled;
+        result
+    }
+    fn observations(&self) -> &[f32] {
+        &self.obs
+    }
+    fn final_observations(&self) -> &[f32] {
+        &self.final_obs
+    }
+    fn rewards(&self) -> &[f32] {
+        &self.rewards
+    }
+    fn terminated(&self) -> &[bool] {
+        &self.terminated
+    }
+    fn truncated(&self) -> &[bool] {
+        &self.truncated
     }
 }

@@ -87,3 +87,18 @@ fn bad_action_shapes_are_rejected() {
     let err = venv.step(&[0.0; 3]).unwrap_err().to_string();
     assert!(err.contains("expected 4"), "{err}");
 }
+
+/// Normalised actions map to the paper's squashing: v = (a₀+1)/2·v_max, ω = a₁·ω_max.
+#[test]
+fn normalised_actions_scale_to_each_envs_vmax() {
+    use legnav_sim::batch::BatchEnv;
+    let model = SimModel::new(SimConfig::default()).unwrap();
+    let mut venv = VecEnv::with_model(model.clone(), 3, 4, settings(&model)).unwrap();
+    venv.reset_all().unwrap();
+    let vmax: Vec<f32> = venv.envs().iter().map(|e| e.robot().v_max).collect();
+    venv.step_normalised(&[1.0, -1.0, 0.0, 0.5, -1.0, 2.0]).unwrap();
+    let r: Vec<(f32, f32)> = venv.envs().iter().map(|e| (e.robot().v, e.robot().omega)).collect();
+    assert_eq!(r[0], (vmax[0], -1.0));
+    assert_eq!(r[1], (0.5 * vmax[1], 0.5));
+    assert_eq!(r[2], (0.0, 1.0), "out-of-range actions are clipped");
+}

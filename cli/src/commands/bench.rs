@@ -81,3 +81,72 @@ pub fn run_sim(
     }
     Ok(SimBench { bench: "sim", profile: cfg.profile.clone(), scenario, results })
 }
+
+/// Which learner `legnav bench rl` runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum RlAlgo {
+    Sac,
+    Tqc,
+}
+
+/// Environments `legnav bench rl` knows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum RlEnv {
+    Pendulum,
+}
+
+#[derive(Debug, Serialize)]
+pub struct RlBench {
+    pub bench: &'static str,
+    pub env: &'static str,
+    pub algo: &'static str,
+    pub steps: usize,
+    pub seed: u64,
+    pub mean_return: f32,
+    pub std_return: f32,
+    pub episodes: usize,
+    /// Env steps per second of training, each with its gradient step (wall clock).
+    pub env_steps_per_s: f64,
+    pub updates: u64,
+    pub final_alpha: f32,
+}
+
+/// Trains from scratch for `steps` env steps, then evaluates the deterministic policy.
+pub fn run_rl(env: RlEnv, algo: RlAlgo, steps: usize, seed: u64, episodes: usize) -> Result<RlBench> {
+    use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
+    use legnav_policy::train::{evaluate, train_off_policy};
+    use legnav_sim::pendulum::{PendulumBatch, TIME_LIMIT};
+    if steps <= 100 || episodes == 0 {
+        bail!("--steps must exceed the 100 warm-up steps and --episodes must be at least 1");
+    }
+    let RlEnv::Pendulum = env;
+    let cfg = match algo {
+        RlAlgo::Sac => OffPolicyConfig::sac(),
+        RlAlgo::Tqc => OffPolicyConfig::tqc(),
+    };
+    let mut learner = OffPolicy::new(cfg, 3, 1, seed);
+    let mut train_env = PendulumBatch::new(1, seed);
+    let start = Instant::now();
+    let progress = train_off_policy(&mut train_env, &mut learner, steps, seed)?;
+    let elapsed = start.elapsed().as_secs_f64();
+    let mut eval_env = PendulumBatch::new(episodes, seed.wrapping_add(1_000_003));
+    let returns = evaluate(&mut eval_env, &mut learner, TIME_LIMIT as usize)?;
+    let mean = returns.iter().sum::<f32>() / returns.len() as f32;
+    let var = returns.iter().map(|r| (r - mean).powi(2)).sum::<f32>() / returns.len() as f32;
+    Ok(RlBench {
+        bench: "rl",
+        env: "pendulum",
+        algo: match algo {
+            RlAlgo::Sac => "sac",
+            RlAlgo::Tqc => "tqc",
+        },
+        steps,
+        seed,
+        mean_return: mean,
+        std_return: var.sqrt(),
+        episodes,
+        env_steps_per_s: progress.env_steps as f64 / elapsed,
+        updates: progress.updates,
+        final_alpha: learner.alpha(),
+    })
+}

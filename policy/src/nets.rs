@@ -1,0 +1,133 @@
+//! Plain MLP networks: the actor and critics used on low-dimensional observations (Pendulum,
+//! the VanillaE2E ablation) and the heads that the CALF encoder will feed.
+
+use burn::nn::{Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::relu;
+
+/// Linear layers with ReLU between them (none after the last).
+#[derive(Module, Debug)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+}
+
+impl Mlp {
+    /// `sizes` = [input, hidden…, output].
+    pub fn new(sizes: &[usize], device: &Device) -> Self {
+        let layers = sizes.windows(2).map(|w| LinearConfig::new(w[0], w[1]).init(device)).collect();
+        Self { layers }
+    }
+
+    pub fn forward(&self, mut x: Tensor<2>) -> Tensor<2> {
+        let last = self.layers.len() - 1;
+        for (i, layer) in self.layers.iter().enumerate() {
+            x = layer.forward(x);
+            if i < last {
+                x = relu(x);
+            }
+        }
+        x
+    }
+}
+
+/// Bounds of the actor's log σ (SB3 and the TQC code clamp to [−20, 2]).
+pub const LOG_STD_MIN: f32 = -20.0;
+pub const LOG_STD_MAX: f32 = 2.0;
+
+/// A tanh-squashed Gaussian policy with state-dependent log σ.
+#[derive(Module, Debug)]
+pub struct Actor {
+    trunk: Mlp,
+    mean: Linear,
+    log_std: Linear,
+}
+
+/// A sampled action: a = tanh(u) and log π(a|s) with the tanh correction, shape [B, 1].
+pub struct ActionSample {
+    pub action: Tensor<2>,
+    pub log_prob: Tensor<2>,
+}
+
+impl Actor {
+    pub fn new(obs: usize, hidden: &[usize], actions: usize, device: &Device) -> Self {
+        let mut sizes = vec![obs];
+        sizes.extend_from_slice(hidden);
+        let h = *sizes.last().unwrap_or(&obs);
+        Self {
+            trunk: Mlp::new(&sizes, device),
+            mean: LinearConfig::new(h, actions).init(device),
+            log_std: LinearConfig::new(h, actions).init(device),
+        }
+    }
+
+    /// (μ, log σ), log σ clamped.
+    pub fn distribution(&self, obs: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        let h = relu(self.trunk.forward(obs));
+        (self.mean.forward(h.clone()), self.log_std.forward(h).clamp(LOG_STD_MIN, LOG_STD_MAX))
+    }
+
+    /// tanh(μ): the deterministic action.
+    pub fn deterministic(&self, obs: Tensor<2>) -> Tensor<2> {
+        self.distribution(obs).0.tanh()
+    }
+
+    /// A reparameterised sample u = μ + σ·ε, a = tanh(u), with
+    /// log π = Σ_i [−ε_i²/2 − log σ_i − ½ log 2π − log(1 − tanh²(u_i) + 1e-6)].
+    pub fn sample(&self, obs: Tensor<2>, noise: Tensor<2>) -> ActionSample {
+        let (mean, log_std) = self.distribution(obs);
+        let u = mean + log_std.clone().exp() * noise.clone();
+        let action = u.tanh();
+        let gaussian =
+            noise.powf_scalar(2.0).mul_scalar(-0.5) - log_std - 0.5 * (2.0 * std::f32::consts::PI).ln();
+        let squash = (action.clone().powf_scalar(2.0).neg().add_scalar(1.0 + 1e-6)).log();
+        let log_prob = (gaussian - squash).sum_dim(1);
+        ActionSample { action, log_prob }
+    }
+}
+
+/// Q(s, a) with `outputs` values: 1 for SAC, M quantile atoms for TQC.
+#[derive(Module, Debug)]
+pub struct Critic {
+    net: Mlp,
+}
+
+impl Critic {
+    pub fn new(obs: usize, actions: usize, hidden: &[usize], outputs: usize, device: &Device) -> Self {
+        let mut sizes = vec![obs + actions];
+        sizes.extend_from_slice(hidden);
+        sizes.push(outputs);
+        Self { net: Mlp::new(&sizes, device) }
+    }
+
+    pub fn forward(&self, obs: Tensor<2>, action: Tensor<2>) -> Tensor<2> {
+        self.net.forward(Tensor::cat(vec![obs, action], 1))
+    }
+}
+
+/// An ensemble of critics optimised together.
+#[derive(Module, Debug)]
+pub struct Critics {
+    pub nets: Vec<Critic>,
+}
+
+impl Critics {
+    /// [B, N, outputs].
+    pub fn forward_all(&self, obs: Tensor<2>, action: Tensor<2>) -> Tensor<3> {
+        let outs: Vec<Tensor<3>> =
+            self.nets.iter().map(|c| c.forward(obs.clone(), action.clone()).unsqueeze_dim(1)).collect();
+        Tensor::cat(outs, 1)
+    }
+}
+
+/// log α as a module so that an optimiser can step it.
+#[derive(Module, Debug)]
+pub struct LogAlpha {
+    pub value: burn::module::Param<Tensor<1>>,
+}
+
+impl LogAlpha {
+    pub fn new(initial_alpha: f32, device: &Device) -> Self {
+        let t = Tensor::<1>::from_data(TensorData::new(vec![initial_alpha.ln()], [1]), device);
+        Self { value: burn::module::Param::from_tensor(t) }
+    }
+}
