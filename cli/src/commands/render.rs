@@ -182,8 +182,19 @@ struct Layout {
     shoe: (f32, f32),
 }
 
+/// `[a, b]` as two numbers.
+fn pair(v: &Value, what: &str) -> Result<[f32; 2]> {
+    match v.as_array().map(Vec::as_slice) {
+        Some([a, b]) => Ok([
+            a.as_f64().with_context(|| format!("{what}: not a number"))? as f32,
+            b.as_f64().with_context(|| format!("{what}: not a number"))? as f32,
+        ]),
+        _ => bail!("{what} must be a pair of numbers"),
+    }
+}
+
 fn layout(v: &Value) -> Result<Layout> {
-    let shoe = floats::<2>(&Value::Array(vec![v["shoe_size"].clone()]), "shoe_size")?;
+    let shoe = pair(&v["shoe_size"], "shoe_size")?;
     Ok(Layout {
         room: (num(v, "width")?, num(v, "height")?),
         segments: floats::<4>(&v["walls"], "walls")?
@@ -203,19 +214,25 @@ fn layout(v: &Value) -> Result<Layout> {
         robot_radius: num(v, "robot_radius")?,
         body_radius: num(v, "body_radius")?,
         leg_radius: num(v, "leg_radius")?,
-        shoe: (shoe[0][0], shoe[0][1]),
+        shoe: (shoe[0], shoe[1]),
     })
 }
 
-fn snapshot(rec: &Value, l: &Layout, totals: &[(String, f32)], bodies: bool) -> Result<Snapshot> {
+/// The frame of one trace record; `waypoints` is the chain still ahead (the goal first).
+fn snapshot(
+    rec: &Value,
+    l: &Layout,
+    waypoints: &[Vec2],
+    totals: &[(String, f32)],
+    bodies: bool,
+) -> Result<Snapshot> {
     let robot = &rec["robot"];
     let goal = &rec["goal"];
-    let waypoints_field = rec["layout"]["waypoints"].clone();
-    let mut waypoints = vec![Vec2::new(num(goal, "x")?, num(goal, "y")?)];
-    if waypoints_field.is_array() {
-        waypoints =
-            floats::<2>(&waypoints_field, "waypoints")?.iter().map(|w| Vec2::new(w[0], w[1])).collect();
-    }
+    let waypoints = if waypoints.is_empty() {
+        vec![Vec2::new(num(goal, "x")?, num(goal, "y")?)]
+    } else {
+        waypoints.to_vec()
+    };
     let ranges: Vec<f32> = rec["ranges"]
         .as_array()
         .context("missing \"ranges\"")?
@@ -234,7 +251,7 @@ fn snapshot(rec: &Value, l: &Layout, totals: &[(String, f32)], bodies: bool) -> 
         let feet = p["feet"].as_array().filter(|f| f.len() == 2).context("each pedestrian needs two feet")?;
         let foot = |k: usize| -> Result<(OrientedBox, Circle)> {
             let f = &feet[k];
-            let shoe = floats::<2>(&Value::Array(vec![f["shoe"].clone()]), "shoe")?[0];
+            let shoe = pair(&f["shoe"], "shoe")?;
             Ok((
                 OrientedBox::new(
                     Vec2::new(shoe[0], shoe[1]),
@@ -292,17 +309,21 @@ fn replay(
     let file = std::fs::File::open(trace).with_context(|| format!("opening trace {}", trace.display()))?;
     let mut layout_now: Option<Layout> = None;
     let mut totals: Vec<(String, f32)> = Vec::new();
-    let mut waypoints = Value::Null;
+    let mut waypoints: Vec<Vec2> = Vec::new();
     for (n, line) in BufReader::new(file).lines().enumerate() {
         let line = line.with_context(|| format!("reading {}", trace.display()))?;
         if line.trim().is_empty() {
             continue;
         }
         let ctx = || format!("{} line {}", trace.display(), n + 1);
-        let mut rec: Value = serde_json::from_str(&line).with_context(ctx)?;
+        let rec: Value = serde_json::from_str(&line).with_context(ctx)?;
         if rec.get("layout").is_some() {
             layout_now = Some(layout(&rec["layout"]).with_context(ctx)?);
-            waypoints = rec["layout"]["waypoints"].clone();
+            waypoints = floats::<2>(&rec["layout"]["waypoints"], "waypoints")
+                .with_context(ctx)?
+                .iter()
+                .map(|w| Vec2::new(w[0], w[1]))
+                .collect();
             totals =
                 reward_terms(&RewardParts::default()).iter().map(|(k, _)| (k.to_string(), 0.0)).collect();
             totals.push(("total".into(), 0.0));
@@ -311,17 +332,15 @@ fn replay(
                 *sum += rec["reward"][name.as_str()].as_f64().unwrap_or(0.0) as f32;
             }
             // Waypoints reached drop off the front of the chain.
-            if let Some(w) = waypoints.as_array_mut()
-                && rec["events"].as_array().is_some_and(|e| e.iter().any(|x| x == "waypoint"))
-                && !w.is_empty()
+            if rec["events"].as_array().is_some_and(|e| e.iter().any(|x| x == "waypoint"))
+                && !waypoints.is_empty()
             {
-                w.remove(0);
+                waypoints.remove(0);
             }
         }
-        rec["layout"] = serde_json::json!({"waypoints": waypoints});
         let l =
             layout_now.as_ref().with_context(|| format!("{}: the first record has no \"layout\"", ctx()))?;
-        let snap = snapshot(&rec, l, &totals, opts.bodies).with_context(ctx)?;
+        let snap = snapshot(&rec, l, &waypoints, &totals, opts.bodies).with_context(ctx)?;
         renderer.draw(&snap);
         out.add(renderer, delay)?;
     }
