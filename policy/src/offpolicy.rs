@@ -219,9 +219,9 @@ impl OffPolicy {
                 let n = self.critics.nets.len() as f32;
                 (current - target.unsqueeze_dim::<3>(1)).powf_scalar(2.0).mean().mul_scalar(0.5 * n)
             }
-            CriticKind::Quantile { critics, quantiles, .. } => {
+            CriticKind::Quantile { quantiles, .. } => {
                 let keep = target.dims()[1];
-                quantile_huber_loss(current, target, b, critics, quantiles, keep, &self.device)
+                quantile_huber_loss(current, target, b, quantiles, keep, &self.device)
             }
         };
         let critic_loss_value = scalar(critic_loss.clone());
@@ -234,7 +234,7 @@ impl OffPolicy {
             CriticKind::Twin => q_pi.min_dim(1).reshape([b, 1]),
             CriticKind::Quantile { .. } => q_pi.mean_dims(&[1, 2]).reshape([b, 1]),
         };
-        let entropy = -scalar(log_prob_const_mean(&pi.log_prob));
+        let entropy = -scalar(pi.log_prob.clone().detach().mean());
         let actor_loss = (pi.log_prob.mul_scalar(alpha) - q_pi).mean();
         let actor_loss_value = scalar(actor_loss.clone());
         let grads = GradientsParams::from_grads(actor_loss.backward(), &self.actor);
@@ -254,17 +254,12 @@ impl OffPolicy {
     }
 }
 
-fn log_prob_const_mean(log_prob: &Tensor<2>) -> Tensor<1> {
-    log_prob.clone().detach().mean()
-}
-
 /// Quantile Huber loss (κ = 1) of `current` [B, N, M] against `target` [B, K]: the mean over
 /// B × N × M × K of |τ_m − 1{δ < 0}| · H(δ), δ = target − current, τ_m = (m + ½)/M.
 pub fn quantile_huber_loss(
     current: Tensor<3>,
     target: Tensor<2>,
     b: usize,
-    critics: usize,
     quantiles: usize,
     keep: usize,
     device: &Device,
@@ -277,7 +272,6 @@ pub fn quantile_huber_loss(
     let tau = Tensor::<4>::from_data(TensorData::new(taus, [1, 1, quantiles, 1]), device);
     let below = delta.detach().lower_elem(0.0).float();
     let weight = (tau - below).abs();
-    let _ = critics;
     (weight * huber).mean()
 }
 

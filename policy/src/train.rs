@@ -118,15 +118,14 @@ mod tests {
         let target = Tensor::<2>::from_data(TensorData::new(vec![1.5f32], [1, 1]), &dev);
         // δ = 1.5 − 0 = 1.5 → H = 1.0, weight |0.25 − 0| = 0.25 → 0.25;
         // δ = 1.5 − 3 = −1.5 → H = 1.0, weight |0.75 − 1| = 0.25 → 0.25. Mean = 0.25.
-        let loss = quantile_huber_loss(current, target, 1, 1, 2, 1, &dev);
+        let loss = quantile_huber_loss(current, target, 1, 2, 1, &dev);
         let v = loss.into_data().try_to_vec::<f32>().unwrap()[0];
         assert!((v - 0.25).abs() < 1e-6, "{v}");
         let current = Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 0.0], [1, 1, 2]), &dev);
         let target = Tensor::<2>::from_data(TensorData::new(vec![0.5f32], [1, 1]), &dev);
         // δ = 0.5 inside the quadratic zone: H = 0.125; weights 0.25 and 0.75: mean 0.0625.
         let v =
-            quantile_huber_loss(current, target, 1, 1, 2, 1, &dev).into_data().try_to_vec::<f32>().unwrap()
-                [0];
+            quantile_huber_loss(current, target, 1, 2, 1, &dev).into_data().try_to_vec::<f32>().unwrap()[0];
         assert!((v - 0.0625).abs() < 1e-6, "{v}");
     }
 

@@ -9,7 +9,7 @@ use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
 use crate::SimError;
-use crate::batch::BatchEnv;
+use crate::batch::{BatchEnv, StepBuffers};
 use crate::env::derive_seed;
 
 pub const MAX_SPEED: f64 = 8.0;
@@ -50,11 +50,7 @@ impl Pendulum {
 /// A batch of pendulums with auto-reset; action a ∈ [−1, 1] means torque 2a.
 pub struct PendulumBatch {
     envs: Vec<(Pendulum, u32, Pcg64Mcg)>,
-    obs: Vec<f32>,
-    final_obs: Vec<f32>,
-    rewards: Vec<f32>,
-    terminated: Vec<bool>,
-    truncated: Vec<bool>,
+    out: StepBuffers,
 }
 
 impl PendulumBatch {
@@ -68,14 +64,7 @@ impl PendulumBatch {
                 )
             })
             .collect();
-        Self {
-            envs,
-            obs: vec![0.0; 3 * num_envs],
-            final_obs: vec![0.0; 3 * num_envs],
-            rewards: vec![0.0; num_envs],
-            terminated: vec![false; num_envs],
-            truncated: vec![false; num_envs],
-        }
+        Self { envs, out: StepBuffers::new(num_envs, 3) }
     }
 
     fn reset_one(env: &mut (Pendulum, u32, Pcg64Mcg), obs: &mut [f32]) {
@@ -98,7 +87,7 @@ impl BatchEnv for PendulumBatch {
         1
     }
     fn reset_all(&mut self) -> Result<(), SimError> {
-        for (env, obs) in self.envs.iter_mut().zip(self.obs.chunks_mut(3)) {
+        for (env, obs) in self.envs.iter_mut().zip(self.out.obs.chunks_mut(3)) {
             Self::reset_one(env, obs);
         }
         Ok(())
@@ -111,35 +100,24 @@ impl BatchEnv for PendulumBatch {
                 actions.len()
             )));
         }
+        let out = &mut self.out;
         for (i, env) in self.envs.iter_mut().enumerate() {
             let a = if actions[i].is_nan() { 0.0 } else { actions[i].clamp(-1.0, 1.0) };
-            self.rewards[i] = env.0.step(MAX_TORQUE * a as f64) as f32;
+            out.rewards[i] = env.0.step(MAX_TORQUE * a as f64) as f32;
             env.1 += 1;
-            let obs = &mut self.obs[3 * i..3 * i + 3];
+            let obs = &mut out.obs[3 * i..3 * i + 3];
             obs.copy_from_slice(&env.0.observation());
-            self.terminated[i] = false;
-            self.truncated[i] = env.1 >= TIME_LIMIT;
-            if self.truncated[i] {
-                self.final_obs[3 * i..3 * i + 3].copy_from_slice(obs);
+            out.terminated[i] = false;
+            out.truncated[i] = env.1 >= TIME_LIMIT;
+            if out.truncated[i] {
+                out.final_obs[3 * i..3 * i + 3].copy_from_slice(obs);
                 Self::reset_one(env, obs);
             }
         }
         Ok(())
     }
-    fn observations(&self) -> &[f32] {
-        &self.obs
-    }
-    fn final_observations(&self) -> &[f32] {
-        &self.final_obs
-    }
-    fn rewards(&self) -> &[f32] {
-        &self.rewards
-    }
-    fn terminated(&self) -> &[bool] {
-        &self.terminated
-    }
-    fn truncated(&self) -> &[bool] {
-        &self.truncated
+    fn buffers(&self) -> &StepBuffers {
+        &self.out
     }
 }
 

@@ -9,6 +9,7 @@ use std::sync::Arc;
 use rayon::prelude::*;
 
 use crate::SimError;
+use crate::batch::{BatchEnv, StepBuffers};
 use crate::config::SimConfig;
 use crate::env::{Env, SimModel, StepInfo};
 use crate::scenario::EpisodeSettings;
@@ -18,11 +19,7 @@ pub struct VecEnv {
     envs: Vec<Env>,
     settings: EpisodeSettings,
     obs_len: usize,
-    obs: Vec<f32>,
-    final_obs: Vec<f32>,
-    rewards: Vec<f32>,
-    terminated: Vec<bool>,
-    truncated: Vec<bool>,
+    out: StepBuffers,
     infos: Vec<StepInfo>,
     /// Env-unit actions converted from normalised ones, reused across steps.
     scaled: Vec<f32>,
@@ -56,11 +53,7 @@ impl VecEnv {
             envs,
             settings,
             obs_len,
-            obs: vec![0.0; num_envs * obs_len],
-            final_obs: vec![0.0; num_envs * obs_len],
-            rewards: vec![0.0; num_envs],
-            terminated: vec![false; num_envs],
-            truncated: vec![false; num_envs],
+            out: StepBuffers::new(num_envs, obs_len),
             infos: vec![StepInfo::default(); num_envs],
             scaled: vec![0.0; 2 * num_envs],
         })
@@ -89,24 +82,6 @@ impl VecEnv {
         self.settings = settings;
     }
 
-    /// Current observations, `len() × observation_len()`, row-major.
-    pub fn observations(&self) -> &[f32] {
-        &self.obs
-    }
-    /// The last observation of episodes that ended in the latest step (rows of other
-    /// environments are stale); bootstrap truncated episodes from these.
-    pub fn final_observations(&self) -> &[f32] {
-        &self.final_obs
-    }
-    pub fn rewards(&self) -> &[f32] {
-        &self.rewards
-    }
-    pub fn terminated(&self) -> &[bool] {
-        &self.terminated
-    }
-    pub fn truncated(&self) -> &[bool] {
-        &self.truncated
-    }
     pub fn infos(&self) -> &[StepInfo] {
         &self.infos
     }
@@ -120,7 +95,7 @@ impl VecEnv {
     pub fn reset(&mut self) -> Result<(), SimError> {
         let chunk = self.chunk();
         let (settings, obs_len) = (&self.settings, self.obs_len);
-        self.envs.par_chunks_mut(chunk).zip(self.obs.par_chunks_mut(chunk * obs_len)).try_for_each(
+        self.envs.par_chunks_mut(chunk).zip(self.out.obs.par_chunks_mut(chunk * obs_len)).try_for_each(
             |(envs, obs)| {
                 for (env, o) in envs.iter_mut().zip(obs.chunks_mut(obs_len)) {
                     env.reset(settings, o)?;
@@ -131,7 +106,7 @@ impl VecEnv {
     }
 
     /// Steps every environment with `actions` (`len() × 2`, `[v, ω]` per row). Environments
-    /// whose episode ended keep their last observation in [`Self::final_observations`] and
+    /// whose episode ended keep their last observation in [`BatchEnv::final_observations`] and
     /// start a new episode, whose first observation is in [`Self::observations`].
     pub fn step(&mut self, actions: &[f32]) -> Result<(), SimError> {
         if actions.len() != 2 * self.envs.len() {
@@ -143,13 +118,14 @@ impl VecEnv {
         }
         let chunk = self.chunk();
         let (settings, n) = (&self.settings, self.obs_len);
+        let StepBuffers { obs, final_obs, rewards, terminated, truncated } = &mut self.out;
         self.envs
             .par_chunks_mut(chunk)
-            .zip(self.obs.par_chunks_mut(chunk * n))
-            .zip(self.final_obs.par_chunks_mut(chunk * n))
-            .zip(self.rewards.par_chunks_mut(chunk))
-            .zip(self.terminated.par_chunks_mut(chunk))
-            .zip(self.truncated.par_chunks_mut(chunk))
+            .zip(obs.par_chunks_mut(chunk * n))
+            .zip(final_obs.par_chunks_mut(chunk * n))
+            .zip(rewards.par_chunks_mut(chunk))
+            .zip(terminated.par_chunks_mut(chunk))
+            .zip(truncated.par_chunks_mut(chunk))
             .zip(self.infos.par_chunks_mut(chunk))
             .zip(actions.par_chunks(chunk * 2))
             .try_for_each(|(((((((envs, obs), fin), rew), term), trunc), infos), acts)| {
@@ -176,7 +152,7 @@ impl VecEnv {
     }
 }
 
-impl crate::batch::BatchEnv for VecEnv {
+impl BatchEnv for VecEnv {
     fn num_envs(&self) -> usize {
         self.envs.len()
     }
@@ -209,19 +185,7 @@ impl crate::batch::BatchEnv for VecEnv {
         self.scaled = scaled;
         result
     }
-    fn observations(&self) -> &[f32] {
-        &self.obs
-    }
-    fn final_observations(&self) -> &[f32] {
-        &self.final_obs
-    }
-    fn rewards(&self) -> &[f32] {
-        &self.rewards
-    }
-    fn terminated(&self) -> &[bool] {
-        &self.terminated
-    }
-    fn truncated(&self) -> &[bool] {
-        &self.truncated
+    fn buffers(&self) -> &StepBuffers {
+        &self.out
     }
 }

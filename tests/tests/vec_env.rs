@@ -2,6 +2,7 @@
 #![allow(clippy::unwrap_used)]
 
 use legnav::commands::step::{ActionMode, ActionSampler};
+use legnav_sim::batch::BatchEnv;
 use legnav_sim::{Env, EpisodeSettings, SimConfig, SimModel, VecEnv};
 
 fn settings(model: &SimModel) -> EpisodeSettings {
@@ -91,7 +92,6 @@ fn bad_action_shapes_are_rejected() {
 /// Normalised actions map to the paper's squashing: v = (a₀+1)/2·v_max, ω = a₁·ω_max.
 #[test]
 fn normalised_actions_scale_to_each_envs_vmax() {
-    use legnav_sim::batch::BatchEnv;
     let model = SimModel::new(SimConfig::default()).unwrap();
     let mut venv = VecEnv::with_model(model.clone(), 3, 4, settings(&model)).unwrap();
     venv.reset_all().unwrap();
