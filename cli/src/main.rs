@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use legnav::commands::{bench, render, scan, scenarios, step};
+use legnav::commands::{bench, learner, render, scan, scenarios, step, train};
 use legnav::profile::{ConfigArgs, ScenarioArgs};
 
 /// LegNav: train and evaluate robots that navigate among pedestrians seen as legs by a 2D LiDAR.
@@ -87,6 +87,38 @@ enum Command {
         #[command(subcommand)]
         what: ScenariosCommand,
     },
+    /// Train a policy. `--single-process` runs the learner loop in this process (the reference
+    /// the distributed service is checked against).
+    Train {
+        /// Run actors and learner in this process (required until the service lands).
+        #[arg(long)]
+        single_process: bool,
+        /// A built-in preset: sac-quick, tqc-quick.
+        #[arg(long, conflicts_with = "config")]
+        preset: Option<String>,
+        /// A preset file (TOML; see `policy/presets/`).
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+        /// Where checkpoints, logs and the resolved config go (default runs/<preset>-<time>).
+        #[arg(long, value_name = "DIR")]
+        run_dir: Option<PathBuf>,
+        /// Continue the run in DIR from its checkpoint.
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["preset", "config", "run_dir"])]
+        resume: Option<PathBuf>,
+        /// Override the preset's total env steps.
+        #[arg(long)]
+        steps: Option<usize>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Override the preset's number of environments.
+        #[arg(long)]
+        envs: Option<usize>,
+    },
+    /// Networks.
+    Model {
+        #[command(subcommand)]
+        what: ModelCommand,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -103,7 +135,43 @@ enum ScenariosCommand {
 }
 
 #[derive(Subcommand)]
+enum ModelCommand {
+    /// Parameter counts of a model with an algorithm's heads.
+    Summary {
+        #[arg(long, value_enum, default_value = "calf")]
+        model: learner::ModelKind,
+        #[arg(long, value_enum, default_value = "sac")]
+        algo: bench::RlAlgo,
+        #[command(flatten)]
+        config: ConfigArgs,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
 enum BenchCommand {
+    /// Gradient steps/s of the learner and acting passes/s, on LegNav observations.
+    Learner {
+        #[arg(long, value_enum, default_value = "calf")]
+        model: learner::ModelKind,
+        /// Comma-separated algorithms.
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "sac")]
+        algo: Vec<bench::RlAlgo>,
+        /// Comma-separated training batch sizes.
+        #[arg(long, value_delimiter = ',', default_value = "256")]
+        batch: Vec<usize>,
+        /// Comma-separated acting batch sizes (timed with and without the token cache).
+        #[arg(long, value_delimiter = ',', default_value = "1,256")]
+        act_batch: Vec<usize>,
+        /// Seconds timed per measurement.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        #[command(flatten)]
+        config: ConfigArgs,
+        #[arg(long)]
+        json: bool,
+    },
     /// Train a learner from scratch on a small problem and evaluate it.
     Rl {
         #[arg(long, value_enum, default_value = "pendulum")]
@@ -229,6 +297,51 @@ fn run(cli: Cli) -> Result<()> {
                     r.episodes,
                     r.env_steps_per_s
                 );
+            }
+            Ok(())
+        }
+        Command::Train { single_process, preset, config, run_dir, resume, steps, seed, envs } => {
+            if !single_process {
+                anyhow::bail!(
+                    "the distributed service (learner + actors + orchestrator) is not built yet; \
+                     run `legnav train --single-process` for now"
+                );
+            }
+            train::run(&train::TrainOptions { preset, config, run_dir, resume, steps, seed, envs })
+        }
+        Command::Model { what: ModelCommand::Summary { model, algo, config, json } } => {
+            let s = learner::summary(model, algo, &config.load()?)?;
+            if json {
+                println!("{}", serde_json::to_string(&s)?);
+            } else {
+                println!("{} + {} heads, observation {} values", s.model, s.algo, s.observation_len);
+                println!("{:<24} {:>10}", "encoder", s.encoder);
+                println!("{:<24} {:>10}", "actor head", s.actor_head);
+                println!("{:<24} {:>10}", format!("critics ({} ×)", s.critics), s.per_critic);
+                println!("{:<24} {:>10}", "log α", 1);
+                println!("{:<24} {:>10}", "total (without targets)", s.total);
+            }
+            Ok(())
+        }
+        Command::Bench {
+            what: BenchCommand::Learner { model, algo, batch, act_batch, seconds, config, json },
+        } => {
+            let r = learner::bench(model, &algo, &batch, &act_batch, seconds, &config.load()?)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("backend {} threads {}", r.backend, r.threads);
+                for x in &r.results {
+                    match x {
+                        learner::LearnerResult::Update { algo, model, batch, grad_steps_per_s, .. } => {
+                            println!("{model} {algo} batch {batch:>4}: {grad_steps_per_s:>8.2} gradient steps/s")
+                        }
+                        learner::LearnerResult::Act { act_batch, token_cache, obs_per_s, .. } => println!(
+                            "act batch {act_batch:>4} token cache {:<5}: {obs_per_s:>10.0} observations/s",
+                            token_cache
+                        ),
+                    }
+                }
             }
             Ok(())
         }

@@ -1,15 +1,24 @@
 //! Networks and learners for LegNav, on burn's `flex` CPU backend, independent of any
 //! transport: the distributed service reuses these pieces unchanged.
 //!
+//! - [`calf`]: the paper's CALF encoder (per-frame 1D-CNN tokens, temporal self-attention,
+//!   fusion MLP); [`encoder`] puts it (or nothing, for MLP baselines) in front of the heads.
 //! - [`nets`]: MLP actor (tanh-squashed Gaussian) and critics (scalar or quantile heads).
-//! - [`replay`]: a uniform replay buffer with termination flags and true final observations.
+//! - [`acting`]: the inference copy of a policy, batched, with CALF's per-frame token cache.
+//! - [`replay`]: a uniform replay buffer that stores each LiDAR frame once.
 //! - [`offpolicy`]: SAC with automatic entropy tuning and TQC, as pure update functions.
+//! - [`checkpoint`]: policy files (safetensors + header) and exact-resume trainer checkpoints.
 //! - [`train`]: the single-process off-policy loop over any [`legnav_sim::batch::BatchEnv`].
 //!
-//! Not built yet (issue 4): CALF, VanillaE2E and TAGD encoders, PPO, checkpoints.
+//! Not built yet (issue 4): TAGD, PPO.
 
+pub mod acting;
+pub mod calf;
+pub mod checkpoint;
+pub mod encoder;
 pub mod nets;
 pub mod offpolicy;
+pub mod preset;
 pub mod replay;
 pub mod train;
 

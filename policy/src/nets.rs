@@ -1,5 +1,5 @@
-//! Plain MLP networks: the actor and critics used on low-dimensional observations (Pendulum,
-//! the VanillaE2E ablation) and the heads that the CALF encoder will feed.
+//! Plain MLP networks: the actor and critic heads, on raw low-dimensional observations
+//! (Pendulum, the VanillaE2E ablation) or on the embedding of an encoder such as CALF.
 
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
@@ -18,8 +18,9 @@ impl Mlp {
         Self { layers }
     }
 
+    /// With no layers (sizes = [input]) this is the identity.
     pub fn forward(&self, mut x: Tensor<2>) -> Tensor<2> {
-        let last = self.layers.len() - 1;
+        let last = self.layers.len().saturating_sub(1);
         for (i, layer) in self.layers.iter().enumerate() {
             x = layer.forward(x);
             if i < last {
@@ -62,7 +63,8 @@ impl Actor {
 
     /// (μ, log σ), log σ clamped.
     pub fn distribution(&self, obs: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
-        let h = relu(self.trunk.forward(obs));
+        // An empty trunk means the heads read an encoder's embedding directly.
+        let h = if self.trunk.layers.is_empty() { obs } else { relu(self.trunk.forward(obs)) };
         (self.mean.forward(h.clone()), self.log_std.forward(h).clamp(LOG_STD_MIN, LOG_STD_MAX))
     }
 

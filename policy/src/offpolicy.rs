@@ -1,15 +1,21 @@
 //! SAC (twin critics, automatic entropy tuning) and TQC (N critics × M quantiles, truncation
 //! of the top atoms of the pooled target) as one learner: the critic head is the only
-//! difference. The update order is SB3's: α, then critics, then actor, then polyak.
+//! difference. Both can sit on a shared encoder (CALF) with a target copy. The order within an
+//! update: critic target, critics (+ encoder), actor (+ scaled encoder), α, polyak; α is read
+//! once at the start, so this equals SB3's order (α first) whenever there is no encoder.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
-use burn::tensor::Distribution;
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 
+use crate::acting::{ActMode, Policy, matrix, normal_noise};
+use crate::calf::CalfConfig;
+use crate::encoder::{Encoder, EncoderSpec};
 use crate::nets::{Actor, Critic, Critics, LogAlpha};
-use crate::replay::Batch;
+use crate::replay::{Batch, FramePrecision, ObsLayout, ReplayBuffer};
 
 /// Which critics the learner trains.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -22,12 +28,42 @@ pub enum CriticKind {
     Quantile { critics: usize, quantiles: usize, drop_per_critic: usize },
 }
 
+/// Which losses train the shared encoder (there is nothing to train without one).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderGradients {
+    /// The critic loss trains the encoder (the public code's SAC and TQC both do).
+    pub from_critic: bool,
+    /// Scale of the actor loss's gradient into the encoder: 0 blocks it (SAC in the public
+    /// code), 0.1 is its TQC. A non-zero scale steps the encoder a second time with its own
+    /// Adam state, after the actor's update.
+    pub actor_scale: f32,
+}
+
+/// Which encoder the next action a' ~ π(·|s') is computed from, for the critic target.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum NextActionFeatures {
+    /// The target encoder (the public code's SAC).
+    Target,
+    /// The online encoder without gradient (the public code's TQC).
+    Online,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OffPolicyConfig {
     pub critic: CriticKind,
-    pub hidden: Vec<usize>,
+    pub encoder: EncoderSpec,
+    /// Hidden widths of the actor between the features and the μ / log σ heads.
+    pub actor_hidden: Vec<usize>,
+    /// Hidden widths of each critic on [features, action].
+    pub critic_hidden: Vec<usize>,
+    pub encoder_gradients: EncoderGradients,
+    pub next_action_features: NextActionFeatures,
     pub learning_rate: f64,
+    /// Learning rate of log α; default: `learning_rate`.
+    pub alpha_learning_rate: Option<f64>,
     pub gamma: f32,
     pub tau: f32,
     pub batch_size: usize,
@@ -38,6 +74,10 @@ pub struct OffPolicyConfig {
     /// Default −dim(A).
     pub target_entropy: Option<f32>,
     pub adam_epsilon: f64,
+    /// Gradient steps per collected transition (SB3's default 1; the public CALF code 0.0244).
+    pub updates_per_transition: f64,
+    /// Storage of the replay buffer's LiDAR frames.
+    pub replay_precision: FramePrecision,
 }
 
 impl OffPolicyConfig {
@@ -45,8 +85,13 @@ impl OffPolicyConfig {
     pub fn sac() -> Self {
         Self {
             critic: CriticKind::Twin,
-            hidden: vec![256, 256],
+            encoder: EncoderSpec::Flat,
+            actor_hidden: vec![256, 256],
+            critic_hidden: vec![256, 256],
+            encoder_gradients: EncoderGradients { from_critic: true, actor_scale: 0.0 },
+            next_action_features: NextActionFeatures::Target,
             learning_rate: 1e-3,
+            alpha_learning_rate: None,
             gamma: 0.99,
             tau: 0.005,
             batch_size: 256,
@@ -55,6 +100,8 @@ impl OffPolicyConfig {
             initial_alpha: 1.0,
             target_entropy: None,
             adam_epsilon: 1e-8,
+            updates_per_transition: 1.0,
+            replay_precision: FramePrecision::F32,
         }
     }
     /// TQC with the TQC paper's critics (5 × 25 atoms, drop 2 per critic) and the same
@@ -62,10 +109,87 @@ impl OffPolicyConfig {
     pub fn tqc() -> Self {
         Self { critic: CriticKind::Quantile { critics: 5, quantiles: 25, drop_per_critic: 2 }, ..Self::sac() }
     }
+
+    /// CALF with the public code's SAC head and settings (`legnav-sim-code.md` §11): heads on
+    /// the 128-d embedding, critics 256-128 on [embedding, action], encoder trained by the
+    /// critics only, lr 3e-4 (α 1e-4), Adam ε 1e-5, batch 512, target entropy −1.
+    pub fn calf_sac(calf: CalfConfig) -> Self {
+        Self {
+            critic: CriticKind::Twin,
+            encoder: EncoderSpec::Calf(calf),
+            actor_hidden: Vec::new(),
+            critic_hidden: vec![256, 128],
+            encoder_gradients: EncoderGradients { from_critic: true, actor_scale: 0.0 },
+            next_action_features: NextActionFeatures::Target,
+            learning_rate: 3e-4,
+            alpha_learning_rate: Some(1e-4),
+            gamma: 0.99,
+            tau: 0.005,
+            batch_size: 512,
+            buffer_size: 1_000_000,
+            learning_starts: 10_000,
+            initial_alpha: 1.0,
+            target_entropy: Some(-1.0),
+            adam_epsilon: 1e-5,
+            updates_per_transition: 50.0 / 2048.0,
+            replay_precision: FramePrecision::F16,
+        }
+    }
+
+    /// CALF with TQC as the public code runs it, except that the truncation is the TQC paper's
+    /// 2 atoms per critic (the code drops 3 of 125): actor → encoder gradient ×0.1, next action
+    /// from the online encoder, target entropy −2, buffer 300 k.
+    pub fn calf_tqc(calf: CalfConfig) -> Self {
+        Self {
+            critic: CriticKind::Quantile { critics: 5, quantiles: 25, drop_per_critic: 2 },
+            encoder_gradients: EncoderGradients { from_critic: true, actor_scale: 0.1 },
+            next_action_features: NextActionFeatures::Online,
+            target_entropy: Some(-2.0),
+            buffer_size: 300_000,
+            updates_per_transition: 20.0 / 2048.0,
+            ..Self::calf_sac(calf)
+        }
+    }
+
+    /// How the replay buffer splits observations: frames shared between stacks under CALF.
+    pub fn replay_layout(&self, obs_len: usize) -> ObsLayout {
+        match &self.encoder {
+            EncoderSpec::Calf(c) => ObsLayout { global: c.global_len, frames: c.frames, frame_len: c.rays },
+            EncoderSpec::Flat => ObsLayout::flat(obs_len),
+        }
+    }
+
+    /// An empty replay buffer for this learner, of at most `cap` transitions.
+    pub fn replay_buffer(&self, obs_len: usize, action_len: usize, cap: usize) -> ReplayBuffer {
+        let capacity = self.buffer_size.min(cap).max(1);
+        ReplayBuffer::with_layout(capacity, self.replay_layout(obs_len), action_len, self.replay_precision)
+    }
+
+    pub fn validate(&self, obs_len: usize) -> Result<(), String> {
+        self.encoder.validate(obs_len)?;
+        if let CriticKind::Quantile { critics, quantiles, drop_per_critic } = self.critic
+            && (critics == 0 || quantiles == 0 || drop_per_critic >= quantiles)
+        {
+            return Err(format!(
+                "tqc: {critics} critics × {quantiles} quantiles, dropping {drop_per_critic} per critic \
+                 leaves no target atom"
+            ));
+        }
+        if !(self.updates_per_transition > 0.0 && self.updates_per_transition.is_finite()) {
+            return Err(format!("updates_per_transition {} must be positive", self.updates_per_transition));
+        }
+        if self.batch_size == 0 || self.buffer_size == 0 {
+            return Err("batch_size and buffer_size must be positive".into());
+        }
+        if !(0.0..=1.0).contains(&self.tau) || !(0.0..=1.0).contains(&self.gamma) {
+            return Err(format!("tau {} and gamma {} must lie in [0, 1]", self.tau, self.gamma));
+        }
+        Ok(())
+    }
 }
 
 /// Scalars of one update, for logging.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Losses {
     pub critic: f32,
     pub actor: f32,
@@ -75,69 +199,99 @@ pub struct Losses {
     pub entropy: f32,
 }
 
+/// Everything an off-policy learner trains, in one place so that checkpoints can walk it.
 pub struct OffPolicy {
-    cfg: OffPolicyConfig,
+    pub(crate) cfg: OffPolicyConfig,
     device: Device,
     plain: Device,
     obs_len: usize,
     action_len: usize,
     target_entropy: f32,
-    actor: Actor,
-    critics: Critics,
-    targets: Critics,
-    log_alpha: LogAlpha,
-    actor_opt: burn::optim::ModuleOptimizer,
-    critic_opt: burn::optim::ModuleOptimizer,
-    alpha_opt: burn::optim::ModuleOptimizer,
-    acting: Option<Actor>,
-    updates: u64,
+    pub(crate) nets: Networks,
+    pub(crate) optimisers: Optimisers,
+    /// Noise of the updates (the acting noise belongs to whoever acts).
+    pub(crate) rng: Pcg64Mcg,
+    acting: Option<Policy>,
+    pub(crate) updates: u64,
+}
+
+pub(crate) struct Networks {
+    pub encoder: Encoder,
+    pub target_encoder: Encoder,
+    pub actor: Actor,
+    pub critics: Critics,
+    pub targets: Critics,
+    pub log_alpha: LogAlpha,
+}
+
+pub(crate) struct Optimisers {
+    pub actor: ModuleOptimizer,
+    pub critic: ModuleOptimizer,
+    pub encoder: ModuleOptimizer,
+    pub encoder_actor: ModuleOptimizer,
+    pub alpha: ModuleOptimizer,
 }
 
 fn scalar(t: Tensor<1>) -> f32 {
     t.into_data().try_to_vec::<f32>().ok().and_then(|v| v.first().copied()).unwrap_or(f32::NAN)
 }
 
-fn matrix(values: &[f32], rows: usize, cols: usize, device: &Device) -> Tensor<2> {
-    Tensor::<2>::from_data(TensorData::new(values.to_vec(), [rows, cols]), device)
+/// y with its gradient multiplied by `scale` on the way back (0 detaches it).
+fn scale_gradient(y: Tensor<2>, scale: f32) -> Tensor<2> {
+    if scale == 0.0 {
+        y.detach()
+    } else if scale == 1.0 {
+        y
+    } else {
+        let frozen = y.clone().detach();
+        frozen.clone() + (y - frozen).mul_scalar(scale)
+    }
 }
 
 impl OffPolicy {
     /// A learner for `obs_len`-dimensional observations and `action_len` actions in [−1, 1].
-    pub fn new(cfg: OffPolicyConfig, obs_len: usize, action_len: usize, seed: u64) -> Self {
+    pub fn new(cfg: OffPolicyConfig, obs_len: usize, action_len: usize, seed: u64) -> Result<Self, String> {
+        cfg.validate(obs_len)?;
         let plain = crate::cpu_device();
         plain.seed(seed);
         let device = plain.clone().autodiff();
-        let outputs = match cfg.critic {
-            CriticKind::Twin => 1,
-            CriticKind::Quantile { quantiles, .. } => quantiles,
+        let (n_critics, outputs) = match cfg.critic {
+            CriticKind::Twin => (2, 1),
+            CriticKind::Quantile { critics, quantiles, .. } => (critics, quantiles),
         };
-        let n_critics = match cfg.critic {
-            CriticKind::Twin => 2,
-            CriticKind::Quantile { critics, .. } => critics,
-        };
-        let actor = Actor::new(obs_len, &cfg.hidden, action_len, &device);
+        let features = cfg.encoder.feature_len(obs_len);
+        let encoder = Encoder::new(&cfg.encoder, &device);
+        let actor = Actor::new(features, &cfg.actor_hidden, action_len, &device);
         let critics = Critics {
             nets: (0..n_critics)
-                .map(|_| Critic::new(obs_len, action_len, &cfg.hidden, outputs, &device))
+                .map(|_| Critic::new(features, action_len, &cfg.critic_hidden, outputs, &device))
                 .collect(),
         };
         // Parameters are drawn lazily on first use: touch every network now, in a fixed order,
         // so the seed fixes them and the targets copy initialised weights.
-        let probe_obs = Tensor::<2>::zeros([1, obs_len], &device);
-        let probe_act = Tensor::<2>::zeros([1, action_len], &device);
-        let _ = actor.distribution(probe_obs.clone());
-        let _ = critics.forward_all(probe_obs, probe_act);
-        let targets = critics.valid();
+        let probe = encoder.forward(Tensor::<2>::zeros([1, obs_len], &device));
+        let _ = actor.distribution(probe.clone());
+        let _ = critics.forward_all(probe, Tensor::<2>::zeros([1, action_len], &device));
         let adam = AdamConfig::new().with_epsilon(cfg.adam_epsilon as f32);
-        Self {
-            target_entropy: cfg.target_entropy.unwrap_or(-(action_len as f32)),
+        let nets = Networks {
+            target_encoder: encoder.valid(),
+            targets: critics.valid(),
             log_alpha: LogAlpha::new(cfg.initial_alpha, &device),
-            actor_opt: adam.init(),
-            critic_opt: adam.init(),
-            alpha_opt: adam.init(),
+            encoder,
             actor,
             critics,
-            targets,
+        };
+        Ok(Self {
+            target_entropy: cfg.target_entropy.unwrap_or(-(action_len as f32)),
+            optimisers: Optimisers {
+                actor: adam.init(),
+                critic: adam.init(),
+                encoder: adam.init(),
+                encoder_actor: adam.init(),
+                alpha: adam.init(),
+            },
+            nets,
+            rng: Pcg64Mcg::seed_from_u64(seed ^ 0x5eed_0f_a_1ea_2ae2),
             cfg,
             device,
             plain,
@@ -145,7 +299,7 @@ impl OffPolicy {
             action_len,
             acting: None,
             updates: 0,
-        }
+        })
     }
 
     pub fn config(&self) -> &OffPolicyConfig {
@@ -154,50 +308,59 @@ impl OffPolicy {
     pub fn updates(&self) -> u64 {
         self.updates
     }
+    pub fn observation_len(&self) -> usize {
+        self.obs_len
+    }
+    pub fn action_len(&self) -> usize {
+        self.action_len
+    }
     pub fn alpha(&self) -> f32 {
-        scalar(self.log_alpha.value.val().exp())
+        scalar(self.nets.log_alpha.value.val().exp())
     }
 
-    /// Actions in [−1, 1] for `rows` observations: tanh(μ) when deterministic, else a sample.
-    pub fn act(&mut self, obs: &[f32], rows: usize, deterministic: bool) -> Vec<f32> {
-        let actor = self.acting.get_or_insert_with(|| self.actor.valid());
-        let x = matrix(obs, rows, self.obs_len, &self.plain);
-        let a = if deterministic {
-            actor.deterministic(x)
-        } else {
-            let noise =
-                Tensor::<2>::random([rows, self.action_len], Distribution::Normal(0.0, 1.0), &self.plain);
-            actor.sample(x, noise).action
-        };
-        a.into_data().try_to_vec::<f32>().unwrap_or_else(|_| vec![0.0; rows * self.action_len])
+    /// The current policy, as an inference copy (cached until the next update).
+    pub fn policy(&mut self) -> &Policy {
+        self.acting.get_or_insert_with(|| {
+            Policy::new(
+                self.nets.encoder.valid(),
+                self.nets.actor.valid(),
+                self.obs_len,
+                self.action_len,
+                self.plain.clone(),
+            )
+        })
+    }
+
+    /// Actions in [−1, 1] for `rows` observations: tanh(μ) when deterministic, else a sample
+    /// drawn with `rng`.
+    pub fn act<R: Rng + ?Sized>(&mut self, obs: &[f32], rows: usize, mode: ActMode, rng: &mut R) -> Vec<f32> {
+        self.policy().act(obs, rows, mode, rng)
     }
 
     /// One gradient step on `batch`.
     pub fn update(&mut self, batch: &Batch) -> Losses {
         let (b, o, a) = (batch.size, self.obs_len, self.action_len);
         let lr = self.cfg.learning_rate;
+        let grads_cfg = self.cfg.encoder_gradients;
+        let has_encoder = !self.nets.encoder.is_identity();
         let obs = matrix(&batch.obs, b, o, &self.device);
         let actions = matrix(&batch.actions, b, a, &self.device);
         let next_obs = matrix(&batch.next_obs, b, o, &self.plain);
         let reward = matrix(&batch.rewards, b, 1, &self.plain);
         let not_done = matrix(&batch.terminated, b, 1, &self.plain).neg().add_scalar(1.0);
-
-        // 1. Entropy coefficient: α of this step is read before its own update.
+        let next_noise = normal_noise(&mut self.rng, b, a, &self.plain);
+        let noise = normal_noise(&mut self.rng, b, a, &self.device);
+        // α of this step is read before its own update (SB3's order).
         let alpha = self.alpha();
-        let noise = Tensor::<2>::random([b, a], Distribution::Normal(0.0, 1.0), &self.device);
-        let pi = self.actor.sample(obs.clone(), noise);
-        let log_prob_const = pi.log_prob.clone().detach();
-        let log_alpha = self.log_alpha.value.val().unsqueeze_dim::<2>(0);
-        let alpha_loss = (log_alpha * log_prob_const.add_scalar(self.target_entropy)).mean().neg();
-        let alpha_loss_value = scalar(alpha_loss.clone());
-        let grads = GradientsParams::from_grads(alpha_loss.backward(), &self.log_alpha);
-        self.log_alpha = self.alpha_opt.step(lr, self.log_alpha.clone(), grads);
 
-        // 2. Target, without gradients: the current actor at s', the target critics.
-        let acting = self.actor.valid();
-        let next_noise = Tensor::<2>::random([b, a], Distribution::Normal(0.0, 1.0), &self.plain);
-        let next = acting.sample(next_obs.clone(), next_noise);
-        let atoms = self.targets.forward_all(next_obs, next.action); // [B, N, out]
+        // 1. Target, without gradients: the current actor at s', the target critics.
+        let target_features = self.nets.target_encoder.forward(next_obs.clone());
+        let next_features = match self.cfg.next_action_features {
+            NextActionFeatures::Target => target_features.clone(),
+            NextActionFeatures::Online => self.nets.encoder.valid().forward(next_obs),
+        };
+        let next = self.nets.actor.valid().sample(next_features, next_noise);
+        let atoms = self.nets.targets.forward_all(target_features, next.action); // [B, N, out]
         let discount = not_done.mul_scalar(self.cfg.gamma);
         let soft = next.log_prob.mul_scalar(alpha);
         let target = match self.cfg.critic {
@@ -212,11 +375,13 @@ impl OffPolicy {
             }
         };
 
-        // 3. Critics.
-        let current = self.critics.forward_all(obs.clone(), actions); // [B, N, out]
+        // 2. Critics (and the encoder, when they train it).
+        let features = self.nets.encoder.forward(obs.clone());
+        let features = if grads_cfg.from_critic { features } else { features.detach() };
+        let current = self.nets.critics.forward_all(features, actions); // [B, N, out]
         let critic_loss = match self.cfg.critic {
             CriticKind::Twin => {
-                let n = self.critics.nets.len() as f32;
+                let n = self.nets.critics.nets.len() as f32;
                 (current - target.unsqueeze_dim::<3>(1)).powf_scalar(2.0).mean().mul_scalar(0.5 * n)
             }
             CriticKind::Quantile { quantiles, .. } => {
@@ -225,24 +390,51 @@ impl OffPolicy {
             }
         };
         let critic_loss_value = scalar(critic_loss.clone());
-        let grads = GradientsParams::from_grads(critic_loss.backward(), &self.critics);
-        self.critics = self.critic_opt.step(lr, self.critics.clone(), grads);
+        let mut grads = critic_loss.backward();
+        let critic_grads = GradientsParams::from_module(&mut grads, &self.nets.critics);
+        self.nets.critics = self.optimisers.critic.step(lr, self.nets.critics.clone(), critic_grads);
+        if has_encoder && grads_cfg.from_critic {
+            let encoder_grads = GradientsParams::from_module(&mut grads, &self.nets.encoder);
+            self.nets.encoder = self.optimisers.encoder.step(lr, self.nets.encoder.clone(), encoder_grads);
+        }
 
-        // 4. Actor, against the updated critics.
-        let q_pi = self.critics.forward_all(obs, pi.action);
+        // 3. Actor, against the updated critics and encoder.
+        let features = self.nets.encoder.forward(obs);
+        let features = if has_encoder { scale_gradient(features, grads_cfg.actor_scale) } else { features };
+        let pi = self.nets.actor.sample(features.clone(), noise);
+        let q_pi = self.nets.critics.forward_all(features, pi.action);
         let q_pi = match self.cfg.critic {
             CriticKind::Twin => q_pi.min_dim(1).reshape([b, 1]),
             CriticKind::Quantile { .. } => q_pi.mean_dims(&[1, 2]).reshape([b, 1]),
         };
-        let entropy = -scalar(pi.log_prob.clone().detach().mean());
+        let log_prob = pi.log_prob.clone().detach();
+        let entropy = -scalar(log_prob.clone().mean());
         let actor_loss = (pi.log_prob.mul_scalar(alpha) - q_pi).mean();
         let actor_loss_value = scalar(actor_loss.clone());
-        let grads = GradientsParams::from_grads(actor_loss.backward(), &self.actor);
-        self.actor = self.actor_opt.step(lr, self.actor.clone(), grads);
+        let mut grads = actor_loss.backward();
+        let actor_grads = GradientsParams::from_module(&mut grads, &self.nets.actor);
+        self.nets.actor = self.optimisers.actor.step(lr, self.nets.actor.clone(), actor_grads);
+        if has_encoder && grads_cfg.actor_scale != 0.0 {
+            let encoder_grads = GradientsParams::from_module(&mut grads, &self.nets.encoder);
+            self.nets.encoder =
+                self.optimisers.encoder_actor.step(lr, self.nets.encoder.clone(), encoder_grads);
+        }
         self.acting = None;
 
+        // 4. Entropy coefficient, on the batch's log π (no gradient into the actor).
+        let log_alpha = self.nets.log_alpha.value.val().unsqueeze_dim::<2>(0);
+        let alpha_loss = (log_alpha * log_prob.add_scalar(self.target_entropy)).mean().neg();
+        let alpha_loss_value = scalar(alpha_loss.clone());
+        let grads = GradientsParams::from_grads(alpha_loss.backward(), &self.nets.log_alpha);
+        let alpha_lr = self.cfg.alpha_learning_rate.unwrap_or(lr);
+        self.nets.log_alpha = self.optimisers.alpha.step(alpha_lr, self.nets.log_alpha.clone(), grads);
+
         // 5. Polyak averaging of the targets.
-        self.targets = polyak(self.targets.clone(), &self.critics, self.cfg.tau);
+        self.nets.targets = polyak(self.nets.targets.clone(), &self.nets.critics, self.cfg.tau);
+        if has_encoder {
+            self.nets.target_encoder =
+                polyak(self.nets.target_encoder.clone(), &self.nets.encoder, self.cfg.tau);
+        }
         self.updates += 1;
         Losses {
             critic: critic_loss_value,
@@ -251,6 +443,15 @@ impl OffPolicy {
             alpha,
             entropy,
         }
+    }
+
+    /// Parameter counts: (encoder, actor head, each critic).
+    pub fn parameter_counts(&self) -> (usize, usize, usize) {
+        let critic = self.nets.critics.nets.first().map_or(0, |c| c.num_params());
+        (self.nets.encoder.num_params(), self.nets.actor.num_params(), critic)
+    }
+    pub fn critic_count(&self) -> usize {
+        self.nets.critics.nets.len()
     }
 }
 
@@ -308,4 +509,78 @@ pub fn polyak<M: Module>(target: M, online: &M, tau: f32) -> M {
     let mut c = Collect(Vec::new());
     online.visit(&mut c);
     target.map(&mut Polyak { source: c.0.into_iter(), tau })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::calf::CalfConfig;
+    use rand::RngExt;
+
+    fn learner(gradients: EncoderGradients) -> OffPolicy {
+        let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(24, 3, 5) };
+        let cfg = OffPolicyConfig {
+            critic_hidden: vec![16],
+            encoder_gradients: gradients,
+            ..OffPolicyConfig::calf_sac(calf)
+        };
+        OffPolicy::new(cfg, 77, 2, 4).unwrap()
+    }
+
+    fn batch() -> Batch {
+        let mut rng = Pcg64Mcg::seed_from_u64(8);
+        let mut v = |n: usize| (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<f32>>();
+        Batch { size: 8, obs: v(8 * 77), next_obs: v(8 * 77), actions: v(16), rewards: v(8), terminated: vec![0.0; 8] }
+    }
+
+    fn encoder_weights(l: &OffPolicy) -> Vec<u8> {
+        let mut t = Vec::new();
+        l.nets.encoder.visit(&mut Collect(&mut t));
+        t
+    }
+
+    struct Collect<'a>(&'a mut Vec<u8>);
+    impl ModuleVisitor for Collect<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            let v = p.val().into_data().try_to_vec::<f32>().unwrap();
+            self.0.extend(v.iter().flat_map(|x| x.to_le_bytes()));
+        }
+    }
+
+    /// Which losses move the shared encoder is exactly what the config says.
+    #[test]
+    fn encoder_gradient_routing_follows_the_config() {
+        let moved = |g: EncoderGradients| {
+            let mut l = learner(g);
+            let before = encoder_weights(&l);
+            let losses = l.update(&batch());
+            assert!(losses.critic.is_finite() && losses.actor.is_finite());
+            encoder_weights(&l) != before
+        };
+        assert!(moved(EncoderGradients { from_critic: true, actor_scale: 0.0 }));
+        assert!(!moved(EncoderGradients { from_critic: false, actor_scale: 0.0 }));
+        assert!(moved(EncoderGradients { from_critic: false, actor_scale: 0.1 }));
+    }
+
+    #[test]
+    fn scaled_gradient_is_scaled_and_the_value_unchanged() {
+        let dev = crate::cpu_device().autodiff();
+        let x = Tensor::<2>::from_data(TensorData::new(vec![2.0f32], [1, 1]), &dev).require_grad();
+        let y = scale_gradient(x.clone().powf_scalar(2.0), 0.25);
+        assert_eq!(y.clone().into_data().try_to_vec::<f32>().unwrap(), vec![4.0]);
+        let grads = y.sum().backward();
+        // d(x²)/dx = 4 at x = 2, scaled by 0.25.
+        assert_eq!(x.grad(&grads).unwrap().into_data().try_to_vec::<f32>().unwrap(), vec![1.0]);
+    }
+
+    #[test]
+    fn bad_configs_are_refused() {
+        let bad = OffPolicyConfig {
+            critic: CriticKind::Quantile { critics: 2, quantiles: 3, drop_per_critic: 3 },
+            ..OffPolicyConfig::sac()
+        };
+        assert!(OffPolicy::new(bad, 3, 1, 0).err().unwrap().contains("leaves no target atom"));
+        let calf = OffPolicyConfig::calf_sac(CalfConfig::paper(216, 3, 14));
+        assert!(OffPolicy::new(calf, 100, 2, 0).err().unwrap().contains("662"));
+    }
 }

@@ -1,79 +1,197 @@
-//! The single-process off-policy loop over any [`BatchEnv`], and deterministic evaluation.
+//! The single-process off-policy loop over any [`BatchEnv`], resumable from a trainer
+//! checkpoint, and deterministic evaluation.
+
+use std::collections::VecDeque;
+use std::path::Path;
 
 use legnav_sim::batch::BatchEnv;
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
 
+use crate::acting::{ActMode, TokenCache};
+use crate::checkpoint::CheckpointError;
 use crate::offpolicy::{Losses, OffPolicy};
 use crate::replay::{Batch, ReplayBuffer};
 
-#[derive(Clone, Debug, Default, serde::Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct TrainProgress {
     pub env_steps: usize,
     pub updates: u64,
     pub episodes: usize,
-    /// Mean return of the training episodes finished so far (stochastic policy).
+    /// Mean return of the last ten training episodes (stochastic policy).
     pub mean_train_return: f32,
     pub last_losses: Losses,
 }
 
-/// Collects `steps` env steps (counted over the whole batch), one gradient step per env step
-/// after the warm-up of uniform random actions.
-pub fn train_off_policy(
-    env: &mut dyn BatchEnv,
-    learner: &mut OffPolicy,
-    steps: usize,
-    seed: u64,
-) -> Result<TrainProgress, legnav_sim::SimError> {
-    let (n, o, a) = (env.num_envs(), env.observation_len(), env.action_len());
-    let cfg = learner.config().clone();
-    let mut buffer = ReplayBuffer::new(cfg.buffer_size.min(steps.max(1)), o, a);
-    let mut rng = Pcg64Mcg::seed_from_u64(seed);
-    let mut batch = Batch::default();
-    env.reset_all()?;
-    let mut obs = env.observations().to_vec();
-    let mut returns = vec![0.0f32; n];
-    let mut finished: Vec<f32> = Vec::new();
-    let mut progress = TrainProgress::default();
-    while progress.env_steps < steps {
-        let actions: Vec<f32> = if progress.env_steps < cfg.learning_starts {
-            (0..n * a).map(|_| rng.random_range(-1.0f32..1.0)).collect()
+/// What the loop carries between steps and across a checkpoint. The environments are not in
+/// it: a resumed run starts fresh episodes (seeded from the run seed and the resume count).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct LoopState {
+    pub buffer: ReplayBuffer,
+    /// Warm-up actions, acting noise and mini-batch sampling (Pcg64Mcg).
+    pub rng: Pcg64Mcg,
+    pub progress: TrainProgress,
+    recent_returns: VecDeque<f32>,
+    /// Gradient steps earned by collected transitions but not yet taken.
+    owed_updates: f64,
+    pub resumes: u32,
+}
+
+/// SAC / TQC over a batch of environments: act, step, store, then the gradient steps the
+/// configured replay ratio asks for.
+pub struct OffPolicyTrainer {
+    pub learner: OffPolicy,
+    pub state: LoopState,
+    batch: Batch,
+    obs: Vec<f32>,
+    returns: Vec<f32>,
+    episode_start: Vec<bool>,
+    cache: TokenCache,
+}
+
+impl OffPolicyTrainer {
+    /// A trainer whose replay buffer holds at most `replay_cap` transitions (the config's
+    /// buffer size if smaller).
+    pub fn new(learner: OffPolicy, seed: u64, replay_cap: usize) -> Self {
+        let cfg = learner.config();
+        let buffer = cfg.replay_buffer(learner.observation_len(), learner.action_len(), replay_cap);
+        let state = LoopState {
+            buffer,
+            rng: Pcg64Mcg::seed_from_u64(seed),
+            progress: TrainProgress::default(),
+            recent_returns: VecDeque::new(),
+            owed_updates: 0.0,
+            resumes: 0,
+        };
+        Self::from_parts(learner, state)
+    }
+
+    fn from_parts(learner: OffPolicy, state: LoopState) -> Self {
+        Self {
+            learner,
+            state,
+            batch: Batch::default(),
+            obs: Vec::new(),
+            returns: Vec::new(),
+            episode_start: Vec::new(),
+            cache: TokenCache::default(),
+        }
+    }
+
+    /// Resets every environment and starts collecting.
+    pub fn begin(&mut self, env: &mut dyn BatchEnv) -> Result<(), legnav_sim::SimError> {
+        let (o, a) = (self.learner.observation_len(), self.learner.action_len());
+        if env.observation_len() != o || env.action_len() != a {
+            return Err(legnav_sim::SimError::Shape(format!(
+                "the learner expects {o} observation and {a} action values, the environment has {} and {}",
+                env.observation_len(),
+                env.action_len()
+            )));
+        }
+        env.reset_all()?;
+        self.obs = env.observations().to_vec();
+        self.returns = vec![0.0; env.num_envs()];
+        self.episode_start = vec![true; env.num_envs()];
+        self.cache.invalidate();
+        Ok(())
+    }
+
+    pub fn progress(&self) -> &TrainProgress {
+        &self.state.progress
+    }
+
+    /// One step of every environment, then the gradient steps it pays for. Returns the
+    /// returns of the episodes that ended.
+    pub fn step(&mut self, env: &mut dyn BatchEnv) -> Result<Vec<f32>, legnav_sim::SimError> {
+        let (n, o, a) = (env.num_envs(), self.learner.observation_len(), self.learner.action_len());
+        let cfg = self.learner.config().clone();
+        let st = &mut self.state;
+        let actions: Vec<f32> = if st.progress.env_steps < cfg.learning_starts {
+            (0..n * a).map(|_| st.rng.random_range(-1.0f32..1.0)).collect()
         } else {
-            learner.act(&obs, n, false)
+            let policy = self.learner.policy();
+            policy.act_cached(&mut self.cache, &self.obs, &self.episode_start, ActMode::Stochastic, &mut st.rng)
         };
         env.step_normalised(&actions)?;
         let (next, fin) = (env.observations(), env.final_observations());
+        let mut ended_returns = Vec::new();
         for i in 0..n {
             let ended = env.terminated()[i] || env.truncated()[i];
             let next_row = if ended { &fin[i * o..(i + 1) * o] } else { &next[i * o..(i + 1) * o] };
-            buffer.push(
-                &obs[i * o..(i + 1) * o],
+            st.buffer.push(
+                i as u64,
+                &self.obs[i * o..(i + 1) * o],
                 &actions[i * a..(i + 1) * a],
                 env.rewards()[i],
                 next_row,
                 env.terminated()[i],
             );
-            returns[i] += env.rewards()[i];
+            self.returns[i] += env.rewards()[i];
+            self.episode_start[i] = ended;
             if ended {
-                finished.push(returns[i]);
-                returns[i] = 0.0;
+                ended_returns.push(self.returns[i]);
+                st.recent_returns.push_back(self.returns[i]);
+                if st.recent_returns.len() > 10 {
+                    st.recent_returns.pop_front();
+                }
+                st.progress.episodes += 1;
+                self.returns[i] = 0.0;
             }
         }
-        obs.copy_from_slice(env.observations());
-        progress.env_steps += n;
-        if progress.env_steps > cfg.learning_starts {
-            for _ in 0..n {
-                buffer.sample(cfg.batch_size, &mut rng, &mut batch);
-                progress.last_losses = learner.update(&batch);
+        self.obs.copy_from_slice(env.observations());
+        st.progress.env_steps += n;
+        if st.progress.env_steps > cfg.learning_starts {
+            st.owed_updates += n as f64 * cfg.updates_per_transition;
+            while st.owed_updates >= 1.0 {
+                st.buffer.sample(cfg.batch_size, &mut st.rng, &mut self.batch);
+                st.progress.last_losses = self.learner.update(&self.batch);
+                st.owed_updates -= 1.0;
             }
         }
+        st.progress.updates = self.learner.updates();
+        st.progress.mean_train_return = if st.recent_returns.is_empty() {
+            f32::NAN
+        } else {
+            st.recent_returns.iter().sum::<f32>() / st.recent_returns.len() as f32
+        };
+        Ok(ended_returns)
     }
-    progress.updates = learner.updates();
-    progress.episodes = finished.len();
-    let recent = &finished[finished.len().saturating_sub(10)..];
-    progress.mean_train_return =
-        if recent.is_empty() { f32::NAN } else { recent.iter().sum::<f32>() / recent.len() as f32 };
-    Ok(progress)
+
+    /// Writes a trainer checkpoint (networks, optimisers, α, generators, counters, replay).
+    pub fn save(&self, dir: &Path, profile: Option<&str>) -> Result<(), CheckpointError> {
+        self.learner.save_trainer(dir, &self.state, self.learner.updates(), profile)
+    }
+
+    /// Continues from a trainer checkpoint; call [`OffPolicyTrainer::begin`] next.
+    pub fn resume(dir: &Path) -> Result<Self, CheckpointError> {
+        let (learner, mut state): (OffPolicy, LoopState) = OffPolicy::load_trainer(dir)?;
+        if state.buffer.layout().observation_len() != learner.observation_len() {
+            return Err(CheckpointError::Mismatch(
+                dir.display().to_string(),
+                "the replay buffer's observation size differs from the networks'".into(),
+            ));
+        }
+        state.resumes += 1;
+        Ok(Self::from_parts(learner, state))
+    }
+}
+
+/// Collects `steps` env steps (counted over the whole batch) with the configured replay ratio,
+/// after the warm-up of uniform random actions.
+pub fn train_off_policy(
+    env: &mut dyn BatchEnv,
+    learner: OffPolicy,
+    steps: usize,
+    seed: u64,
+) -> Result<(OffPolicy, TrainProgress), legnav_sim::SimError> {
+    let mut trainer = OffPolicyTrainer::new(learner, seed, steps.max(1));
+    trainer.begin(env)?;
+    while trainer.progress().env_steps < steps {
+        trainer.step(env)?;
+    }
+    let progress = trainer.progress().clone();
+    Ok((trainer.learner, progress))
 }
 
 /// Runs every environment of `env` for exactly one episode with the deterministic policy and
@@ -87,8 +205,9 @@ pub fn evaluate(
     env.reset_all()?;
     let mut returns = vec![0.0f32; n];
     let mut done = vec![false; n];
+    let mut unused = Pcg64Mcg::seed_from_u64(0);
     for _ in 0..max_steps {
-        let actions = learner.act(env.observations(), n, true);
+        let actions = learner.act(env.observations(), n, ActMode::Deterministic, &mut unused);
         env.step_normalised(&actions)?;
         for i in 0..n {
             if !done[i] {
@@ -133,9 +252,9 @@ mod tests {
     /// broken update (wrong sign, no bootstrap, frozen actor) stays near −1200.
     fn learns(kind: CriticKind, steps: usize) -> f32 {
         let cfg = OffPolicyConfig { critic: kind, ..OffPolicyConfig::sac() };
-        let mut learner = OffPolicy::new(cfg, 3, 1, 1);
+        let learner = OffPolicy::new(cfg, 3, 1, 1).unwrap();
         let mut env = PendulumBatch::new(1, 1);
-        let p = train_off_policy(&mut env, &mut learner, steps, 1).unwrap();
+        let (mut learner, p) = train_off_policy(&mut env, learner, steps, 1).unwrap();
         assert_eq!(p.updates as usize, steps - 100);
         let mut eval = PendulumBatch::new(10, 99);
         let r = evaluate(&mut eval, &mut learner, 200).unwrap();
@@ -153,5 +272,57 @@ mod tests {
         // sb3-contrib's 2 critics × 25 atoms keep this test short; the bench uses the paper's 5.
         let mean = learns(CriticKind::Quantile { critics: 2, quantiles: 25, drop_per_critic: 2 }, 6000);
         assert!(mean > -700.0, "TQC after 6k steps: mean return {mean}");
+    }
+}
+
+#[cfg(test)]
+mod resume_tests {
+    use super::*;
+    use crate::offpolicy::OffPolicyConfig;
+    use legnav_sim::pendulum::PendulumBatch;
+
+    fn small() -> OffPolicyConfig {
+        OffPolicyConfig {
+            actor_hidden: vec![32, 32],
+            critic_hidden: vec![32, 32],
+            batch_size: 32,
+            learning_starts: 40,
+            ..OffPolicyConfig::tqc()
+        }
+    }
+
+    /// Save mid-run, continue; load the checkpoint, continue the same way: every weight,
+    /// loss and counter agrees bit for bit.
+    #[test]
+    fn trainer_resumes_bit_for_bit() {
+        let dir = tempfile::tempdir().unwrap();
+        let ckpt = dir.path().join("trainer");
+        let learner = OffPolicy::new(small(), 3, 1, 9).unwrap();
+        let mut trainer = OffPolicyTrainer::new(learner, 9, 10_000);
+        let mut env = PendulumBatch::new(2, 1);
+        trainer.begin(&mut env).unwrap();
+        for _ in 0..60 {
+            trainer.step(&mut env).unwrap();
+        }
+        trainer.save(&ckpt, None).unwrap();
+        let continue_run = |t: &mut OffPolicyTrainer| {
+            // Both continuations start fresh episodes from the same seed.
+            let mut env = PendulumBatch::new(2, 77);
+            t.begin(&mut env).unwrap();
+            let mut losses = Vec::new();
+            for _ in 0..40 {
+                t.step(&mut env).unwrap();
+                losses.push(t.progress().last_losses);
+            }
+            (losses, t.learner.policy_bytes(0, None).unwrap(), t.progress().updates)
+        };
+        let mut resumed = OffPolicyTrainer::resume(&ckpt).unwrap();
+        assert_eq!(resumed.progress().env_steps, 120);
+        let a = continue_run(&mut trainer);
+        let b = continue_run(&mut resumed);
+        assert_eq!(a.2, b.2);
+        assert_eq!(a.0, b.0, "losses after resume");
+        assert!(a.1 == b.1, "weights after resume differ");
+        assert!(a.2 > 100, "the run took gradient steps: {}", a.2);
     }
 }

@@ -89,6 +89,15 @@ pub enum RlAlgo {
     Tqc,
 }
 
+impl RlAlgo {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Sac => "sac",
+            Self::Tqc => "tqc",
+        }
+    }
+}
+
 /// Environments `legnav bench rl` knows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum RlEnv {
@@ -124,10 +133,10 @@ pub fn run_rl(env: RlEnv, algo: RlAlgo, steps: usize, seed: u64, episodes: usize
         RlAlgo::Sac => OffPolicyConfig::sac(),
         RlAlgo::Tqc => OffPolicyConfig::tqc(),
     };
-    let mut learner = OffPolicy::new(cfg, 3, 1, seed);
+    let learner = OffPolicy::new(cfg, 3, 1, seed).map_err(anyhow::Error::msg)?;
     let mut train_env = PendulumBatch::new(1, seed);
     let start = Instant::now();
-    let progress = train_off_policy(&mut train_env, &mut learner, steps, seed)?;
+    let (mut learner, progress) = train_off_policy(&mut train_env, learner, steps, seed)?;
     let elapsed = start.elapsed().as_secs_f64();
     let mut eval_env = PendulumBatch::new(episodes, seed.wrapping_add(1_000_003));
     let returns = evaluate(&mut eval_env, &mut learner, TIME_LIMIT as usize)?;
@@ -136,10 +145,7 @@ pub fn run_rl(env: RlEnv, algo: RlAlgo, steps: usize, seed: u64, episodes: usize
     Ok(RlBench {
         bench: "rl",
         env: "pendulum",
-        algo: match algo {
-            RlAlgo::Sac => "sac",
-            RlAlgo::Tqc => "tqc",
-        },
+        algo: algo.name(),
         steps,
         seed,
         mean_return: mean,

@@ -1,5 +1,7 @@
 pub mod bench;
+pub mod learner;
 pub mod render;
 pub mod scan;
 pub mod scenarios;
 pub mod step;
+pub mod train;

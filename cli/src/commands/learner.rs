@@ -1,0 +1,210 @@
+//! `legnav model summary` and `legnav bench learner`: parameter counts of the networks and the
+//! speed of CALF's gradient steps and acting passes.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Result, bail};
+use legnav_policy::acting::{ActMode, TokenCache};
+use legnav_policy::calf::{CalfConfig, ScanPadding};
+use legnav_policy::encoder::EncoderSpec;
+use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
+use legnav_policy::replay::{Batch, ReplayBuffer};
+use legnav_sim::batch::BatchEnv;
+use legnav_sim::{SimConfig, VecEnv};
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+use serde::Serialize;
+
+/// The encoder in front of the heads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ModelKind {
+    /// CALF (the paper's network).
+    Calf,
+    /// VanillaE2E: MLP heads on the flat 662-d observation.
+    Mlp,
+}
+
+pub use super::bench::RlAlgo;
+
+/// The learner configuration for a model and algorithm on this simulator configuration.
+pub fn learner_config(
+    model: ModelKind,
+    algo: RlAlgo,
+    sim: &SimConfig,
+    padding: ScanPadding,
+) -> OffPolicyConfig {
+    let frames = sim.observation.frames;
+    let calf = CalfConfig { padding, ..CalfConfig::paper(sim.lidar.rays, frames, 3 * frames + 5) };
+    let base = match algo {
+        RlAlgo::Sac => OffPolicyConfig::calf_sac(calf),
+        RlAlgo::Tqc => OffPolicyConfig::calf_tqc(calf),
+    };
+    match model {
+        ModelKind::Calf => base,
+        // The VanillaE2E trunk (128-128) on the raw observation, the same heads after it.
+        ModelKind::Mlp => OffPolicyConfig {
+            encoder: EncoderSpec::Flat,
+            actor_hidden: vec![128, 128],
+            critic_hidden: vec![128, 128],
+            ..base
+        },
+    }
+}
+
+#[derive(Debug, Serialize)]
+pub struct ModelSummary {
+    pub model: &'static str,
+    pub algo: &'static str,
+    pub observation_len: usize,
+    pub encoder: usize,
+    pub actor_head: usize,
+    pub critics: usize,
+    pub per_critic: usize,
+    /// Trainable parameters without the target copies.
+    pub total: usize,
+}
+
+pub fn summary(model: ModelKind, algo: RlAlgo, sim: &SimConfig) -> Result<ModelSummary> {
+    let cfg = learner_config(model, algo, sim, ScanPadding::Zero);
+    let obs = sim.observation_len();
+    let learner = OffPolicy::new(cfg, obs, 2, 0).map_err(anyhow::Error::msg)?;
+    let (encoder, actor, per_critic) = learner.parameter_counts();
+    let critics = learner.critic_count();
+    Ok(ModelSummary {
+        model: match model {
+            ModelKind::Calf => "calf",
+            ModelKind::Mlp => "mlp",
+        },
+        algo: algo.name(),
+        observation_len: obs,
+        encoder,
+        actor_head: actor,
+        critics,
+        per_critic,
+        total: encoder + actor + critics * per_critic + 1,
+    })
+}
+
+#[derive(Debug, Serialize)]
+#[serde(untagged)]
+pub enum LearnerResult {
+    Update { algo: &'static str, model: &'static str, batch: usize, grad_steps_per_s: f64, timed: u64 },
+    Act { act_batch: usize, token_cache: bool, obs_per_s: f64, timed: u64 },
+}
+
+#[derive(Debug, Serialize)]
+pub struct LearnerBench {
+    pub bench: &'static str,
+    pub backend: &'static str,
+    pub threads: usize,
+    pub results: Vec<LearnerResult>,
+}
+
+/// Real observations for the timing: random-action rollouts of the Random scenario.
+fn fill_replay(sim: &SimConfig, cfg: &OffPolicyConfig, transitions: usize, seed: u64) -> Result<ReplayBuffer> {
+    let model = legnav_sim::SimModel::new(sim.clone())?;
+    let settings = model.settings_for(&["random"], 9.0)?;
+    let envs = 64;
+    let mut venv = VecEnv::with_model(model, envs, seed, settings)?;
+    venv.reset()?;
+    let o = venv.observation_len();
+    let mut buffer = cfg.replay_buffer(o, 2, transitions);
+    let mut rng = Pcg64Mcg::seed_from_u64(seed);
+    let mut obs = venv.observations().to_vec();
+    while buffer.len() < transitions {
+        let actions: Vec<f32> = (0..2 * envs).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        venv.step_normalised(&actions)?;
+        for i in 0..envs {
+            let ended = venv.terminated()[i] || venv.truncated()[i];
+            let src = if ended { venv.final_observations() } else { venv.observations() };
+            buffer.push(i as u64, &obs[i * o..(i + 1) * o], &actions[2 * i..2 * i + 2], venv.rewards()[i], &src[i * o..(i + 1) * o], venv.terminated()[i]);
+        }
+        obs.copy_from_slice(venv.observations());
+    }
+    Ok(buffer)
+}
+
+fn time<F: FnMut() -> Result<()>>(seconds: f64, min_iterations: u64, mut f: F) -> Result<(f64, u64)> {
+    f()?; // warm-up: first-use initialisation and allocator growth are not timed
+    let start = Instant::now();
+    let budget = Duration::from_secs_f64(seconds);
+    let mut n = 0;
+    while n < min_iterations || start.elapsed() < budget {
+        f()?;
+        n += 1;
+    }
+    Ok((n as f64 / start.elapsed().as_secs_f64(), n))
+}
+
+pub fn bench(
+    model: ModelKind,
+    algos: &[RlAlgo],
+    batches: &[usize],
+    act_batches: &[usize],
+    seconds: f64,
+    sim: &SimConfig,
+) -> Result<LearnerBench> {
+    if batches.is_empty() && act_batches.is_empty() {
+        bail!("nothing to time: give --batch and/or --act-batch sizes");
+    }
+    let mut results = Vec::new();
+    let model_name = match model {
+        ModelKind::Calf => "calf",
+        ModelKind::Mlp => "mlp",
+    };
+    let obs_len = sim.observation_len();
+    for &algo in algos {
+        for &b in batches {
+            let cfg = OffPolicyConfig { batch_size: b, ..learner_config(model, algo, sim, ScanPadding::Zero) };
+            let buffer = fill_replay(sim, &cfg, 4096, 1)?;
+            let mut learner = OffPolicy::new(cfg, obs_len, 2, 1).map_err(anyhow::Error::msg)?;
+            let mut rng = Pcg64Mcg::seed_from_u64(2);
+            let mut batch = Batch::default();
+            let (rate, n) = time(seconds, 3, || {
+                buffer.sample(b, &mut rng, &mut batch);
+                let losses = learner.update(&batch);
+                if !losses.critic.is_finite() {
+                    bail!("the critic loss diverged during the benchmark");
+                }
+                Ok(())
+            })?;
+            results.push(LearnerResult::Update { algo: algo.name(), model: model_name, batch: b, grad_steps_per_s: rate, timed: n });
+        }
+    }
+    if !act_batches.is_empty() {
+        let cfg = learner_config(model, RlAlgo::Sac, sim, ScanPadding::Zero);
+        let buffer = fill_replay(sim, &cfg, 512, 3)?;
+        let mut learner = OffPolicy::new(cfg, obs_len, 2, 1).map_err(anyhow::Error::msg)?;
+        let policy = learner.policy().clone();
+        let mut rng = Pcg64Mcg::seed_from_u64(4);
+        for &rows in act_batches {
+            let mut batch = Batch::default();
+            buffer.sample(rows, &mut rng, &mut batch);
+            let cached = [false, true];
+            for use_cache in cached {
+                if use_cache && matches!(model, ModelKind::Mlp) {
+                    continue;
+                }
+                let mut cache = TokenCache::default();
+                let starts = vec![false; rows];
+                let mut first = true;
+                let (rate, n) = time(seconds, 3, || {
+                    let a = if use_cache {
+                        // The first call fills the cache; the timed ones encode one frame per row.
+                        let s = if first { vec![true; rows] } else { starts.clone() };
+                        first = false;
+                        policy.act_cached(&mut cache, &batch.obs, &s, ActMode::Stochastic, &mut rng)
+                    } else {
+                        policy.act(&batch.obs, rows, ActMode::Stochastic, &mut rng)
+                    };
+                    if a.len() != 2 * rows {
+                        bail!("acting returned {} values for {rows} rows", a.len());
+                    }
+                    Ok(())
+                })?;
+                results.push(LearnerResult::Act { act_batch: rows, token_cache: use_cache, obs_per_s: rate * rows as f64, timed: n });
+            }
+        }
+    }
+    Ok(LearnerBench { bench: "learner", backend: "flex", threads: rayon::current_num_threads(), results })
+}

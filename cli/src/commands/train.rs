@@ -1,0 +1,220 @@
+//! `legnav train --single-process`: CALF + SAC/TQC on LegNav in one process, the reference
+//! loop the distributed service has to reproduce.
+//!
+//! A run directory holds `config.toml` (the resolved preset), `sim.toml` (the resolved
+//! simulator configuration), `progress.jsonl` (one line per log interval), `checkpoint/`
+//! (the latest trainer checkpoint) and `policy.safetensors` (the latest policy).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use legnav_policy::offpolicy::OffPolicy;
+use legnav_policy::preset::TrainPreset;
+use legnav_policy::train::OffPolicyTrainer;
+use legnav_sim::reward::Outcome;
+use legnav_sim::{SimConfig, VecEnv};
+use serde::Serialize;
+use tracing::info;
+
+pub struct TrainOptions {
+    pub preset: Option<String>,
+    pub config: Option<PathBuf>,
+    pub run_dir: Option<PathBuf>,
+    pub resume: Option<PathBuf>,
+    pub steps: Option<usize>,
+    pub seed: Option<u64>,
+    pub envs: Option<usize>,
+}
+
+/// Outcome counts of the episodes that ended since the last log line.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct OutcomeCounts {
+    pub episodes: usize,
+    pub goal: usize,
+    pub obstacle: usize,
+    pub wall: usize,
+    pub active_collision: usize,
+    pub passive_collision: usize,
+    pub timeout: usize,
+}
+
+impl OutcomeCounts {
+    pub fn add(&mut self, outcome: Outcome) {
+        self.episodes += 1;
+        match outcome {
+            Outcome::Goal => self.goal += 1,
+            Outcome::Obstacle => self.obstacle += 1,
+            Outcome::Wall => self.wall += 1,
+            Outcome::ActiveCollision => self.active_collision += 1,
+            Outcome::PassiveCollision => self.passive_collision += 1,
+            Outcome::Timeout => self.timeout += 1,
+        }
+    }
+    pub fn success_rate(&self) -> f64 {
+        if self.episodes == 0 { f64::NAN } else { self.goal as f64 / self.episodes as f64 }
+    }
+}
+
+#[derive(Debug, Serialize)]
+struct ProgressLine<'a> {
+    env_steps: usize,
+    updates: u64,
+    episodes: usize,
+    env_steps_per_s: f64,
+    grad_steps_per_s: f64,
+    success_rate: f64,
+    outcomes: &'a OutcomeCounts,
+    mean_train_return: f32,
+    critic_loss: f32,
+    actor_loss: f32,
+    alpha: f32,
+    entropy: f32,
+    replay: usize,
+}
+
+fn load_preset(opts: &TrainOptions) -> Result<TrainPreset> {
+    let mut preset = match (&opts.config, &opts.preset) {
+        (Some(path), _) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            TrainPreset::from_toml(&text, &path.display().to_string())?
+        }
+        (None, Some(name)) => TrainPreset::builtin(name)?,
+        (None, None) => TrainPreset::builtin("sac-quick")?,
+    };
+    if let Some(steps) = opts.steps {
+        preset.run.total_env_steps = steps;
+    }
+    if let Some(seed) = opts.seed {
+        preset.seed = seed;
+    }
+    if let Some(envs) = opts.envs {
+        preset.sim.envs = envs;
+    }
+    preset.validate().map_err(anyhow::Error::msg)?;
+    Ok(preset)
+}
+
+fn default_run_dir(preset: &TrainPreset) -> PathBuf {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    PathBuf::from("runs").join(format!("{}-{secs}", preset.name))
+}
+
+pub fn run(opts: &TrainOptions) -> Result<()> {
+    let (preset, run_dir, mut trainer) = match &opts.resume {
+        Some(dir) => {
+            let text = std::fs::read_to_string(dir.join("config.toml"))
+                .with_context(|| format!("{} is not a run directory (no config.toml)", dir.display()))?;
+            let mut preset = TrainPreset::from_toml(&text, &dir.join("config.toml").display().to_string())?;
+            if let Some(steps) = opts.steps {
+                preset.run.total_env_steps = steps;
+            }
+            let trainer = OffPolicyTrainer::resume(&dir.join("checkpoint"))
+                .with_context(|| format!("resuming from {}", dir.display()))?;
+            info!(dir = %dir.display(), env_steps = trainer.progress().env_steps, updates = trainer.progress().updates, "resumed");
+            (preset, dir.clone(), trainer)
+        }
+        None => {
+            let preset = load_preset(opts)?;
+            let dir = opts.run_dir.clone().unwrap_or_else(|| default_run_dir(&preset));
+            if dir.join("checkpoint").exists() {
+                bail!("{} already holds a run; continue it with --resume {0}, or pick another --run-dir", dir.display());
+            }
+            let sim = SimConfig::profile(&preset.sim.profile)?;
+            let learner = OffPolicy::new(preset.learner.clone(), sim.observation_len(), 2, preset.seed)
+                .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
+            let cap = preset.run.replay_capacity;
+            (preset.clone(), dir, OffPolicyTrainer::new(learner, preset.seed, cap))
+        }
+    };
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let sim = SimConfig::profile(&preset.sim.profile)?;
+    std::fs::write(run_dir.join("config.toml"), preset.to_toml())
+        .with_context(|| format!("writing {}", run_dir.join("config.toml").display()))?;
+    std::fs::write(run_dir.join("sim.toml"), sim.to_toml_string())
+        .with_context(|| format!("writing {}", run_dir.join("sim.toml").display()))?;
+
+    let model = legnav_sim::SimModel::new(sim.clone())?;
+    let names: Vec<&str> = preset.sim.scenarios.iter().map(String::as_str).collect();
+    let mut settings = model.settings_for(&names, preset.sim.max_goal_distance)?;
+    settings.ghost_probability = preset.sim.ghost_probability;
+    // A resumed run starts fresh episodes on streams of its own.
+    let env_seed = preset.seed.wrapping_add(u64::from(trainer.state.resumes) << 32);
+    let mut venv = VecEnv::with_model(model, preset.sim.envs, env_seed, settings)?;
+    trainer.begin(&mut venv)?;
+    info!(
+        preset = %preset.name,
+        run_dir = %run_dir.display(),
+        envs = preset.sim.envs,
+        steps = preset.run.total_env_steps,
+        "training CALF single-process"
+    );
+    let mut progress_file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(run_dir.join("progress.jsonl"))
+        .with_context(|| format!("opening {}", run_dir.join("progress.jsonl").display()))?;
+    let profile = Some(preset.sim.profile.as_str());
+    let mut window = OutcomeCounts::default();
+    let mut window_start = (Instant::now(), trainer.progress().env_steps, trainer.progress().updates);
+    let mut next_log = trainer.progress().env_steps + preset.run.log_every_env_steps;
+    let mut next_checkpoint = trainer.progress().env_steps + preset.run.checkpoint_every_env_steps;
+    while trainer.progress().env_steps < preset.run.total_env_steps {
+        trainer.step(&mut venv)?;
+        for info in venv.infos() {
+            if let Some(outcome) = info.outcome {
+                window.add(outcome);
+            }
+        }
+        let p = trainer.progress().clone();
+        let done = p.env_steps >= preset.run.total_env_steps;
+        if p.env_steps >= next_log || done {
+            let dt = window_start.0.elapsed().as_secs_f64().max(1e-9);
+            let line = ProgressLine {
+                env_steps: p.env_steps,
+                updates: p.updates,
+                episodes: p.episodes,
+                env_steps_per_s: (p.env_steps - window_start.1) as f64 / dt,
+                grad_steps_per_s: (p.updates - window_start.2) as f64 / dt,
+                success_rate: window.success_rate(),
+                outcomes: &window,
+                mean_train_return: p.mean_train_return,
+                critic_loss: p.last_losses.critic,
+                actor_loss: p.last_losses.actor,
+                alpha: p.last_losses.alpha,
+                entropy: p.last_losses.entropy,
+                replay: trainer.state.buffer.len(),
+            };
+            info!(
+                env_steps = line.env_steps,
+                updates = line.updates,
+                env_steps_per_s = format!("{:.0}", line.env_steps_per_s),
+                grad_steps_per_s = format!("{:.2}", line.grad_steps_per_s),
+                success = format!("{:.3}", line.success_rate),
+                episodes = window.episodes,
+                mean_return = format!("{:.2}", line.mean_train_return),
+                alpha = format!("{:.4}", line.alpha),
+                "progress"
+            );
+            writeln!(progress_file, "{}", serde_json::to_string(&line)?)?;
+            window = OutcomeCounts::default();
+            window_start = (Instant::now(), p.env_steps, p.updates);
+            next_log = p.env_steps + preset.run.log_every_env_steps;
+        }
+        if p.env_steps >= next_checkpoint || done {
+            save(&trainer, &run_dir, profile)?;
+            next_checkpoint = p.env_steps + preset.run.checkpoint_every_env_steps;
+        }
+    }
+    info!(run_dir = %run_dir.display(), "done");
+    Ok(())
+}
+
+fn save(trainer: &OffPolicyTrainer, run_dir: &Path, profile: Option<&str>) -> Result<()> {
+    trainer.save(&run_dir.join("checkpoint"), profile)?;
+    let bytes = trainer.learner.policy_bytes(trainer.learner.updates(), profile).map_err(anyhow::Error::msg)?;
+    legnav_policy::checkpoint::write_atomically(&run_dir.join("policy.safetensors"), &bytes)?;
+    info!(updates = trainer.learner.updates(), "checkpoint written");
+    Ok(())
+}

@@ -1,0 +1,368 @@
+//! CALF, the paper's encoder (Table 2): a shared 1D-CNN turns each LiDAR frame into a 64-d
+//! token, one temporal self-attention layer mixes the N tokens, and an MLP fuses them with the
+//! global state (goal stack and kinematics) into the shared embedding the heads read.
+//!
+//! The observation is `[global (g values) | frame 0 … frame N−1 (oldest first, R rays each)]`,
+//! the layout `legnav_sim::env` writes.
+
+use burn::module::Module;
+use burn::nn::conv::{Conv1d, Conv1dConfig};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig1d};
+use burn::prelude::*;
+use burn::tensor::activation::{relu, softmax};
+use serde::{Deserialize, Serialize};
+
+use crate::nets::Mlp;
+
+/// How the convolutions see past the ends of the scan.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ScanPadding {
+    /// TensorFlow/Flax `SAME` zero padding (the extra pad on the high side), as the public code.
+    Zero,
+    /// Wrap-around padding: ray 0 and ray R−1 are neighbours, as they are on a 360° scan.
+    Circular,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalfConfig {
+    pub rays: usize,
+    pub frames: usize,
+    /// Values before the frames: 3·N goal stack + 5 kinematics = 14 for N = 3.
+    pub global_len: usize,
+    pub filters: Vec<usize>,
+    pub kernels: Vec<usize>,
+    pub stride: usize,
+    pub padding: ScanPadding,
+    pub token: usize,
+    pub heads: usize,
+    pub mlp: Vec<usize>,
+    /// LayerNorm ε (Flax's default 1e-6).
+    pub layer_norm_epsilon: f64,
+}
+
+impl CalfConfig {
+    /// Table 2 of the paper for `rays` rays, `frames` frames and `global_len` global values.
+    pub fn paper(rays: usize, frames: usize, global_len: usize) -> Self {
+        Self {
+            rays,
+            frames,
+            global_len,
+            filters: vec![32, 64, 64],
+            kernels: vec![7, 5, 3],
+            stride: 2,
+            padding: ScanPadding::Zero,
+            token: 64,
+            heads: 4,
+            mlp: vec![256, 128],
+            layer_norm_epsilon: 1e-6,
+        }
+    }
+
+    pub fn observation_len(&self) -> usize {
+        self.global_len + self.frames * self.rays
+    }
+
+    /// Width of the embedding the heads read.
+    pub fn embedding_len(&self) -> usize {
+        self.mlp.last().copied().unwrap_or(self.frames * self.token + self.global_len)
+    }
+
+    /// Checks that the layer lists agree and that the attention heads divide the token.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.filters.is_empty() || self.filters.len() != self.kernels.len() {
+            return Err(format!(
+                "calf: {} filter counts for {} kernel sizes (need the same, non-zero number)",
+                self.filters.len(),
+                self.kernels.len()
+            ));
+        }
+        if self.heads == 0 || !self.token.is_multiple_of(self.heads) {
+            return Err(format!("calf: token width {} is not divisible by {} heads", self.token, self.heads));
+        }
+        if self.rays == 0 || self.frames == 0 || self.stride == 0 {
+            return Err("calf: rays, frames and stride must be positive".into());
+        }
+        if self.kernels.contains(&0) {
+            return Err("calf: kernel sizes must be positive".into());
+        }
+        Ok(())
+    }
+
+    /// Length after each convolution and its (low, high) padding: SAME gives ⌈L/s⌉ outputs.
+    pub fn conv_geometry(&self) -> Vec<(usize, usize, usize)> {
+        let mut length = self.rays;
+        self.kernels
+            .iter()
+            .map(|&k| {
+                let out = length.div_ceil(self.stride);
+                let total = ((out - 1) * self.stride + k).saturating_sub(length);
+                let low = total / 2;
+                length = out;
+                (out, low, total - low)
+            })
+            .collect()
+    }
+}
+
+/// One temporal self-attention layer: bias-free Q, K, V and output projections, softmax over
+/// the N frames without positional encoding, residual and LayerNorm (no feed-forward block).
+#[derive(Module, Debug)]
+pub struct FrameAttention {
+    query: Linear,
+    key: Linear,
+    value: Linear,
+    output: Linear,
+    norm: LayerNorm,
+    heads: usize,
+}
+
+impl FrameAttention {
+    fn new(width: usize, heads: usize, epsilon: f64, device: &Device) -> Self {
+        let proj = || LinearConfig::new(width, width).with_bias(false).init(device);
+        Self {
+            query: proj(),
+            key: proj(),
+            value: proj(),
+            output: proj(),
+            norm: LayerNormConfig::new(width).with_epsilon(epsilon).init(device),
+            heads,
+        }
+    }
+
+    /// [B, N, W] → [B, N, W].
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let [b, n, w] = x.dims();
+        let (h, d) = (self.heads, w / self.heads);
+        let split = |t: Tensor<3>| t.reshape([b, n, h, d]).swap_dims(1, 2); // [B, H, N, d]
+        let q = split(self.query.forward(x.clone()));
+        let k = split(self.key.forward(x.clone()));
+        let v = split(self.value.forward(x.clone()));
+        let scores = q.matmul(k.swap_dims(2, 3)).div_scalar((d as f32).sqrt());
+        let context = softmax(scores, 3).matmul(v).swap_dims(1, 2).reshape([b, n, w]);
+        self.norm.forward(x + self.output.forward(context))
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct Calf {
+    convs: Vec<Conv1d>,
+    token: Linear,
+    token_norm: LayerNorm,
+    attention: FrameAttention,
+    fusion: Mlp,
+    rays: usize,
+    frames: usize,
+    global_len: usize,
+    token_len: usize,
+    /// (low, high) wrap-around pad per convolution; empty for zero padding.
+    circular: Vec<(usize, usize)>,
+}
+
+impl Calf {
+    pub fn new(cfg: &CalfConfig, device: &Device) -> Self {
+        let geometry = cfg.conv_geometry();
+        let mut channels = 1;
+        let convs = cfg
+            .filters
+            .iter()
+            .zip(&cfg.kernels)
+            .zip(&geometry)
+            .map(|((&filters, &kernel), &(_, low, high))| {
+                let padding = match cfg.padding {
+                    ScanPadding::Zero => PaddingConfig1d::Explicit(low, high),
+                    ScanPadding::Circular => PaddingConfig1d::Valid,
+                };
+                let conv =
+                    Conv1dConfig::new(channels, filters, kernel).with_stride(cfg.stride).with_padding(padding);
+                channels = filters;
+                conv.init(device)
+            })
+            .collect();
+        let flat = channels * geometry.last().map_or(cfg.rays, |g| g.0);
+        let mut fusion = vec![cfg.frames * cfg.token + cfg.global_len];
+        fusion.extend_from_slice(&cfg.mlp);
+        Self {
+            convs,
+            token: LinearConfig::new(flat, cfg.token).init(device),
+            token_norm: LayerNormConfig::new(cfg.token).with_epsilon(cfg.layer_norm_epsilon).init(device),
+            attention: FrameAttention::new(cfg.token, cfg.heads, cfg.layer_norm_epsilon, device),
+            fusion: Mlp::new(&fusion, device),
+            rays: cfg.rays,
+            frames: cfg.frames,
+            global_len: cfg.global_len,
+            token_len: cfg.token,
+            circular: match cfg.padding {
+                ScanPadding::Zero => Vec::new(),
+                ScanPadding::Circular => geometry.iter().map(|&(_, low, high)| (low, high)).collect(),
+            },
+        }
+    }
+
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+    pub fn rays(&self) -> usize {
+        self.rays
+    }
+    pub fn global_len(&self) -> usize {
+        self.global_len
+    }
+    pub fn token_len(&self) -> usize {
+        self.token_len
+    }
+
+    /// The per-frame token of each scan: [M, R] → [M, token].
+    pub fn frame_tokens(&self, scans: Tensor<2>) -> Tensor<2> {
+        let [m, r] = scans.dims();
+        let mut x = scans.reshape([m, 1, r]);
+        for (i, conv) in self.convs.iter().enumerate() {
+            if let Some(&(low, high)) = self.circular.get(i) {
+                x = wrap(x, low, high);
+            }
+            x = relu(conv.forward(x));
+        }
+        let [_, c, l] = x.dims();
+        relu(self.token.forward(x.reshape([m, c * l])))
+    }
+
+    /// The embedding from the frame tokens [B, N, token] (oldest first) and the global state.
+    pub fn embed_tokens(&self, tokens: Tensor<3>, global: Tensor<2>) -> Tensor<2> {
+        let [b, n, w] = tokens.dims();
+        let mixed = self.attention.forward(self.token_norm.forward(tokens));
+        let flat = mixed.reshape([b, n * w]);
+        relu(self.fusion.forward(Tensor::cat(vec![flat, global], 1)))
+    }
+
+    /// The full forward pass on observations [B, g + N·R].
+    pub fn forward(&self, obs: Tensor<2>) -> Tensor<2> {
+        let [b, _] = obs.dims();
+        let global = obs.clone().narrow(1, 0, self.global_len);
+        let scans = obs.narrow(1, self.global_len, self.frames * self.rays).reshape([b * self.frames, self.rays]);
+        let tokens = self.frame_tokens(scans).reshape([b, self.frames, self.token_len]);
+        self.embed_tokens(tokens, global)
+    }
+}
+
+/// Pads [M, C, L] with `low` values from the end and `high` values from the start.
+fn wrap(x: Tensor<3>, low: usize, high: usize) -> Tensor<3> {
+    let l = x.dims()[2];
+    let mut parts = Vec::with_capacity(3);
+    if low > 0 {
+        parts.push(x.clone().narrow(2, l - low, low));
+    }
+    parts.push(x.clone());
+    if high > 0 {
+        parts.push(x.narrow(2, 0, high));
+    }
+    Tensor::cat(parts, 2)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(t: Tensor<2>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().unwrap()
+    }
+
+    #[test]
+    fn same_padding_matches_the_public_code() {
+        // legnav-sim-code.md §10: (2, 3) on 216 for k = 7, (1, 2) on 108 for k = 5, (0, 1) on 54.
+        let cfg = CalfConfig::paper(216, 3, 14);
+        assert_eq!(cfg.conv_geometry(), vec![(108, 2, 3), (54, 1, 2), (27, 0, 1)]);
+        assert_eq!(cfg.embedding_len(), 128);
+        assert_eq!(cfg.observation_len(), 662);
+        assert!(CalfConfig { heads: 5, ..cfg.clone() }.validate().is_err());
+        assert!(CalfConfig { kernels: vec![7, 5], ..cfg }.validate().is_err());
+    }
+
+    #[test]
+    fn wrap_pads_from_the_other_end() {
+        let dev = crate::cpu_device();
+        let x = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 2.0, 3.0, 4.0], [1, 1, 4]), &dev);
+        let y = wrap(x, 2, 1).reshape([1, 7]);
+        assert_eq!(values(y), vec![3.0, 4.0, 1.0, 2.0, 3.0, 4.0, 1.0]);
+    }
+
+    #[test]
+    fn encoder_shapes_and_parameter_count() {
+        let dev = crate::cpu_device();
+        dev.seed(3);
+        let cfg = CalfConfig::paper(216, 3, 14);
+        let calf = Calf::new(&cfg, &dev);
+        let obs = Tensor::<2>::zeros([2, 662], &dev);
+        assert_eq!(calf.forward(obs).dims(), [2, 128]);
+        // The public code's SharedEncoder has 236,096 parameters; ours adds the Q/K/V/output
+        // projections without biases exactly as it does, so the counts agree.
+        assert_eq!(calf.num_params(), 236_096);
+    }
+
+    /// A circular scan shifted by one stride-product of rays is the same scene rotated: with
+    /// circular padding the tokens of the convolutional stack do not depend on where the seam is
+    /// (up to the final flatten), which zero padding breaks.
+    #[test]
+    fn circular_padding_sees_across_the_seam() {
+        let dev = crate::cpu_device();
+        dev.seed(5);
+        let cfg = CalfConfig { padding: ScanPadding::Circular, ..CalfConfig::paper(216, 3, 14) };
+        let calf = Calf::new(&cfg, &dev);
+        // An object straddling the seam (rays 214, 215, 0, 1) versus the same object moved to
+        // rays 6..10 by a rotation of 8 rays (a multiple of the total stride, 8).
+        let mut seam = vec![0.0f32; 216];
+        for r in [214, 215, 0, 1] {
+            seam[r] = 1.0;
+        }
+        let rotated: Vec<f32> = (0..216).map(|i| seam[(i + 216 - 8) % 216]).collect();
+        let scans = Tensor::<2>::from_data(TensorData::new([seam, rotated].concat(), [2, 216]), &dev);
+        let mut x = scans.reshape([2, 1, 216]);
+        for (i, conv) in calf.convs.iter().enumerate() {
+            let (low, high) = calf.circular[i];
+            x = relu(conv.forward(wrap(x, low, high)));
+        }
+        let [_, c, l] = x.dims();
+        let maps = x.into_data().try_to_vec::<f32>().unwrap();
+        let (a, b) = maps.split_at(c * l);
+        // Rotating the input by 8 rays rotates the 27-long output maps by exactly one position.
+        for ch in 0..c {
+            for p in 0..l {
+                let (u, v) = (a[ch * l + p], b[ch * l + (p + 1) % l]);
+                assert!((u - v).abs() < 1e-5, "channel {ch} position {p}: {u} vs {v}");
+            }
+        }
+    }
+
+    /// The attention by hand: with identity projections and one head, each output token is the
+    /// softmax-weighted mean of the tokens plus the residual, then normalised.
+    #[test]
+    fn attention_is_a_softmax_mixture_with_residual() {
+        let dev = crate::cpu_device();
+        let attn = FrameAttention::new(2, 1, 1e-6, &dev);
+        let eye = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 0.0, 0.0, 1.0], [2, 2]), &dev);
+        let set = |l: Linear| Linear { weight: burn::module::Param::from_tensor(eye.clone()), ..l };
+        let attn = FrameAttention {
+            query: set(attn.query),
+            key: set(attn.key),
+            value: set(attn.value),
+            output: set(attn.output),
+            ..attn
+        };
+        let x = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 0.0, 0.0, 2.0], [1, 2, 2]), &dev);
+        let y = values(attn.forward(x).reshape([1, 4]));
+        // Scores (÷√2): token 0 · [1,0] = 1, token 0 · [0,2] = 0 → w = softmax(1/√2, 0).
+        let s = 1.0f32 / 2f32.sqrt();
+        let w0 = [s.exp() / (s.exp() + 1.0), 1.0 / (s.exp() + 1.0)];
+        let mix0 = [1.0 + w0[0] * 1.0, w0[1] * 2.0];
+        // Token 1: scores 0 and 4/√2.
+        let t = 4.0 * s;
+        let w1 = [1.0 / (1.0 + t.exp()), t.exp() / (1.0 + t.exp())];
+        let mix1 = [w1[0], 2.0 + w1[1] * 2.0];
+        // LayerNorm of two values [a, b] is [−1, 1] or [1, −1] (γ = 1, β = 0) by sign of b − a.
+        let norm = |m: [f32; 2]| if m[1] > m[0] { [-1.0, 1.0] } else { [1.0, -1.0] };
+        let expected = [norm(mix0), norm(mix1)].concat();
+        for (a, b) in y.iter().zip(&expected) {
+            assert!((a - b).abs() < 1e-3, "{y:?} vs {expected:?}");
+        }
+    }
+}

@@ -1,0 +1,551 @@
+//! One checkpoint format for every policy, and trainer checkpoints that resume exactly.
+//!
+//! - A **policy file** is a safetensors file: the encoder's and the actor's tensors by module
+//!   path (`encoder.calf.convs.0.weight`, `actor.mean.bias`, …) and a JSON [`PolicyHeader`] in
+//!   the metadata under `legnav`. It is all an actor, an evaluator or a robot needs, and it is
+//!   what the learner broadcasts as weights.
+//! - A **trainer checkpoint** is a directory: `policy.safetensors`, `networks.safetensors`
+//!   (every network, targets included, with burn's parameter ids so the optimiser states
+//!   attach again), one burnpack file per Adam state, and `state.postcard` (configuration,
+//!   counters, generator states, replay buffer). It is written into a sibling temporary
+//!   directory and renamed into place, so a crash never leaves half a checkpoint where the
+//!   last good one was.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
+use burn::optim::OptimizerRecord;
+use burn::prelude::*;
+use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+use serde::{Deserialize, Serialize};
+
+use crate::acting::Policy;
+use crate::encoder::{Encoder, EncoderSpec};
+use crate::nets::Actor;
+use crate::offpolicy::{CriticKind, OffPolicy, OffPolicyConfig};
+
+pub const FORMAT: &str = "legnav-checkpoint";
+pub const FORMAT_VERSION: u32 = 1;
+const HEADER_KEY: &str = "legnav";
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{0}: not a safetensors file ({1})")]
+    Safetensors(String, safetensors::SafeTensorError),
+    #[error("{0}: no LegNav header (metadata key `legnav`); not a LegNav checkpoint")]
+    NoHeader(String),
+    #[error("{0}: bad header: {1}")]
+    Header(String, String),
+    #[error("{what}: format version {found}, this build reads version {FORMAT_VERSION}")]
+    Version { what: String, found: u32 },
+    #[error("{what}: tensor `{name}` is missing")]
+    Missing { what: String, name: String },
+    #[error("{what}: tensor `{name}` has shape {found:?} and dtype {dtype}, the model needs {expected:?} f32")]
+    Shape { what: String, name: String, expected: Vec<usize>, found: Vec<usize>, dtype: String },
+    #[error("{what}: tensor `{name}` holds a non-finite value")]
+    NonFinite { what: String, name: String },
+    #[error("{0}: checkpoint does not match: {1}")]
+    Mismatch(String, String),
+    #[error("{0}: corrupt trainer state: {1}")]
+    State(String, String),
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io { path: path.to_path_buf(), source }
+}
+
+/// What a policy file says about itself.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyHeader {
+    pub format: String,
+    pub version: u32,
+    pub model: EncoderSpec,
+    pub actor_hidden: Vec<usize>,
+    /// "sac" or "tqc" (the head that produced it).
+    pub algo: String,
+    pub observation_len: usize,
+    pub action_len: usize,
+    /// Simulator profile and observation layout the policy was trained on, when known.
+    pub profile: Option<String>,
+    pub observation_layout: Option<String>,
+    /// How actions map to commands: `tanh-gaussian` (a = tanh(u), v = (a₀+1)/2·v_max, ω = a₁·ω_max).
+    pub action_squashing: String,
+    /// Gradient steps behind these weights.
+    pub updates: u64,
+    pub weights_version: u64,
+}
+
+impl PolicyHeader {
+    fn check(&self, what: &str) -> Result<(), CheckpointError> {
+        if self.format != FORMAT {
+            return Err(CheckpointError::Header(what.into(), format!("format `{}`, expected `{FORMAT}`", self.format)));
+        }
+        if self.version != FORMAT_VERSION {
+            return Err(CheckpointError::Version { what: what.into(), found: self.version });
+        }
+        self.model.validate(self.observation_len).map_err(|e| CheckpointError::Header(what.into(), e))?;
+        if self.action_squashing != "tanh-gaussian" {
+            return Err(CheckpointError::Header(
+                what.into(),
+                format!("action squashing `{}` is not supported", self.action_squashing),
+            ));
+        }
+        Ok(())
+    }
+}
+
+struct NamedTensor {
+    name: String,
+    id: u64,
+    shape: Vec<usize>,
+    values: Vec<f32>,
+}
+
+/// Collects every float parameter with its module path.
+struct Collect {
+    prefix: String,
+    path: Vec<String>,
+    out: Vec<NamedTensor>,
+}
+
+impl Collect {
+    fn name(&self) -> String {
+        std::iter::once(self.prefix.as_str()).chain(self.path.iter().map(String::as_str)).collect::<Vec<_>>().join(".")
+    }
+}
+
+impl ModuleVisitor for Collect {
+    fn enter_module(&mut self, name: &str, _container: &str) {
+        self.path.push(name.to_string());
+    }
+    fn exit_module(&mut self, _name: &str, _container: &str) {
+        self.path.pop();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let t = param.val();
+        let shape = t.dims().to_vec();
+        let n = shape.iter().product();
+        let values = t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_else(|_| vec![f32::NAN; n]);
+        self.out.push(NamedTensor { name: self.name(), id: param.id.val(), shape, values });
+    }
+}
+
+fn collect<M: Module>(module: &M, prefix: &str, out: &mut Vec<NamedTensor>) {
+    let mut c = Collect { prefix: prefix.into(), path: Vec::new(), out: Vec::new() };
+    module.visit(&mut c);
+    out.append(&mut c.out);
+}
+
+/// Replaces every float parameter with the stored tensor of the same path, checking shapes,
+/// and (for trainer checkpoints) restoring the parameter ids the optimiser states refer to.
+struct Load<'a> {
+    what: &'a str,
+    prefix: String,
+    path: Vec<String>,
+    file: &'a SafeTensors<'a>,
+    ids: Option<&'a BTreeMap<String, u64>>,
+    error: Option<CheckpointError>,
+}
+
+impl Load<'_> {
+    fn name(&self) -> String {
+        std::iter::once(self.prefix.as_str()).chain(self.path.iter().map(String::as_str)).collect::<Vec<_>>().join(".")
+    }
+
+    fn tensor<const D: usize>(&self, name: &str, like: &Tensor<D>) -> Result<Tensor<D>, CheckpointError> {
+        let view = self
+            .file
+            .tensor(name)
+            .map_err(|_| CheckpointError::Missing { what: self.what.into(), name: name.into() })?;
+        let expected = like.dims().to_vec();
+        if view.dtype() != Dtype::F32 || view.shape() != expected.as_slice() {
+            return Err(CheckpointError::Shape {
+                what: self.what.into(),
+                name: name.into(),
+                expected,
+                found: view.shape().to_vec(),
+                dtype: format!("{:?}", view.dtype()),
+            });
+        }
+        let values: Vec<f32> =
+            view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        if values.iter().any(|v| !v.is_finite()) {
+            return Err(CheckpointError::NonFinite { what: self.what.into(), name: name.into() });
+        }
+        let dims: [usize; D] = like.dims();
+        Ok(Tensor::<D>::from_data(TensorData::new(values, dims), &like.device()))
+    }
+}
+
+impl ModuleMapper for Load<'_> {
+    fn enter_module(&mut self, name: &str, _container: &str) {
+        self.path.push(name.to_string());
+    }
+    fn exit_module(&mut self, _name: &str, _container: &str) {
+        self.path.pop();
+    }
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        if self.error.is_some() {
+            return param;
+        }
+        let name = self.name();
+        let current = param.val();
+        match self.tensor(&name, &current) {
+            Ok(t) => {
+                let id = self.ids.and_then(|ids| ids.get(&name)).map_or(param.id, |&v| ParamId::from(v));
+                Param::initialized(id, t.set_require_grad(current.is_require_grad()))
+            }
+            Err(e) => {
+                self.error = Some(e);
+                param
+            }
+        }
+    }
+}
+
+fn load<M: Module>(
+    module: M,
+    prefix: &str,
+    file: &SafeTensors<'_>,
+    ids: Option<&BTreeMap<String, u64>>,
+    what: &str,
+) -> Result<M, CheckpointError> {
+    let mut l = Load { what, prefix: prefix.into(), path: Vec::new(), file, ids, error: None };
+    let m = module.map(&mut l);
+    match l.error {
+        Some(e) => Err(e),
+        None => Ok(m),
+    }
+}
+
+fn serialise(tensors: &[NamedTensor], metadata: HashMap<String, String>) -> Result<Vec<u8>, String> {
+    let bytes: Vec<Vec<u8>> =
+        tensors.iter().map(|t| t.values.iter().flat_map(|v| v.to_le_bytes()).collect()).collect();
+    let views = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|(t, b)| TensorView::new(Dtype::F32, t.shape.clone(), b).map(|v| (t.name.clone(), v)))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| e.to_string())?;
+    safetensors::serialize(views, Some(metadata)).map_err(|e| e.to_string())
+}
+
+fn parse<'a>(bytes: &'a [u8], what: &str) -> Result<(SafeTensors<'a>, String), CheckpointError> {
+    let file = SafeTensors::deserialize(bytes).map_err(|e| CheckpointError::Safetensors(what.into(), e))?;
+    let (_, metadata) =
+        SafeTensors::read_metadata(bytes).map_err(|e| CheckpointError::Safetensors(what.into(), e))?;
+    let header = metadata
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(HEADER_KEY))
+        .cloned()
+        .ok_or_else(|| CheckpointError::NoHeader(what.into()))?;
+    Ok((file, header))
+}
+
+impl OffPolicy {
+    fn policy_header(&self, weights_version: u64, profile: Option<&str>) -> PolicyHeader {
+        PolicyHeader {
+            format: FORMAT.into(),
+            version: FORMAT_VERSION,
+            model: self.cfg.encoder.clone(),
+            actor_hidden: self.cfg.actor_hidden.clone(),
+            algo: match self.cfg.critic {
+                CriticKind::Twin => "sac".into(),
+                CriticKind::Quantile { .. } => "tqc".into(),
+            },
+            observation_len: self.observation_len(),
+            action_len: self.action_len(),
+            profile: profile.map(str::to_string),
+            observation_layout: None,
+            action_squashing: "tanh-gaussian".into(),
+            updates: self.updates,
+            weights_version,
+        }
+    }
+
+    /// The current policy as a policy file (also the weights blob the learner broadcasts).
+    pub fn policy_bytes(&self, weights_version: u64, profile: Option<&str>) -> Result<Vec<u8>, String> {
+        let header = self.policy_header(weights_version, profile);
+        let mut tensors = Vec::new();
+        collect(&self.nets.encoder, "encoder", &mut tensors);
+        collect(&self.nets.actor, "actor", &mut tensors);
+        let json = serde_json::to_string(&header).map_err(|e| e.to_string())?;
+        serialise(&tensors, HashMap::from([(HEADER_KEY.to_string(), json)]))
+    }
+}
+
+/// Reads a policy file's header without building the model.
+pub fn read_policy_header(bytes: &[u8], what: &str) -> Result<PolicyHeader, CheckpointError> {
+    let (_, header) = parse(bytes, what)?;
+    let header: PolicyHeader =
+        serde_json::from_str(&header).map_err(|e| CheckpointError::Header(what.into(), e.to_string()))?;
+    header.check(what)?;
+    Ok(header)
+}
+
+/// Builds the inference policy of a policy file on the CPU device.
+pub fn load_policy(bytes: &[u8], what: &str) -> Result<(PolicyHeader, Policy), CheckpointError> {
+    let header = read_policy_header(bytes, what)?;
+    let (file, _) = parse(bytes, what)?;
+    let device = crate::cpu_device();
+    let features = header.model.feature_len(header.observation_len);
+    let encoder = Encoder::new(&header.model, &device);
+    let actor = Actor::new(features, &header.actor_hidden, header.action_len, &device);
+    let probe = encoder.forward(Tensor::<2>::zeros([1, header.observation_len], &device));
+    let _ = actor.distribution(probe);
+    let encoder = load(encoder, "encoder", &file, None, what)?;
+    let actor = load(actor, "actor", &file, None, what)?;
+    let policy = Policy::new(encoder, actor, header.observation_len, header.action_len, device);
+    Ok((header, policy))
+}
+
+pub fn load_policy_file(path: &Path) -> Result<(PolicyHeader, Policy), CheckpointError> {
+    let bytes = std::fs::read(path).map_err(io(path))?;
+    load_policy(&bytes, &path.display().to_string())
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let tmp = path.with_extension(format!("partial-{}", std::process::id()));
+    std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io(path))
+}
+
+/// What a trainer checkpoint adds to the networks, serialised with postcard.
+#[derive(Serialize, Deserialize)]
+pub struct TrainerState<S> {
+    pub format_version: u32,
+    /// JSON: the config has internally tagged enums, which postcard cannot read back.
+    pub config_json: String,
+    pub observation_len: usize,
+    pub action_len: usize,
+    pub updates: u64,
+    pub learner_rng: rand_pcg::Pcg64Mcg,
+    pub param_ids: BTreeMap<String, u64>,
+    /// The driver's own state (replay buffer, counters, generators), opaque here.
+    pub extra: S,
+}
+
+const OPTIMISERS: [&str; 5] = ["actor", "critic", "encoder", "encoder_actor", "alpha"];
+
+impl OffPolicy {
+    fn all_tensors(&self) -> Vec<NamedTensor> {
+        let mut t = Vec::new();
+        collect(&self.nets.encoder, "encoder", &mut t);
+        collect(&self.nets.target_encoder, "target_encoder", &mut t);
+        collect(&self.nets.actor, "actor", &mut t);
+        collect(&self.nets.critics, "critics", &mut t);
+        collect(&self.nets.targets, "targets", &mut t);
+        collect(&self.nets.log_alpha, "log_alpha", &mut t);
+        t
+    }
+
+    fn optimiser(&self, name: &str) -> &burn::optim::ModuleOptimizer {
+        match name {
+            "actor" => &self.optimisers.actor,
+            "critic" => &self.optimisers.critic,
+            "encoder" => &self.optimisers.encoder,
+            "encoder_actor" => &self.optimisers.encoder_actor,
+            _ => &self.optimisers.alpha,
+        }
+    }
+
+    /// Writes a trainer checkpoint to `dir` (replacing any previous one there atomically);
+    /// `extra` is the driving loop's state.
+    pub fn save_trainer<S: Serialize>(
+        &self,
+        dir: &Path,
+        extra: &S,
+        weights_version: u64,
+        profile: Option<&str>,
+    ) -> Result<(), CheckpointError> {
+        let what = dir.display().to_string();
+        let parent = dir.parent().unwrap_or(Path::new("."));
+        std::fs::create_dir_all(parent).map_err(io(parent))?;
+        let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
+        let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+        }
+        std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+        let fail = |e: String| CheckpointError::State(what.clone(), e);
+        let policy = self.policy_bytes(weights_version, profile).map_err(fail)?;
+        std::fs::write(tmp.join("policy.safetensors"), policy).map_err(io(&tmp))?;
+        let tensors = self.all_tensors();
+        let param_ids: BTreeMap<String, u64> = tensors.iter().map(|t| (t.name.clone(), t.id)).collect();
+        let header = serde_json::to_string(&self.policy_header(weights_version, profile)).map_err(|e| fail(e.to_string()))?;
+        let nets = serialise(&tensors, HashMap::from([(HEADER_KEY.to_string(), header)])).map_err(fail)?;
+        std::fs::write(tmp.join("networks.safetensors"), nets).map_err(io(&tmp))?;
+        for name in OPTIMISERS {
+            let bytes = self.optimiser(name).to_record().into_bytes().map_err(|e| fail(format!("{e:?}")))?;
+            std::fs::write(tmp.join(format!("optim-{name}.bpk")), &bytes[..]).map_err(io(&tmp))?;
+        }
+        let state = TrainerState {
+            format_version: FORMAT_VERSION,
+            config_json: serde_json::to_string(&self.cfg).map_err(|e| fail(e.to_string()))?,
+            observation_len: self.observation_len(),
+            action_len: self.action_len(),
+            updates: self.updates,
+            learner_rng: self.rng.clone(),
+            param_ids,
+            extra,
+        };
+        let bytes = postcard::to_stdvec(&state).map_err(|e| fail(e.to_string()))?;
+        std::fs::write(tmp.join("state.postcard"), bytes).map_err(io(&tmp))?;
+        // Swap the new directory in: the old one is only removed once the new one is in place.
+        let old = parent.join(format!(".{name}.old-{}", std::process::id()));
+        if dir.exists() {
+            std::fs::rename(dir, &old).map_err(io(dir))?;
+        }
+        std::fs::rename(&tmp, dir).map_err(io(dir))?;
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(io(&old))?;
+        }
+        Ok(())
+    }
+
+    /// Restores a learner and the driver's state from a trainer checkpoint.
+    pub fn load_trainer<S: serde::de::DeserializeOwned>(dir: &Path) -> Result<(Self, S), CheckpointError> {
+        let what = dir.display().to_string();
+        let state_path = dir.join("state.postcard");
+        let bytes = std::fs::read(&state_path).map_err(io(&state_path))?;
+        let state: TrainerState<S> =
+            postcard::from_bytes(&bytes).map_err(|e| CheckpointError::State(what.clone(), e.to_string()))?;
+        if state.format_version != FORMAT_VERSION {
+            return Err(CheckpointError::Version { what, found: state.format_version });
+        }
+        let config: OffPolicyConfig = serde_json::from_str(&state.config_json)
+            .map_err(|e| CheckpointError::State(what.clone(), format!("config: {e}")))?;
+        let mut learner = OffPolicy::new(config, state.observation_len, state.action_len, 0)
+            .map_err(|e| CheckpointError::Mismatch(what.clone(), e))?;
+        let nets_path = dir.join("networks.safetensors");
+        let bytes = std::fs::read(&nets_path).map_err(io(&nets_path))?;
+        let (file, _) = parse(&bytes, &what)?;
+        let ids = Some(&state.param_ids);
+        let nets = &mut learner.nets;
+        nets.encoder = load(nets.encoder.clone(), "encoder", &file, ids, &what)?;
+        nets.target_encoder = load(nets.target_encoder.clone(), "target_encoder", &file, ids, &what)?;
+        nets.actor = load(nets.actor.clone(), "actor", &file, ids, &what)?;
+        nets.critics = load(nets.critics.clone(), "critics", &file, ids, &what)?;
+        nets.targets = load(nets.targets.clone(), "targets", &file, ids, &what)?;
+        nets.log_alpha = load(nets.log_alpha.clone(), "log_alpha", &file, ids, &what)?;
+        for name in OPTIMISERS {
+            let path = dir.join(format!("optim-{name}.bpk"));
+            let bytes = std::fs::read(&path).map_err(io(&path))?;
+            let record = OptimizerRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
+                .map_err(|e| CheckpointError::State(path.display().to_string(), format!("{e:?}")))?;
+            let slot = match name {
+                "actor" => &mut learner.optimisers.actor,
+                "critic" => &mut learner.optimisers.critic,
+                "encoder" => &mut learner.optimisers.encoder,
+                "encoder_actor" => &mut learner.optimisers.encoder_actor,
+                _ => &mut learner.optimisers.alpha,
+            };
+            // Keep the configured optimiser (its ε) and give it the saved moments.
+            let configured = std::mem::replace(slot, burn::optim::AdamConfig::new().init());
+            *slot = configured.load_record(record);
+        }
+        learner.rng = state.learner_rng;
+        learner.updates = state.updates;
+        Ok((learner, state.extra))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::acting::ActMode;
+    use crate::calf::CalfConfig;
+    use rand::SeedableRng;
+    use rand_pcg::Pcg64Mcg;
+
+    fn small_calf_learner(seed: u64) -> OffPolicy {
+        let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(24, 3, 5) };
+        let cfg = OffPolicyConfig { critic_hidden: vec![16], batch_size: 8, ..OffPolicyConfig::calf_sac(calf) };
+        OffPolicy::new(cfg, 77, 2, seed).unwrap()
+    }
+
+    fn obs(rows: usize) -> Vec<f32> {
+        (0..rows * 77).map(|i| ((i * 37) % 101) as f32 / 101.0).collect()
+    }
+
+    #[test]
+    fn policy_file_round_trips_exactly() {
+        let mut learner = small_calf_learner(1);
+        let bytes = learner.policy_bytes(7, Some("paper")).unwrap();
+        let (header, loaded) = load_policy(&bytes, "mem").unwrap();
+        assert_eq!(header.algo, "sac");
+        assert_eq!(header.weights_version, 7);
+        assert_eq!(header.profile.as_deref(), Some("paper"));
+        let mut rng = Pcg64Mcg::seed_from_u64(0);
+        let x = obs(5);
+        let a = learner.policy().act(&x, 5, ActMode::Deterministic, &mut rng);
+        let b = loaded.act(&x, 5, ActMode::Deterministic, &mut rng);
+        assert_eq!(a, b);
+        // The tensor names are module paths a reader in another language can use.
+        let (file, _) = parse(&bytes, "mem").unwrap();
+        let names = file.names();
+        assert!(names.contains(&"encoder.calf.convs.0.weight"), "{names:?}");
+        assert!(names.contains(&"actor.mean.weight"), "{names:?}");
+    }
+
+    #[test]
+    fn bad_policy_files_are_named_errors() {
+        let mut learner = small_calf_learner(2);
+        let bytes = learner.policy_bytes(0, None).unwrap();
+        let err = |b: &[u8]| load_policy(b, "p.safetensors").err().map(|e| e.to_string()).unwrap_or_default();
+        let half = err(&bytes[..bytes.len() / 2]);
+        assert!(half.contains("not a safetensors file"), "{half}");
+        assert!(err(b"hello").contains("not a safetensors file"));
+        // A safetensors file from elsewhere (no header).
+        let one = NamedTensor { name: "w".into(), id: 0, shape: vec![2], values: vec![1.0, 2.0] };
+        let foreign = serialise(&[one], HashMap::new()).unwrap();
+        assert!(err(&foreign).contains("no LegNav header"), "{}", err(&foreign));
+        // A header describing a different network: the first tensor that disagrees is named.
+        let (_, header) = parse(&bytes, "mem").unwrap();
+        let mut h: PolicyHeader = serde_json::from_str(&header).unwrap();
+        let mut tensors = Vec::new();
+        collect(&learner.nets.encoder, "encoder", &mut tensors);
+        collect(&learner.nets.actor, "actor", &mut tensors);
+        if let EncoderSpec::Calf(c) = &mut h.model {
+            c.mlp = vec![32, 12];
+        }
+        let wrong = serialise(&tensors, HashMap::from([(HEADER_KEY.into(), serde_json::to_string(&h).unwrap())]));
+        let e = err(&wrong.unwrap());
+        assert!(e.contains("fusion") && e.contains("shape"), "{e}");
+        h.version = 99;
+        let future = serialise(&tensors, HashMap::from([(HEADER_KEY.into(), serde_json::to_string(&h).unwrap())]));
+        assert!(err(&future.unwrap()).contains("format version 99"));
+        // NaN weights are refused.
+        tensors[0].values[0] = f32::NAN;
+        let h = learner.policy_header(0, None);
+        let nan = serialise(&tensors, HashMap::from([(HEADER_KEY.into(), serde_json::to_string(&h).unwrap())]));
+        assert!(err(&nan.unwrap()).contains("non-finite"));
+        let _ = learner.policy();
+    }
+
+    #[test]
+    fn failed_trainer_save_keeps_the_previous_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let target = dir.path().join("ckpt");
+        let learner = small_calf_learner(3);
+        learner.save_trainer(&target, &1u32, 0, None).unwrap();
+        let (_, extra): (OffPolicy, u32) = OffPolicy::load_trainer(&target).unwrap();
+        assert_eq!(extra, 1);
+        // A corrupt state file is an error naming the directory, not a panic.
+        std::fs::write(target.join("state.postcard"), b"\x01\x02").unwrap();
+        let e = OffPolicy::load_trainer::<u32>(&target).err().unwrap().to_string();
+        assert!(e.contains("ckpt") && (e.contains("corrupt") || e.contains("version")), "{e}");
+        // Saving again replaces it whole.
+        learner.save_trainer(&target, &2u32, 0, None).unwrap();
+        let (_, extra): (OffPolicy, u32) = OffPolicy::load_trainer(&target).unwrap();
+        assert_eq!(extra, 2);
+        let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(leftovers.len(), 1, "temporary directories are cleaned up: {leftovers:?}");
+    }
+}

@@ -1,0 +1,129 @@
+//! Training presets: what to simulate, for how long, and the learner's full configuration, as
+//! TOML with every field explicit (`deny_unknown_fields`). A run writes its resolved preset
+//! back out beside its outputs, so `--config <run>/config.toml` repeats it.
+
+use serde::{Deserialize, Serialize};
+
+use crate::offpolicy::OffPolicyConfig;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainPreset {
+    pub name: String,
+    pub description: String,
+    pub seed: u64,
+    pub sim: SimSection,
+    pub run: RunSection,
+    pub learner: OffPolicyConfig,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimSection {
+    /// Simulator profile (`paper` or `legnav-sim`).
+    pub profile: String,
+    /// Scenario names drawn uniformly at each reset.
+    pub scenarios: Vec<String>,
+    /// Environments stepped together.
+    pub envs: usize,
+    pub max_goal_distance: f32,
+    pub ghost_probability: f32,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSection {
+    pub total_env_steps: usize,
+    pub replay_capacity: usize,
+    pub checkpoint_every_env_steps: usize,
+    pub log_every_env_steps: usize,
+}
+
+const BUILTIN: [(&str, &str); 2] =
+    [("sac-quick", include_str!("../presets/sac-quick.toml")), ("tqc-quick", include_str!("../presets/tqc-quick.toml"))];
+
+#[derive(Debug, thiserror::Error)]
+pub enum PresetError {
+    #[error("unknown preset `{0}` (built-in: {1})")]
+    Unknown(String, String),
+    #[error("{0}: {1}")]
+    Parse(String, String),
+    #[error("{0}: {1}")]
+    Invalid(String, String),
+}
+
+impl TrainPreset {
+    pub fn builtin_names() -> Vec<&'static str> {
+        BUILTIN.iter().map(|(n, _)| *n).collect()
+    }
+
+    pub fn builtin(name: &str) -> Result<Self, PresetError> {
+        let text = BUILTIN
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, t)| *t)
+            .ok_or_else(|| PresetError::Unknown(name.into(), Self::builtin_names().join(", ")))?;
+        Self::from_toml(text, &format!("preset {name}"))
+    }
+
+    /// Parses and checks a preset; `what` names the source in errors.
+    pub fn from_toml(text: &str, what: &str) -> Result<Self, PresetError> {
+        let preset: Self = toml::from_str(text).map_err(|e| PresetError::Parse(what.into(), e.to_string()))?;
+        preset.validate().map_err(|e| PresetError::Invalid(what.into(), e))?;
+        Ok(preset)
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if self.sim.envs == 0 {
+            return Err("sim.envs must be at least 1".into());
+        }
+        if self.sim.scenarios.is_empty() {
+            return Err("sim.scenarios needs at least one scenario name".into());
+        }
+        if !(0.0..=1.0).contains(&self.sim.ghost_probability) {
+            return Err(format!("sim.ghost_probability {} is not in [0, 1]", self.sim.ghost_probability));
+        }
+        if self.run.log_every_env_steps == 0 || self.run.checkpoint_every_env_steps == 0 {
+            return Err("run.log_every_env_steps and run.checkpoint_every_env_steps must be positive".into());
+        }
+        if self.run.replay_capacity == 0 {
+            return Err("run.replay_capacity must be positive".into());
+        }
+        Ok(())
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_else(|e| format!("# could not serialise the preset: {e}\n"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::encoder::EncoderSpec;
+    use crate::offpolicy::CriticKind;
+
+    #[test]
+    fn builtin_presets_parse_and_round_trip() {
+        for name in TrainPreset::builtin_names() {
+            let p = TrainPreset::builtin(name).unwrap();
+            assert_eq!(p.name, name);
+            assert!(matches!(p.learner.encoder, EncoderSpec::Calf(_)));
+            let again = TrainPreset::from_toml(&p.to_toml(), "round trip").unwrap();
+            assert_eq!(p, again);
+        }
+        let tqc = TrainPreset::builtin("tqc-quick").unwrap();
+        assert_eq!(tqc.learner.critic, CriticKind::Quantile { critics: 5, quantiles: 25, drop_per_critic: 2 });
+    }
+
+    #[test]
+    fn typos_and_bad_values_are_named() {
+        let text = include_str!("../presets/sac-quick.toml").replace("batch_size", "batchsize");
+        let e = TrainPreset::from_toml(&text, "my.toml").unwrap_err().to_string();
+        assert!(e.contains("my.toml") && e.contains("batchsize"), "{e}");
+        let text = include_str!("../presets/sac-quick.toml").replace("envs = 16", "envs = 0");
+        let e = TrainPreset::from_toml(&text, "my.toml").unwrap_err().to_string();
+        assert!(e.contains("sim.envs"), "{e}");
+        assert!(TrainPreset::builtin("nope").unwrap_err().to_string().contains("sac-quick"));
+    }
+}
