@@ -5,6 +5,12 @@ use clap::{Parser, Subcommand};
 use legnav::commands::{bench, learner, render, scan, scenarios, step, train};
 use legnav::profile::{ConfigArgs, ScenarioArgs};
 
+// burn's CPU backend allocates and frees large tensors on every operation; glibc hands them
+// back to the kernel each time (munmap + TLB shootdowns cost a quarter of a CALF update).
+// mimalloc keeps them.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// LegNav: train and evaluate robots that navigate among pedestrians seen as legs by a 2D LiDAR.
 #[derive(Parser)]
 #[command(name = "legnav", version, about)]
@@ -334,7 +340,9 @@ fn run(cli: Cli) -> Result<()> {
                 for x in &r.results {
                     match x {
                         learner::LearnerResult::Update { algo, model, batch, grad_steps_per_s, .. } => {
-                            println!("{model} {algo} batch {batch:>4}: {grad_steps_per_s:>8.2} gradient steps/s")
+                            println!(
+                                "{model} {algo} batch {batch:>4}: {grad_steps_per_s:>8.2} gradient steps/s"
+                            )
                         }
                         learner::LearnerResult::Act { act_batch, token_cache, obs_per_s, .. } => println!(
                             "act batch {act_batch:>4} token cache {:<5}: {obs_per_s:>10.0} observations/s",

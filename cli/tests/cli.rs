@@ -265,3 +265,89 @@ fn render_live_replay_and_frames() {
     assert_eq!(out.status.code(), Some(1));
     assert!(stderr(&out).contains("bad.jsonl line 1") && stderr(&out).contains("layout"), "{}", stderr(&out));
 }
+
+#[test]
+fn model_summary_counts_match_the_public_code() {
+    let out = legnav(&["model", "summary", "--model", "calf", "--algo", "tqc", "--json"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    // legnav-sim-code.md §10: SharedEncoder 236,096; each TQC quantile critic 69,657.
+    assert_eq!(v["encoder"], 236_096);
+    assert_eq!(v["per_critic"], 69_657);
+    assert_eq!(v["critics"], 5);
+    assert_eq!(v["observation_len"], 662);
+}
+
+#[test]
+fn bench_learner_prints_the_documented_json() {
+    let out = legnav(&[
+        "bench",
+        "learner",
+        "--algo",
+        "sac",
+        "--batch",
+        "8",
+        "--act-batch",
+        "2",
+        "--seconds",
+        "0.05",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["bench"], "learner");
+    let r = v["results"].as_array().unwrap();
+    assert_eq!(r[0]["algo"], "sac");
+    assert_eq!(r[0]["batch"], 8);
+    assert!(r[0]["grad_steps_per_s"].as_f64().unwrap() > 0.0);
+    let cached: Vec<bool> = r[1..].iter().map(|x| x["token_cache"].as_bool().unwrap()).collect();
+    assert_eq!(cached, vec![false, true]);
+    assert!(r[1..].iter().all(|x| x["act_batch"] == 2 && x["obs_per_s"].as_f64().unwrap() > 0.0));
+}
+
+/// A tiny CALF + SAC run: progress lines, checkpoint, policy file, resolved config; resuming
+/// continues the step and update counters; a typo in the preset is a named error.
+#[test]
+fn train_single_process_writes_a_run_and_resumes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let preset = include_str!("../../policy/presets/sac-quick.toml")
+        .replace("envs = 16", "envs = 4")
+        .replace("total_env_steps = 200_000", "total_env_steps = 480")
+        .replace("checkpoint_every_env_steps = 20_000", "checkpoint_every_env_steps = 240")
+        .replace("log_every_env_steps = 2_000", "log_every_env_steps = 160")
+        .replace("batch_size = 128", "batch_size = 8")
+        .replace("learning_starts = 2_000", "learning_starts = 80")
+        .replace("updates_per_transition = 0.0625", "updates_per_transition = 0.25");
+    let config = write(dir.path(), "tiny.toml", &preset);
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let out = legnav(&["train", "--single-process", "--config", &config, "--run-dir", run_s]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let lines = |p: &Path| -> Vec<Value> {
+        std::fs::read_to_string(p).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+    };
+    let progress = lines(&run.join("progress.jsonl"));
+    assert_eq!(progress.len(), 3);
+    let last = &progress[2];
+    assert_eq!(last["env_steps"], 480);
+    assert_eq!(last["updates"], 100, "0.25 updates per transition after 80 warm-up steps");
+    for f in ["config.toml", "sim.toml", "policy.safetensors", "checkpoint/state.postcard"] {
+        assert!(run.join(f).exists(), "{f} missing");
+    }
+    let resolved = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(resolved.contains("batch_size = 8"), "{resolved}");
+    let out = legnav(&["train", "--single-process", "--resume", run_s, "--steps", "640"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let progress = lines(&run.join("progress.jsonl"));
+    let last = progress.last().unwrap();
+    assert_eq!(last["env_steps"], 640);
+    assert_eq!(last["updates"], 140);
+    // Starting over in the same directory is refused instead of overwriting the run.
+    let out = legnav(&["train", "--single-process", "--config", &config, "--run-dir", run_s]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("--resume"), "{}", stderr(&out));
+    let bad = write(dir.path(), "bad.toml", &preset.replace("batch_size", "batch_sise"));
+    let out = legnav(&["train", "--single-process", "--config", &bad, "--run-dir", run_s]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("bad.toml") && stderr(&out).contains("batch_sise"), "{}", stderr(&out));
+}

@@ -93,16 +93,14 @@ impl Policy {
         let mut scans = Vec::with_capacity(rows * r);
         let mut targets = Vec::with_capacity(rows);
         for (i, &start) in episode_start.iter().enumerate() {
-            let older = if start || !cache.filled[i] { 0..n - 1 } else { 0..0 };
-            for f in older {
+            let fresh = start || !cache.filled[i];
+            for f in if fresh { 0..n - 1 } else { 0..0 } {
                 scans.extend_from_slice(&row(i)[g + f * r..g + (f + 1) * r]);
                 targets.push((i, f));
             }
             scans.extend_from_slice(&row(i)[g + (n - 1) * r..g + n * r]);
             targets.push((i, n - 1));
-        }
-        for i in 0..rows {
-            if !(episode_start[i] || !cache.filled[i]) {
+            if !fresh {
                 // Shift the ring: frame f takes frame f + 1's token.
                 cache.tokens[i * n * w..(i + 1) * n * w].copy_within(w.., 0);
             }
@@ -172,7 +170,7 @@ mod tests {
         let policy = Policy::new(encoder, actor, cfg.observation_len(), 2, dev);
         let (rows, (g, n, r)) = (4, (cfg.global_len, cfg.frames, cfg.rays));
         let mut rng = Pcg64Mcg::seed_from_u64(3);
-        let mut frame = |rng: &mut Pcg64Mcg| -> Vec<f32> {
+        let frame = |rng: &mut Pcg64Mcg| -> Vec<f32> {
             (0..r).map(|_| rand::RngExt::random_range(rng, 0.0f32..1.0)).collect()
         };
         let mut stacks: Vec<Vec<f32>> = (0..rows).map(|_| frame(&mut rng).repeat(n)).collect();

@@ -174,8 +174,9 @@ impl Calf {
                     ScanPadding::Zero => PaddingConfig1d::Explicit(low, high),
                     ScanPadding::Circular => PaddingConfig1d::Valid,
                 };
-                let conv =
-                    Conv1dConfig::new(channels, filters, kernel).with_stride(cfg.stride).with_padding(padding);
+                let conv = Conv1dConfig::new(channels, filters, kernel)
+                    .with_stride(cfg.stride)
+                    .with_padding(padding);
                 channels = filters;
                 conv.init(device)
             })
@@ -239,7 +240,8 @@ impl Calf {
     pub fn forward(&self, obs: Tensor<2>) -> Tensor<2> {
         let [b, _] = obs.dims();
         let global = obs.clone().narrow(1, 0, self.global_len);
-        let scans = obs.narrow(1, self.global_len, self.frames * self.rays).reshape([b * self.frames, self.rays]);
+        let scans =
+            obs.narrow(1, self.global_len, self.frames * self.rays).reshape([b * self.frames, self.rays]);
         let tokens = self.frame_tokens(scans).reshape([b, self.frames, self.token_len]);
         self.embed_tokens(tokens, global)
     }

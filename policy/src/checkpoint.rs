@@ -43,7 +43,9 @@ pub enum CheckpointError {
     Version { what: String, found: u32 },
     #[error("{what}: tensor `{name}` is missing")]
     Missing { what: String, name: String },
-    #[error("{what}: tensor `{name}` has shape {found:?} and dtype {dtype}, the model needs {expected:?} f32")]
+    #[error(
+        "{what}: tensor `{name}` has shape {found:?} and dtype {dtype}, the model needs {expected:?} f32"
+    )]
     Shape { what: String, name: String, expected: Vec<usize>, found: Vec<usize>, dtype: String },
     #[error("{what}: tensor `{name}` holds a non-finite value")]
     NonFinite { what: String, name: String },
@@ -82,7 +84,10 @@ pub struct PolicyHeader {
 impl PolicyHeader {
     fn check(&self, what: &str) -> Result<(), CheckpointError> {
         if self.format != FORMAT {
-            return Err(CheckpointError::Header(what.into(), format!("format `{}`, expected `{FORMAT}`", self.format)));
+            return Err(CheckpointError::Header(
+                what.into(),
+                format!("format `{}`, expected `{FORMAT}`", self.format),
+            ));
         }
         if self.version != FORMAT_VERSION {
             return Err(CheckpointError::Version { what: what.into(), found: self.version });
@@ -114,7 +119,10 @@ struct Collect {
 
 impl Collect {
     fn name(&self) -> String {
-        std::iter::once(self.prefix.as_str()).chain(self.path.iter().map(String::as_str)).collect::<Vec<_>>().join(".")
+        std::iter::once(self.prefix.as_str())
+            .chain(self.path.iter().map(String::as_str))
+            .collect::<Vec<_>>()
+            .join(".")
     }
 }
 
@@ -153,7 +161,10 @@ struct Load<'a> {
 
 impl Load<'_> {
     fn name(&self) -> String {
-        std::iter::once(self.prefix.as_str()).chain(self.path.iter().map(String::as_str)).collect::<Vec<_>>().join(".")
+        std::iter::once(self.prefix.as_str())
+            .chain(self.path.iter().map(String::as_str))
+            .collect::<Vec<_>>()
+            .join(".")
     }
 
     fn tensor<const D: usize>(&self, name: &str, like: &Tensor<D>) -> Result<Tensor<D>, CheckpointError> {
@@ -367,7 +378,8 @@ impl OffPolicy {
         let what = dir.display().to_string();
         let parent = dir.parent().unwrap_or(Path::new("."));
         std::fs::create_dir_all(parent).map_err(io(parent))?;
-        let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
+        let name =
+            dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
         let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
         if tmp.exists() {
             std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
@@ -378,7 +390,8 @@ impl OffPolicy {
         std::fs::write(tmp.join("policy.safetensors"), policy).map_err(io(&tmp))?;
         let tensors = self.all_tensors();
         let param_ids: BTreeMap<String, u64> = tensors.iter().map(|t| (t.name.clone(), t.id)).collect();
-        let header = serde_json::to_string(&self.policy_header(weights_version, profile)).map_err(|e| fail(e.to_string()))?;
+        let header = serde_json::to_string(&self.policy_header(weights_version, profile))
+            .map_err(|e| fail(e.to_string()))?;
         let nets = serialise(&tensors, HashMap::from([(HEADER_KEY.to_string(), header)])).map_err(fail)?;
         std::fs::write(tmp.join("networks.safetensors"), nets).map_err(io(&tmp))?;
         for name in OPTIMISERS {
@@ -466,7 +479,8 @@ mod tests {
 
     fn small_calf_learner(seed: u64) -> OffPolicy {
         let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(24, 3, 5) };
-        let cfg = OffPolicyConfig { critic_hidden: vec![16], batch_size: 8, ..OffPolicyConfig::calf_sac(calf) };
+        let cfg =
+            OffPolicyConfig { critic_hidden: vec![16], batch_size: 8, ..OffPolicyConfig::calf_sac(calf) };
         OffPolicy::new(cfg, 77, 2, seed).unwrap()
     }
 
@@ -515,16 +529,19 @@ mod tests {
         if let EncoderSpec::Calf(c) = &mut h.model {
             c.mlp = vec![32, 12];
         }
-        let wrong = serialise(&tensors, HashMap::from([(HEADER_KEY.into(), serde_json::to_string(&h).unwrap())]));
+        let wrong =
+            serialise(&tensors, HashMap::from([(HEADER_KEY.into(), serde_json::to_string(&h).unwrap())]));
         let e = err(&wrong.unwrap());
         assert!(e.contains("fusion") && e.contains("shape"), "{e}");
         h.version = 99;
-        let future = serialise(&tensors, HashMap::from([(HEADER_KEY.into(), serde_json::to_string(&h).unwrap())]));
+        let future =
+            serialise(&tensors, HashMap::from([(HEADER_KEY.into(), serde_json::to_string(&h).unwrap())]));
         assert!(err(&future.unwrap()).contains("format version 99"));
         // NaN weights are refused.
         tensors[0].values[0] = f32::NAN;
         let h = learner.policy_header(0, None);
-        let nan = serialise(&tensors, HashMap::from([(HEADER_KEY.into(), serde_json::to_string(&h).unwrap())]));
+        let nan =
+            serialise(&tensors, HashMap::from([(HEADER_KEY.into(), serde_json::to_string(&h).unwrap())]));
         assert!(err(&nan.unwrap()).contains("non-finite"));
         let _ = learner.policy();
     }
@@ -545,7 +562,8 @@ mod tests {
         learner.save_trainer(&target, &2u32, 0, None).unwrap();
         let (_, extra): (OffPolicy, u32) = OffPolicy::load_trainer(&target).unwrap();
         assert_eq!(extra, 2);
-        let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        let leftovers: Vec<_> =
+            std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(leftovers.len(), 1, "temporary directories are cleaned up: {leftovers:?}");
     }
 }

@@ -291,7 +291,7 @@ impl OffPolicy {
                 alpha: adam.init(),
             },
             nets,
-            rng: Pcg64Mcg::seed_from_u64(seed ^ 0x5eed_0f_a_1ea_2ae2),
+            rng: Pcg64Mcg::seed_from_u64(seed ^ 0x005e_ed0f_a1ea_2ae2),
             cfg,
             device,
             plain,
@@ -378,6 +378,10 @@ impl OffPolicy {
         // 2. Critics (and the encoder, when they train it).
         let features = self.nets.encoder.forward(obs.clone());
         let features = if grads_cfg.from_critic { features } else { features.detach() };
+        // Without actor → encoder gradient the actor reads this embedding (detached) instead of
+        // a second encoder pass: one CNN forward fewer per update, and the same as computing
+        // the actor's loss before the encoder's step, as a joint update would.
+        let reuse = (has_encoder && grads_cfg.actor_scale == 0.0).then(|| features.clone().detach());
         let current = self.nets.critics.forward_all(features, actions); // [B, N, out]
         let critic_loss = match self.cfg.critic {
             CriticKind::Twin => {
@@ -398,9 +402,12 @@ impl OffPolicy {
             self.nets.encoder = self.optimisers.encoder.step(lr, self.nets.encoder.clone(), encoder_grads);
         }
 
-        // 3. Actor, against the updated critics and encoder.
-        let features = self.nets.encoder.forward(obs);
-        let features = if has_encoder { scale_gradient(features, grads_cfg.actor_scale) } else { features };
+        // 3. Actor, against the updated critics (and the updated encoder when it gets a gradient).
+        let features = match reuse {
+            Some(f) => f,
+            None if has_encoder => scale_gradient(self.nets.encoder.forward(obs), grads_cfg.actor_scale),
+            None => obs,
+        };
         let pi = self.nets.actor.sample(features.clone(), noise);
         let q_pi = self.nets.critics.forward_all(features, pi.action);
         let q_pi = match self.cfg.critic {
@@ -530,7 +537,14 @@ mod tests {
     fn batch() -> Batch {
         let mut rng = Pcg64Mcg::seed_from_u64(8);
         let mut v = |n: usize| (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<f32>>();
-        Batch { size: 8, obs: v(8 * 77), next_obs: v(8 * 77), actions: v(16), rewards: v(8), terminated: vec![0.0; 8] }
+        Batch {
+            size: 8,
+            obs: v(8 * 77),
+            next_obs: v(8 * 77),
+            actions: v(16),
+            rewards: v(8),
+            terminated: vec![0.0; 8],
+        }
     }
 
     fn encoder_weights(l: &OffPolicy) -> Vec<u8> {

@@ -39,8 +39,10 @@ pub struct RunSection {
     pub log_every_env_steps: usize,
 }
 
-const BUILTIN: [(&str, &str); 2] =
-    [("sac-quick", include_str!("../presets/sac-quick.toml")), ("tqc-quick", include_str!("../presets/tqc-quick.toml"))];
+const BUILTIN: [(&str, &str); 2] = [
+    ("sac-quick", include_str!("../presets/sac-quick.toml")),
+    ("tqc-quick", include_str!("../presets/tqc-quick.toml")),
+];
 
 #[derive(Debug, thiserror::Error)]
 pub enum PresetError {
@@ -68,7 +70,8 @@ impl TrainPreset {
 
     /// Parses and checks a preset; `what` names the source in errors.
     pub fn from_toml(text: &str, what: &str) -> Result<Self, PresetError> {
-        let preset: Self = toml::from_str(text).map_err(|e| PresetError::Parse(what.into(), e.to_string()))?;
+        let preset: Self =
+            toml::from_str(text).map_err(|e| PresetError::Parse(what.into(), e.to_string()))?;
         preset.validate().map_err(|e| PresetError::Invalid(what.into(), e))?;
         Ok(preset)
     }
@@ -113,7 +116,10 @@ mod tests {
             assert_eq!(p, again);
         }
         let tqc = TrainPreset::builtin("tqc-quick").unwrap();
-        assert_eq!(tqc.learner.critic, CriticKind::Quantile { critics: 5, quantiles: 25, drop_per_critic: 2 });
+        assert_eq!(
+            tqc.learner.critic,
+            CriticKind::Quantile { critics: 5, quantiles: 25, drop_per_critic: 2 }
+        );
     }
 
     #[test]

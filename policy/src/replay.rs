@@ -102,23 +102,24 @@ impl ReplayBuffer {
         // frames of a reset stack are stored once). A quarter of slack covers episodes of ≥ 4
         // steps; shorter ones make the oldest transitions expire early, never wrongly.
         let frame_capacity = if n == 0 { 0 } else { capacity + capacity / 4 + 4 * n };
-        let frame_values = frame_capacity * layout.frame_len;
+        // Storage grows with the first pass through the ring (so a checkpoint of a young
+        // buffer is small), then stays put.
         Self {
             layout,
             action_len,
             capacity,
             head: 0,
             len: 0,
-            global: vec![0.0; capacity * layout.global],
-            next_global: vec![0.0; capacity * layout.global],
-            actions: vec![0.0; capacity * action_len],
-            rewards: vec![0.0; capacity],
-            terminated: vec![false; capacity],
-            frame_ids: vec![0; capacity * 2 * n],
+            global: Vec::new(),
+            next_global: Vec::new(),
+            actions: Vec::new(),
+            rewards: Vec::new(),
+            terminated: Vec::new(),
+            frame_ids: Vec::new(),
             frame_capacity,
             frames: match precision {
-                FramePrecision::F32 => FrameStore::F32(vec![0.0; frame_values]),
-                FramePrecision::F16 => FrameStore::F16(vec![0; frame_values]),
+                FramePrecision::F32 => FrameStore::F32(Vec::new()),
+                FramePrecision::F16 => FrameStore::F16(Vec::new()),
             },
             next_frame_id: 0,
             streams: HashMap::new(),
@@ -174,7 +175,9 @@ impl ReplayBuffer {
         let s = self.frame_slot(id) * l;
         match &self.frames {
             FrameStore::F32(v) => v[s..s + l] == *values,
-            FrameStore::F16(v) => v[s..s + l].iter().zip(values).all(|(&h, &x)| h == f16::from_f32(x).to_bits()),
+            FrameStore::F16(v) => {
+                v[s..s + l].iter().zip(values).all(|(&h, &x)| h == f16::from_f32(x).to_bits())
+            }
         }
     }
 
@@ -183,8 +186,16 @@ impl ReplayBuffer {
         let l = self.layout.frame_len;
         let s = self.frame_slot(id) * l;
         match &mut self.frames {
-            FrameStore::F32(v) => v[s..s + l].copy_from_slice(values),
+            FrameStore::F32(v) => {
+                if v.len() < s + l {
+                    v.resize(s + l, 0.0);
+                }
+                v[s..s + l].copy_from_slice(values)
+            }
             FrameStore::F16(v) => {
+                if v.len() < s + l {
+                    v.resize(s + l, 0);
+                }
                 for (h, &x) in v[s..s + l].iter_mut().zip(values) {
                     *h = f16::from_f32(x).to_bits();
                 }
@@ -219,7 +230,9 @@ impl ReplayBuffer {
                 .copied()
                 .filter(|&id| self.frame_alive(id) && self.frame_equals(id, values))
                 .or_else(|| {
-                    (f > 0).then(|| out[f - 1]).filter(|&id| self.frame_alive(id) && self.frame_equals(id, values))
+                    (f > 0)
+                        .then(|| out[f - 1])
+                        .filter(|&id| self.frame_alive(id) && self.frame_equals(id, values))
                 });
             out[f] = match reuse {
                 Some(id) => id,
@@ -242,6 +255,14 @@ impl ReplayBuffer {
         let (g, a, n, i) = (self.layout.global, self.action_len, self.layout.frames, self.head);
         debug_assert_eq!(obs.len(), self.layout.observation_len());
         debug_assert_eq!(next_obs.len(), self.layout.observation_len());
+        if self.rewards.len() == i {
+            self.global.resize((i + 1) * g, 0.0);
+            self.next_global.resize((i + 1) * g, 0.0);
+            self.actions.resize((i + 1) * a, 0.0);
+            self.rewards.push(0.0);
+            self.terminated.push(false);
+            self.frame_ids.resize((i + 1) * 2 * n, 0);
+        }
         self.global[i * g..(i + 1) * g].copy_from_slice(&obs[..g]);
         self.next_global[i * g..(i + 1) * g].copy_from_slice(&next_obs[..g]);
         self.actions[i * a..(i + 1) * a].copy_from_slice(action);
@@ -476,7 +497,7 @@ mod tests {
             let next = distinct(t as f32 + 0.5);
             buffer.push(t, &obs, &[t as f32], 0.0, &next, true);
         }
-        assert!(buffer.len() < 16 && buffer.len() > 0, "{} live", buffer.len());
+        assert!(buffer.len() < 16 && !buffer.is_empty(), "{} live", buffer.len());
         let mut batch = Batch::default();
         buffer.sample(100, &mut Pcg64Mcg::seed_from_u64(2), &mut batch);
         let o = LAYOUT.observation_len();

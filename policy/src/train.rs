@@ -111,7 +111,13 @@ impl OffPolicyTrainer {
             (0..n * a).map(|_| st.rng.random_range(-1.0f32..1.0)).collect()
         } else {
             let policy = self.learner.policy();
-            policy.act_cached(&mut self.cache, &self.obs, &self.episode_start, ActMode::Stochastic, &mut st.rng)
+            policy.act_cached(
+                &mut self.cache,
+                &self.obs,
+                &self.episode_start,
+                ActMode::Stochastic,
+                &mut st.rng,
+            )
         };
         env.step_normalised(&actions)?;
         let (next, fin) = (env.observations(), env.final_observations());

@@ -101,7 +101,12 @@ pub struct LearnerBench {
 }
 
 /// Real observations for the timing: random-action rollouts of the Random scenario.
-fn fill_replay(sim: &SimConfig, cfg: &OffPolicyConfig, transitions: usize, seed: u64) -> Result<ReplayBuffer> {
+fn fill_replay(
+    sim: &SimConfig,
+    cfg: &OffPolicyConfig,
+    transitions: usize,
+    seed: u64,
+) -> Result<ReplayBuffer> {
     let model = legnav_sim::SimModel::new(sim.clone())?;
     let settings = model.settings_for(&["random"], 9.0)?;
     let envs = 64;
@@ -117,7 +122,14 @@ fn fill_replay(sim: &SimConfig, cfg: &OffPolicyConfig, transitions: usize, seed:
         for i in 0..envs {
             let ended = venv.terminated()[i] || venv.truncated()[i];
             let src = if ended { venv.final_observations() } else { venv.observations() };
-            buffer.push(i as u64, &obs[i * o..(i + 1) * o], &actions[2 * i..2 * i + 2], venv.rewards()[i], &src[i * o..(i + 1) * o], venv.terminated()[i]);
+            buffer.push(
+                i as u64,
+                &obs[i * o..(i + 1) * o],
+                &actions[2 * i..2 * i + 2],
+                venv.rewards()[i],
+                &src[i * o..(i + 1) * o],
+                venv.terminated()[i],
+            );
         }
         obs.copy_from_slice(venv.observations());
     }
@@ -155,7 +167,8 @@ pub fn bench(
     let obs_len = sim.observation_len();
     for &algo in algos {
         for &b in batches {
-            let cfg = OffPolicyConfig { batch_size: b, ..learner_config(model, algo, sim, ScanPadding::Zero) };
+            let cfg =
+                OffPolicyConfig { batch_size: b, ..learner_config(model, algo, sim, ScanPadding::Zero) };
             let buffer = fill_replay(sim, &cfg, 4096, 1)?;
             let mut learner = OffPolicy::new(cfg, obs_len, 2, 1).map_err(anyhow::Error::msg)?;
             let mut rng = Pcg64Mcg::seed_from_u64(2);
@@ -168,7 +181,13 @@ pub fn bench(
                 }
                 Ok(())
             })?;
-            results.push(LearnerResult::Update { algo: algo.name(), model: model_name, batch: b, grad_steps_per_s: rate, timed: n });
+            results.push(LearnerResult::Update {
+                algo: algo.name(),
+                model: model_name,
+                batch: b,
+                grad_steps_per_s: rate,
+                timed: n,
+            });
         }
     }
     if !act_batches.is_empty() {
@@ -202,7 +221,12 @@ pub fn bench(
                     }
                     Ok(())
                 })?;
-                results.push(LearnerResult::Act { act_batch: rows, token_cache: use_cache, obs_per_s: rate * rows as f64, timed: n });
+                results.push(LearnerResult::Act {
+                    act_batch: rows,
+                    token_cache: use_cache,
+                    obs_per_s: rate * rows as f64,
+                    timed: n,
+                });
             }
         }
     }

@@ -77,7 +77,8 @@ struct ProgressLine<'a> {
 fn load_preset(opts: &TrainOptions) -> Result<TrainPreset> {
     let mut preset = match (&opts.config, &opts.preset) {
         (Some(path), _) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            let text =
+                std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
             TrainPreset::from_toml(&text, &path.display().to_string())?
         }
         (None, Some(name)) => TrainPreset::builtin(name)?,
@@ -119,7 +120,10 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
             let preset = load_preset(opts)?;
             let dir = opts.run_dir.clone().unwrap_or_else(|| default_run_dir(&preset));
             if dir.join("checkpoint").exists() {
-                bail!("{} already holds a run; continue it with --resume {0}, or pick another --run-dir", dir.display());
+                bail!(
+                    "{} already holds a run; continue it with --resume {0}, or pick another --run-dir",
+                    dir.display()
+                );
             }
             let sim = SimConfig::profile(&preset.sim.profile)?;
             let learner = OffPolicy::new(preset.learner.clone(), sim.observation_len(), 2, preset.seed)
@@ -213,7 +217,8 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
 
 fn save(trainer: &OffPolicyTrainer, run_dir: &Path, profile: Option<&str>) -> Result<()> {
     trainer.save(&run_dir.join("checkpoint"), profile)?;
-    let bytes = trainer.learner.policy_bytes(trainer.learner.updates(), profile).map_err(anyhow::Error::msg)?;
+    let bytes =
+        trainer.learner.policy_bytes(trainer.learner.updates(), profile).map_err(anyhow::Error::msg)?;
     legnav_policy::checkpoint::write_atomically(&run_dir.join("policy.safetensors"), &bytes)?;
     info!(updates = trainer.learner.updates(), "checkpoint written");
     Ok(())
