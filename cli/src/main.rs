@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use legnav::commands::{bench, learner, render, scan, scenarios, step, train};
+use legnav::commands::{bench, learner, render, scan, scenarios, service, step, train};
 use legnav::profile::{ConfigArgs, ScenarioArgs};
 
 // burn's CPU backend allocates and frees large tensors on every operation; glibc hands them
@@ -93,13 +93,13 @@ enum Command {
         #[command(subcommand)]
         what: ScenariosCommand,
     },
-    /// Train a policy. `--single-process` runs the learner loop in this process (the reference
-    /// the distributed service is checked against).
+    /// Train a policy: the learner (orchestrator embedded) and N actors as local processes over
+    /// gRPC, or `--single-process` for the reference loop in this process.
     Train {
-        /// Run actors and learner in this process (required until the service lands).
+        /// Run everything in this process (the reference the service is checked against).
         #[arg(long)]
         single_process: bool,
-        /// A built-in preset: sac-quick, tqc-quick.
+        /// A built-in preset: smoke, sac-quick, tqc-quick.
         #[arg(long, conflicts_with = "config")]
         preset: Option<String>,
         /// A preset file (TOML; see `policy/presets/`).
@@ -116,9 +116,72 @@ enum Command {
         steps: Option<usize>,
         #[arg(long)]
         seed: Option<u64>,
-        /// Override the preset's number of environments.
+        /// Single-process: override the number of environments.
         #[arg(long)]
         envs: Option<usize>,
+        /// Service: number of actor processes.
+        #[arg(long)]
+        actors: Option<usize>,
+        /// Service: environments per actor.
+        #[arg(long)]
+        envs_per_actor: Option<usize>,
+        /// Service data plane: `grpc` (works everywhere); `shm` (iceoryx2) is not built yet.
+        #[arg(long, default_value = "grpc")]
+        transport: String,
+        /// Shared secret actors must present.
+        #[arg(long, env = "LEGNAV_TOKEN")]
+        token: Option<String>,
+    },
+    /// The learner role (with the orchestrator embedded), for clusters and `legnav train`.
+    Learner {
+        #[arg(long, conflicts_with = "config")]
+        preset: Option<String>,
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+        #[arg(long, value_name = "DIR")]
+        run_dir: PathBuf,
+        /// Address to serve gRPC on (port 0 picks one; the bound address goes to DIR/learner.addr).
+        #[arg(long, default_value = "127.0.0.1:50051")]
+        listen: String,
+        /// Continue from DIR/checkpoint.
+        #[arg(long)]
+        resume: bool,
+        #[arg(long, env = "LEGNAV_TOKEN")]
+        token: Option<String>,
+    },
+    /// The actor role: steps B environments and streams trajectories to the learner.
+    Actor {
+        /// The learner's gRPC address, e.g. http://127.0.0.1:50051.
+        #[arg(long)]
+        learner: String,
+        /// The orchestrator's address if it runs apart from the learner.
+        #[arg(long)]
+        orchestrator: Option<String>,
+        #[arg(long)]
+        id: Option<u32>,
+        #[arg(long, default_value = "actor")]
+        name: String,
+        #[arg(long, default_value_t = 16)]
+        envs: usize,
+        #[arg(long, default_value_t = 16)]
+        chunk_steps: usize,
+        #[arg(long, default_value = "paper")]
+        profile: String,
+        #[arg(long, env = "LEGNAV_TOKEN", default_value = "")]
+        token: String,
+        /// Stop after this many env steps (0: until the learner goes away).
+        #[arg(long, default_value_t = 0)]
+        max_steps: u64,
+        /// Give up after the learner has been unreachable this many seconds.
+        #[arg(long, default_value_t = 60)]
+        connect_timeout: u64,
+    },
+    /// A live view of a running training.
+    Status {
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        addr: String,
+        #[arg(long)]
+        json: bool,
     },
     /// Networks.
     Model {
@@ -306,15 +369,118 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
-        Command::Train { single_process, preset, config, run_dir, resume, steps, seed, envs } => {
-            if !single_process {
-                anyhow::bail!(
-                    "the distributed service (learner + actors + orchestrator) is not built yet; \
-                     run `legnav train --single-process` for now"
-                );
+        Command::Train {
+            single_process,
+            preset,
+            config,
+            run_dir,
+            resume,
+            steps,
+            seed,
+            envs,
+            actors,
+            envs_per_actor,
+            transport,
+            token,
+        } => {
+            if single_process {
+                return train::run(&train::TrainOptions {
+                    preset,
+                    config,
+                    run_dir,
+                    resume,
+                    steps,
+                    seed,
+                    envs,
+                });
             }
-            train::run(&train::TrainOptions { preset, config, run_dir, resume, steps, seed, envs })
+            match transport.as_str() {
+                "grpc" => {}
+                "shm" => anyhow::bail!(
+                    "--transport shm (iceoryx2) is not built yet; use --transport grpc, which also works on one host"
+                ),
+                other => anyhow::bail!("unknown --transport {other:?} (grpc or shm)"),
+            }
+            let (mut p, run_dir, resume) = match &resume {
+                Some(dir) => {
+                    let path = dir.join("config.toml");
+                    let text = std::fs::read_to_string(&path).with_context(|| {
+                        format!("{} is not a run directory (no config.toml)", dir.display())
+                    })?;
+                    (
+                        legnav_policy::preset::TrainPreset::from_toml(&text, &path.display().to_string())?,
+                        dir.clone(),
+                        true,
+                    )
+                }
+                None => {
+                    let p = service::load_preset(preset.as_deref(), config.as_deref())?;
+                    let dir = run_dir.unwrap_or_else(|| {
+                        let secs = std::time::SystemTime::now()
+                            .duration_since(std::time::UNIX_EPOCH)
+                            .map_or(0, |d| d.as_secs());
+                        PathBuf::from("runs").join(format!("{}-{secs}", p.name))
+                    });
+                    (p, dir, false)
+                }
+            };
+            if let Some(n) = actors {
+                p.service.actors = n;
+            }
+            if let Some(b) = envs_per_actor {
+                p.service.envs_per_actor = b;
+            }
+            if let Some(s) = steps {
+                p.service.total_env_steps = s as u64;
+            }
+            if let Some(s) = seed {
+                p.seed = s;
+            }
+            p.validate().map_err(anyhow::Error::msg)?;
+            service::run_train(service::TrainServiceOptions { preset: p, run_dir, resume, token })
         }
+        Command::Learner { preset, config, run_dir, listen, resume, token } => {
+            let preset = if resume && config.is_none() && preset.is_none() {
+                let path = run_dir.join("config.toml");
+                let text =
+                    std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+                legnav_policy::preset::TrainPreset::from_toml(&text, &path.display().to_string())?
+            } else {
+                service::load_preset(preset.as_deref(), config.as_deref())?
+            };
+            service::run_learner(service::LearnerOptions { preset, run_dir, listen, resume, token })
+        }
+        Command::Actor {
+            learner,
+            orchestrator,
+            id,
+            name,
+            envs,
+            chunk_steps,
+            profile,
+            token,
+            max_steps,
+            connect_timeout,
+        } => {
+            if envs == 0 || chunk_steps == 0 {
+                anyhow::bail!("--envs and --chunk-steps must be at least 1");
+            }
+            let steps = legnav_actor::run(&legnav_actor::ActorConfig {
+                learner,
+                orchestrator,
+                name,
+                requested_id: id,
+                envs,
+                chunk_steps,
+                profile,
+                token,
+                connect_timeout: std::time::Duration::from_secs(connect_timeout),
+                max_env_steps: max_steps,
+            })?;
+            tracing::info!(env_steps = steps, "actor done");
+            Ok(())
+        }
+        Command::Status { addr, json } => service::status(&addr, json),
         Command::Model { what: ModelCommand::Summary { model, algo, config, json } } => {
             let s = learner::summary(model, algo, &config.load()?)?;
             if json {

@@ -1,1 +1,289 @@
-//! Not built yet: see ARCHITECTURE.md for the role this crate will own (issue 5).
+//! The learner: the only trainable copy of the model. gRPC handlers validate incoming chunks
+//! and hand them to one learner thread, which inserts them into replay, takes the gradient
+//! steps the samples-per-insert limiter allows, publishes weights every K updates with a
+//! monotone version, and checkpoints every M updates and on shutdown.
+//!
+//! The limiter works in gradient steps: with ρ = `updates_per_transition` and I the
+//! transitions inserted after the warm-up, the learner owes `ρ·I − U` updates. It updates
+//! while it owes at least `1 − tolerance`, and a chunk is only accepted while it owes less
+//! than `1 + tolerance`: an actor whose chunk waits for its ack is being slowed down. With
+//! tolerance 0 actors and learner move in lock-step.
+
+pub mod limiter;
+pub mod service;
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use legnav_policy::checkpoint::CheckpointError;
+use legnav_policy::offpolicy::OffPolicy;
+use legnav_policy::replay::{Batch, ReplayBuffer};
+use legnav_proto::chunk::DecodedChunk;
+use legnav_proto::v1 as pb;
+use rand::SeedableRng;
+use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
+
+pub use limiter::RateLimiter;
+
+#[derive(Clone, Debug)]
+pub struct LearnerSettings {
+    pub run_dir: PathBuf,
+    pub profile: String,
+    pub tolerance_updates: f64,
+    pub publish_every_updates: u64,
+    pub checkpoint_every_updates: u64,
+    pub max_policy_lag: u64,
+    pub replay_capacity: usize,
+    pub seed: u64,
+    pub token: Option<String>,
+}
+
+/// Counters shared by the learner thread and the gRPC handlers.
+#[derive(Debug, Default)]
+pub struct Shared {
+    pub limiter: RateLimiter,
+    pub weights: Option<Arc<pb::Weights>>,
+    pub weights_version: u64,
+    pub replay_size: u64,
+    pub rejected: BTreeMap<String, u64>,
+    pub grad_steps_per_s: f64,
+    pub stopped: bool,
+}
+
+impl Shared {
+    pub fn reject(&mut self, reason: &str) {
+        *self.rejected.entry(reason.to_string()).or_default() += 1;
+    }
+}
+
+pub enum Command {
+    Chunk(Box<DecodedChunk>, tokio::sync::oneshot::Sender<()>),
+    Shutdown(tokio::sync::oneshot::Sender<Result<(), String>>),
+}
+
+/// What a learner checkpoint carries besides the networks.
+#[derive(Serialize, Deserialize)]
+pub struct LearnerState {
+    pub buffer: ReplayBuffer,
+    pub rng: Pcg64Mcg,
+    pub limiter: RateLimiter,
+    pub weights_version: u64,
+    /// The orchestrator's state (opaque JSON), so a restarted run keeps its curriculum.
+    pub run_state: String,
+}
+
+/// Where a run keeps its learner checkpoint.
+pub fn checkpoint_dir(run_dir: &std::path::Path) -> PathBuf {
+    run_dir.join("checkpoint")
+}
+
+pub struct LearnerCore {
+    pub learner: OffPolicy,
+    pub state: LearnerState,
+    settings: LearnerSettings,
+    shared: Arc<Mutex<Shared>>,
+    run_state: Arc<dyn Fn() -> String + Send + Sync>,
+    batch: Batch,
+}
+
+fn locked(shared: &Mutex<Shared>) -> std::sync::MutexGuard<'_, Shared> {
+    // A panic elsewhere while holding the lock leaves plain counters behind; keep going.
+    shared.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+impl LearnerCore {
+    pub fn new(
+        learner: OffPolicy,
+        settings: LearnerSettings,
+        shared: Arc<Mutex<Shared>>,
+        run_state: Arc<dyn Fn() -> String + Send + Sync>,
+    ) -> Self {
+        let cfg = learner.config().clone();
+        let buffer =
+            cfg.replay_buffer(learner.observation_len(), learner.action_len(), settings.replay_capacity);
+        let limiter = RateLimiter::new(
+            cfg.updates_per_transition,
+            settings.tolerance_updates,
+            cfg.learning_starts as u64,
+        );
+        let state = LearnerState {
+            buffer,
+            rng: Pcg64Mcg::seed_from_u64(settings.seed),
+            limiter,
+            weights_version: 0,
+            run_state: String::new(),
+        };
+        locked(&shared).limiter = state.limiter.clone();
+        Self { learner, state, settings, shared, run_state, batch: Batch::default() }
+    }
+
+    /// Continues from `run_dir/checkpoint`; returns the orchestrator state it saved.
+    pub fn resume(
+        settings: LearnerSettings,
+        shared: Arc<Mutex<Shared>>,
+        run_state: Arc<dyn Fn() -> String + Send + Sync>,
+    ) -> Result<(Self, String), CheckpointError> {
+        let (learner, mut state): (OffPolicy, LearnerState) =
+            OffPolicy::load_trainer(&checkpoint_dir(&settings.run_dir))?;
+        // The limiter's slack is a setting, not state.
+        state.limiter.tolerance = settings.tolerance_updates;
+        let saved = std::mem::take(&mut state.run_state);
+        let mut core = Self { learner, state, settings, shared, run_state, batch: Batch::default() };
+        core.publish();
+        {
+            let mut s = locked(&core.shared);
+            s.limiter = core.state.limiter.clone();
+            s.replay_size = core.state.buffer.len() as u64;
+        }
+        tracing::info!(
+            updates = core.learner.updates(),
+            weights_version = core.state.weights_version,
+            "learner resumed"
+        );
+        Ok((core, saved))
+    }
+
+    fn insert(&mut self, chunk: &DecodedChunk) {
+        let stream_base = u64::from(chunk.actor_id) << 32;
+        chunk.for_each(|t| {
+            self.state.buffer.push(
+                stream_base | u64::from(t.env_id),
+                t.obs,
+                t.action,
+                t.reward,
+                t.next_obs,
+                t.terminated,
+            );
+        });
+        self.state.limiter.inserted(chunk.transitions() as u64);
+        let mut s = locked(&self.shared);
+        s.limiter = self.state.limiter.clone();
+        s.replay_size = self.state.buffer.len() as u64;
+    }
+
+    fn publish(&mut self) {
+        if self.state.weights_version == 0 || self.learner.updates() > 0 {
+            self.state.weights_version += 1;
+        }
+        let version = self.state.weights_version;
+        match self.learner.policy_bytes(version, Some(&self.settings.profile)) {
+            Ok(bytes) => {
+                let cfg = self.learner.config();
+                let weights = pb::Weights {
+                    version,
+                    algo: match cfg.critic {
+                        legnav_policy::offpolicy::CriticKind::Twin => "sac".into(),
+                        legnav_policy::offpolicy::CriticKind::Quantile { .. } => "tqc".into(),
+                    },
+                    model: cfg.encoder.name().into(),
+                    crc32: crc32fast::hash(&bytes),
+                    policy: bytes.into(),
+                };
+                let mut s = locked(&self.shared);
+                s.weights = Some(Arc::new(weights));
+                s.weights_version = version;
+            }
+            Err(e) => tracing::error!(error = %e, "could not serialise the weights"),
+        }
+    }
+
+    pub fn checkpoint(&mut self) -> Result<(), CheckpointError> {
+        self.state.run_state = (self.run_state)();
+        let dir = checkpoint_dir(&self.settings.run_dir);
+        self.learner.save_trainer(
+            &dir,
+            &self.state,
+            self.state.weights_version,
+            Some(&self.settings.profile),
+        )?;
+        if let Some(w) = &locked(&self.shared).weights {
+            legnav_policy::checkpoint::write_atomically(
+                &self.settings.run_dir.join("policy.safetensors"),
+                &w.policy,
+            )?;
+        }
+        tracing::info!(updates = self.learner.updates(), dir = %dir.display(), "checkpoint written");
+        Ok(())
+    }
+
+    fn update(&mut self) {
+        let cfg = self.learner.config();
+        let b = cfg.batch_size;
+        self.state.buffer.sample(b, &mut self.state.rng, &mut self.batch);
+        let losses = self.learner.update(&self.batch);
+        self.state.limiter.updated();
+        let u = self.learner.updates();
+        if u == 1 || u.is_multiple_of(self.settings.publish_every_updates) {
+            self.publish();
+        }
+        if u.is_multiple_of(self.settings.checkpoint_every_updates)
+            && let Err(e) = self.checkpoint()
+        {
+            tracing::error!(error = %e, "checkpoint failed; training continues");
+        }
+        if u.is_multiple_of(100) {
+            tracing::info!(
+                updates = u,
+                critic = losses.critic,
+                actor = losses.actor,
+                alpha = losses.alpha,
+                "learner"
+            );
+        }
+        locked(&self.shared).limiter = self.state.limiter.clone();
+    }
+
+    /// The learner thread's loop: runs until a shutdown command (or every sender is gone).
+    pub fn run(mut self, commands: Receiver<Command>) {
+        let mut window = (Instant::now(), self.learner.updates());
+        loop {
+            let command = if self.state.limiter.may_update() && !self.state.buffer.is_empty() {
+                match commands.try_recv() {
+                    Ok(c) => Some(c),
+                    Err(std::sync::mpsc::TryRecvError::Empty) => None,
+                    Err(std::sync::mpsc::TryRecvError::Disconnected) => break,
+                }
+            } else {
+                match commands.recv_timeout(Duration::from_millis(20)) {
+                    Ok(c) => Some(c),
+                    Err(RecvTimeoutError::Timeout) => None,
+                    Err(RecvTimeoutError::Disconnected) => break,
+                }
+            };
+            match command {
+                Some(Command::Chunk(chunk, ack)) => {
+                    self.insert(&chunk);
+                    let _ = ack.send(());
+                }
+                Some(Command::Shutdown(reply)) => {
+                    let result = self.checkpoint().map_err(|e| e.to_string());
+                    locked(&self.shared).stopped = true;
+                    let _ = reply.send(result);
+                    return;
+                }
+                None if self.state.limiter.may_update() && !self.state.buffer.is_empty() => self.update(),
+                None => {}
+            }
+            if window.0.elapsed() > Duration::from_secs(2) {
+                let rate = (self.learner.updates() - window.1) as f64 / window.0.elapsed().as_secs_f64();
+                locked(&self.shared).grad_steps_per_s = rate;
+                window = (Instant::now(), self.learner.updates());
+            }
+        }
+        if let Err(e) = self.checkpoint() {
+            tracing::error!(error = %e, "final checkpoint failed");
+        }
+        locked(&self.shared).stopped = true;
+    }
+}
+
+/// Starts the learner thread; returns the command channel.
+pub fn spawn(core: LearnerCore) -> std::io::Result<(SyncSender<Command>, std::thread::JoinHandle<()>)> {
+    let (tx, rx) = std::sync::mpsc::sync_channel(4);
+    let handle = std::thread::Builder::new().name("learner".into()).spawn(move || core.run(rx))?;
+    Ok((tx, handle))
+}

@@ -1,1 +1,336 @@
-//! Not built yet: see ARCHITECTURE.md for the role this crate will own (issue 5).
+//! The control plane of a run: the curriculum, the actor registry with heartbeats, and the run
+//! status. In local and smoke mode it is served from the learner's process; the gRPC service
+//! is the same either way.
+
+pub mod curriculum;
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use legnav_proto::v1 as pb;
+use legnav_proto::v1::orchestrator_server::Orchestrator as OrchestratorRpc;
+use tonic::{Request, Response, Status};
+
+pub use curriculum::{Curriculum, CurriculumConfig};
+
+/// How long an actor may stay silent before it counts as dead.
+pub const LIVENESS_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// What the learner contributes to the run status.
+#[derive(Clone, Debug, Default)]
+pub struct LearnerSnapshot {
+    pub updates: u64,
+    pub inserted: u64,
+    pub replay_size: u64,
+    pub weights_version: u64,
+    pub grad_steps_per_s: f64,
+    pub samples_per_insert: f64,
+    pub rejected: u64,
+    pub rejected_by_reason: BTreeMap<String, u64>,
+}
+
+struct ActorEntry {
+    name: String,
+    last_seen: Instant,
+    env_steps: u64,
+    weights_version: u64,
+    env_steps_per_s: f64,
+}
+
+#[derive(Clone, Copy, Debug, Default, serde::Serialize, serde::Deserialize)]
+struct OutcomeWindow {
+    episodes: u64,
+    counts: [u64; 6],
+}
+
+/// Registry, curriculum and counters, behind one lock.
+pub struct Orchestrator {
+    run_id: String,
+    run_seed: u64,
+    token: Option<String>,
+    pub curriculum: Curriculum,
+    actors: BTreeMap<u32, ActorEntry>,
+    next_actor_id: u32,
+    recent: OutcomeWindow,
+    recent_limit: u64,
+    rejected: BTreeMap<String, u64>,
+}
+
+impl Orchestrator {
+    pub fn new(run_id: String, run_seed: u64, token: Option<String>, curriculum: Curriculum) -> Self {
+        Self {
+            run_id,
+            run_seed,
+            token,
+            curriculum,
+            actors: BTreeMap::new(),
+            next_actor_id: 0,
+            recent: OutcomeWindow::default(),
+            recent_limit: 500,
+            rejected: BTreeMap::new(),
+        }
+    }
+
+    fn reject(&mut self, reason: &str) {
+        *self.rejected.entry(reason.to_string()).or_default() += 1;
+    }
+
+    fn check_token(&mut self, token: &str) -> Result<(), Status> {
+        match &self.token {
+            Some(t) if t != token => {
+                self.reject("auth");
+                tracing::warn!("rejected a registration with a wrong token");
+                Err(Status::unauthenticated("wrong or missing run token"))
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// Registers an actor (a restarted one may ask for its old id back).
+    pub fn register(&mut self, req: &pb::RegisterRequest) -> Result<pb::RegisterReply, Status> {
+        if req.protocol_version != legnav_proto::PROTOCOL_VERSION {
+            self.reject("version");
+            return Err(Status::failed_precondition(format!(
+                "protocol version {} (this orchestrator speaks {})",
+                req.protocol_version,
+                legnav_proto::PROTOCOL_VERSION
+            )));
+        }
+        self.check_token(&req.token)?;
+        let id = if req.requested_id >= 0 && req.requested_id <= i64::from(u32::MAX) {
+            req.requested_id as u32
+        } else {
+            while self.actors.contains_key(&self.next_actor_id) {
+                self.next_actor_id += 1;
+            }
+            self.next_actor_id
+        };
+        self.next_actor_id = self.next_actor_id.max(id + 1);
+        let entry = ActorEntry {
+            name: req.name.clone(),
+            last_seen: Instant::now(),
+            env_steps: 0,
+            weights_version: 0,
+            env_steps_per_s: 0.0,
+        };
+        let previous = self.actors.insert(id, entry);
+        tracing::info!(actor = id, name = %req.name, rejoined = previous.is_some(), "actor registered");
+        Ok(pb::RegisterReply {
+            actor_id: id,
+            run_seed: self.run_seed,
+            curriculum: Some(self.curriculum.to_proto()),
+        })
+    }
+
+    fn known(&mut self, actor_id: u32) -> Result<&mut ActorEntry, Status> {
+        if !self.actors.contains_key(&actor_id) {
+            self.reject("unknown_actor");
+            tracing::warn!(actor = actor_id, "message from an actor that never registered");
+            return Err(Status::permission_denied(format!("actor {actor_id} is not registered")));
+        }
+        self.actors.get_mut(&actor_id).ok_or_else(|| Status::internal("registry"))
+    }
+
+    pub fn heartbeat(&mut self, hb: &pb::Heartbeat) -> Result<pb::CurriculumState, Status> {
+        let a = self.known(hb.actor_id)?;
+        a.last_seen = Instant::now();
+        a.env_steps = hb.env_steps;
+        a.weights_version = hb.weights_version;
+        a.env_steps_per_s = hb.env_steps_per_s;
+        Ok(self.curriculum.to_proto())
+    }
+
+    pub fn report(&mut self, batch: &pb::EpisodeBatch) -> Result<pb::CurriculumState, Status> {
+        if batch.protocol_version != legnav_proto::PROTOCOL_VERSION {
+            self.reject("version");
+            return Err(Status::failed_precondition("protocol version"));
+        }
+        self.known(batch.actor_id)?.last_seen = Instant::now();
+        for e in &batch.episodes {
+            let outcome = pb::Outcome::try_from(e.outcome).unwrap_or(pb::Outcome::Unspecified);
+            if outcome == pb::Outcome::Unspecified || !e.episode_return.is_finite() {
+                self.reject("bad_episode");
+                continue;
+            }
+            if self.recent.episodes >= self.recent_limit {
+                self.recent = OutcomeWindow::default();
+            }
+            self.recent.episodes += 1;
+            self.recent.counts[outcome as usize - 1] += 1;
+            if self.curriculum.record(outcome == pb::Outcome::Goal) {
+                let c = &self.curriculum;
+                tracing::info!(
+                    version = c.version,
+                    rolling = c.rolling,
+                    goal_distance = c.goal_distance,
+                    scenarios = c.max_scenario + 1,
+                    "curriculum advanced"
+                );
+            }
+        }
+        Ok(self.curriculum.to_proto())
+    }
+
+    pub fn status(&self, learner: &LearnerSnapshot) -> pb::RunStatus {
+        let now = Instant::now();
+        let rate = |k: usize| {
+            if self.recent.episodes == 0 {
+                0.0
+            } else {
+                self.recent.counts[k] as f64 / self.recent.episodes as f64
+            }
+        };
+        let mut rejected = learner.rejected_by_reason.clone();
+        for (k, v) in &self.rejected {
+            *rejected.entry(k.clone()).or_default() += v;
+        }
+        pb::RunStatus {
+            run_id: self.run_id.clone(),
+            learner_updates: learner.updates,
+            transitions_inserted: learner.inserted,
+            replay_size: learner.replay_size,
+            weights_version: learner.weights_version,
+            env_steps_per_s: self
+                .actors
+                .values()
+                .filter(|a| now - a.last_seen < LIVENESS_TIMEOUT)
+                .map(|a| a.env_steps_per_s)
+                .sum(),
+            grad_steps_per_s: learner.grad_steps_per_s,
+            curriculum: Some(self.curriculum.to_proto()),
+            recent_outcomes: Some(pb::OutcomeRates {
+                episodes: self.recent.episodes,
+                goal: rate(0),
+                obstacle: rate(1),
+                wall: rate(2),
+                active_collision: rate(3),
+                passive_collision: rate(4),
+                timeout: rate(5),
+            }),
+            actors: self
+                .actors
+                .iter()
+                .map(|(&id, a)| pb::ActorStatus {
+                    actor_id: id,
+                    name: a.name.clone(),
+                    alive: now - a.last_seen < LIVENESS_TIMEOUT,
+                    seconds_since_heartbeat: (now - a.last_seen).as_secs_f64(),
+                    env_steps: a.env_steps,
+                    weights_version: a.weights_version,
+                    policy_lag: learner.weights_version.saturating_sub(a.weights_version),
+                    env_steps_per_s: a.env_steps_per_s,
+                })
+                .collect(),
+            rejected_messages: rejected.values().sum(),
+            rejected_by_reason: rejected.into_iter().collect(),
+            samples_per_insert: learner.samples_per_insert,
+            env_steps: self.actors.values().map(|a| a.env_steps).sum(),
+        }
+    }
+
+    pub fn is_registered(&self, actor_id: u32) -> bool {
+        self.actors.contains_key(&actor_id)
+    }
+
+    /// Serialisable curriculum for the learner's checkpoint.
+    pub fn curriculum_json(&self) -> String {
+        serde_json::to_string(&self.curriculum).unwrap_or_default()
+    }
+}
+
+/// The gRPC face of an [`Orchestrator`].
+#[derive(Clone)]
+pub struct OrchestratorService {
+    pub state: Arc<Mutex<Orchestrator>>,
+    pub learner: Arc<dyn Fn() -> LearnerSnapshot + Send + Sync>,
+}
+
+fn lock(state: &Mutex<Orchestrator>) -> Result<std::sync::MutexGuard<'_, Orchestrator>, Status> {
+    state.lock().map_err(|_| Status::internal("orchestrator state poisoned"))
+}
+
+#[tonic::async_trait]
+impl OrchestratorRpc for OrchestratorService {
+    async fn register(
+        &self,
+        req: Request<pb::RegisterRequest>,
+    ) -> Result<Response<pb::RegisterReply>, Status> {
+        lock(&self.state)?.register(req.get_ref()).map(Response::new)
+    }
+    async fn send_heartbeat(
+        &self,
+        req: Request<pb::Heartbeat>,
+    ) -> Result<Response<pb::CurriculumState>, Status> {
+        lock(&self.state)?.heartbeat(req.get_ref()).map(Response::new)
+    }
+    async fn report_episodes(
+        &self,
+        req: Request<pb::EpisodeBatch>,
+    ) -> Result<Response<pb::CurriculumState>, Status> {
+        lock(&self.state)?.report(req.get_ref()).map(Response::new)
+    }
+    async fn get_status(&self, _req: Request<pb::StatusRequest>) -> Result<Response<pb::RunStatus>, Status> {
+        let snapshot = (self.learner)();
+        Ok(Response::new(lock(&self.state)?.status(&snapshot)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn orch(token: Option<&str>) -> Orchestrator {
+        Orchestrator::new(
+            "run".into(),
+            7,
+            token.map(str::to_string),
+            Curriculum::new(CurriculumConfig::default()),
+        )
+    }
+
+    fn register(o: &mut Orchestrator, token: &str, id: i64) -> Result<pb::RegisterReply, Status> {
+        o.register(&pb::RegisterRequest {
+            protocol_version: 1,
+            name: "a".into(),
+            requested_id: id,
+            token: token.into(),
+        })
+    }
+
+    #[test]
+    fn registry_ids_tokens_and_unknown_actors() {
+        let mut o = orch(Some("s3cret"));
+        assert_eq!(register(&mut o, "s3cret", -1).unwrap().actor_id, 0);
+        assert_eq!(register(&mut o, "s3cret", -1).unwrap().actor_id, 1);
+        assert_eq!(register(&mut o, "s3cret", 0).unwrap().actor_id, 0, "a restarted actor keeps its id");
+        assert_eq!(register(&mut o, "wrong", -1).unwrap_err().code(), tonic::Code::Unauthenticated);
+        let hb = pb::Heartbeat { actor_id: 9, ..Default::default() };
+        assert_eq!(o.heartbeat(&hb).unwrap_err().code(), tonic::Code::PermissionDenied);
+        let s = o.status(&LearnerSnapshot::default());
+        assert_eq!(s.rejected_by_reason.get("auth"), Some(&1));
+        assert_eq!(s.rejected_by_reason.get("unknown_actor"), Some(&1));
+        assert_eq!(s.actors.len(), 2);
+    }
+
+    #[test]
+    fn episode_reports_drive_the_curriculum_and_rates() {
+        let mut o = orch(None);
+        register(&mut o, "", -1).unwrap();
+        o.curriculum.cfg.window_episodes = 10;
+        let episodes = (0..10)
+            .map(|k| pb::EpisodeReport {
+                outcome: if k < 7 { pb::Outcome::Goal as i32 } else { pb::Outcome::Timeout as i32 },
+                episode_return: 1.0,
+                ..Default::default()
+            })
+            .collect();
+        let c = o.report(&pb::EpisodeBatch { protocol_version: 1, actor_id: 0, episodes }).unwrap();
+        assert!((c.rolling_success - 0.07).abs() < 1e-12);
+        let s = o.status(&LearnerSnapshot { weights_version: 5, ..Default::default() });
+        let r = s.recent_outcomes.unwrap();
+        assert_eq!(r.episodes, 10);
+        assert!((r.goal - 0.7).abs() < 1e-12 && (r.timeout - 0.3).abs() < 1e-12);
+        assert_eq!(s.actors[0].policy_lag, 5);
+    }
+}

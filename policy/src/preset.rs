@@ -15,6 +15,61 @@ pub struct TrainPreset {
     pub sim: SimSection,
     pub run: RunSection,
     pub learner: OffPolicyConfig,
+    /// The distributed service (`legnav train` without `--single-process`).
+    #[serde(default)]
+    pub service: ServiceSection,
+    #[serde(default)]
+    pub curriculum: CurriculumSection,
+}
+
+/// How the learner, its rate limiter and the actors run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServiceSection {
+    pub actors: usize,
+    pub envs_per_actor: usize,
+    /// Steps per trajectory chunk.
+    pub chunk_steps: usize,
+    /// Samples-per-insert limiter: how many gradient steps the learner may run ahead of, or
+    /// fall behind, `learner.updates_per_transition × inserts`. 0 is strict lock-step.
+    pub tolerance_updates: f64,
+    pub publish_every_updates: u64,
+    pub checkpoint_every_updates: u64,
+    /// Chunks produced by weights older than this many versions are dropped.
+    pub max_policy_lag: u64,
+    /// Stop after this many env steps in total (0: run until stopped).
+    pub total_env_steps: u64,
+}
+
+impl Default for ServiceSection {
+    fn default() -> Self {
+        Self {
+            actors: 2,
+            envs_per_actor: 16,
+            chunk_steps: 16,
+            tolerance_updates: 4.0,
+            publish_every_updates: 20,
+            checkpoint_every_updates: 1000,
+            max_policy_lag: 50,
+            total_env_steps: 0,
+        }
+    }
+}
+
+/// The orchestrator's curriculum (`legnav-sim-code.md` §9).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CurriculumSection {
+    pub enabled: bool,
+    pub window_episodes: usize,
+    pub max_distance_step: f64,
+    pub ghost_follows_curriculum: bool,
+}
+
+impl Default for CurriculumSection {
+    fn default() -> Self {
+        Self { enabled: true, window_episodes: 200, max_distance_step: 0.2, ghost_follows_curriculum: false }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -39,9 +94,10 @@ pub struct RunSection {
     pub log_every_env_steps: usize,
 }
 
-const BUILTIN: [(&str, &str); 2] = [
+const BUILTIN: [(&str, &str); 3] = [
     ("sac-quick", include_str!("../presets/sac-quick.toml")),
     ("tqc-quick", include_str!("../presets/tqc-quick.toml")),
+    ("smoke", include_str!("../presets/smoke.toml")),
 ];
 
 #[derive(Debug, thiserror::Error)]
@@ -88,6 +144,20 @@ impl TrainPreset {
         }
         if self.run.log_every_env_steps == 0 || self.run.checkpoint_every_env_steps == 0 {
             return Err("run.log_every_env_steps and run.checkpoint_every_env_steps must be positive".into());
+        }
+        let s = &self.service;
+        if s.actors == 0 || s.envs_per_actor == 0 || s.chunk_steps == 0 {
+            return Err(
+                "service.actors, service.envs_per_actor and service.chunk_steps must be positive".into()
+            );
+        }
+        if !(s.tolerance_updates >= 0.0 && s.tolerance_updates.is_finite()) {
+            return Err(format!("service.tolerance_updates {} must be ≥ 0", s.tolerance_updates));
+        }
+        if s.publish_every_updates == 0 || s.checkpoint_every_updates == 0 {
+            return Err(
+                "service.publish_every_updates and service.checkpoint_every_updates must be positive".into(),
+            );
         }
         if self.run.replay_capacity == 0 {
             return Err("run.replay_capacity must be positive".into());

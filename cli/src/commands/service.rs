@@ -1,0 +1,473 @@
+//! The distributed service's roles: `legnav learner` (with the orchestrator embedded),
+//! `legnav actor`, `legnav status`, and the local supervisor behind `legnav train`.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use legnav_learner::service::LearnerService;
+use legnav_learner::{LearnerCore, LearnerSettings, Shared};
+use legnav_orchestrator::{Curriculum, CurriculumConfig, LearnerSnapshot, Orchestrator, OrchestratorService};
+use legnav_policy::offpolicy::OffPolicy;
+use legnav_policy::preset::TrainPreset;
+use legnav_proto::chunk::{Expect, Layout};
+use legnav_proto::v1 as pb;
+use legnav_sim::SimConfig;
+use tracing::info;
+
+/// File in the run directory holding the learner's bound address.
+pub const ADDR_FILE: &str = "learner.addr";
+
+pub struct LearnerOptions {
+    pub preset: TrainPreset,
+    pub run_dir: PathBuf,
+    pub listen: String,
+    pub resume: bool,
+    pub token: Option<String>,
+}
+
+pub fn load_preset(preset: Option<&str>, config: Option<&Path>) -> Result<TrainPreset> {
+    Ok(match (config, preset) {
+        (Some(path), _) => {
+            let text =
+                std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            TrainPreset::from_toml(&text, &path.display().to_string())?
+        }
+        (None, Some(name)) => TrainPreset::builtin(name)?,
+        (None, None) => TrainPreset::builtin("smoke")?,
+    })
+}
+
+fn curriculum_config(p: &TrainPreset) -> CurriculumConfig {
+    CurriculumConfig {
+        enabled: p.curriculum.enabled,
+        window_episodes: p.curriculum.window_episodes,
+        max_distance_step: p.curriculum.max_distance_step,
+        ghost_follows_curriculum: p.curriculum.ghost_follows_curriculum,
+        fixed_ghost_probability: f64::from(p.sim.ghost_probability),
+        fixed_goal_distance: f64::from(p.sim.max_goal_distance),
+        fixed_scenarios: p.sim.scenarios.clone(),
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// Runs the learner and the orchestrator until a shutdown request, Ctrl-C or SIGTERM (each
+/// writes a final checkpoint), or until the preset's env-step budget is spent.
+pub fn run_learner(opts: LearnerOptions) -> Result<()> {
+    let preset = opts.preset;
+    std::fs::create_dir_all(&opts.run_dir).with_context(|| format!("creating {}", opts.run_dir.display()))?;
+    let sim = SimConfig::profile(&preset.sim.profile)?;
+    std::fs::write(opts.run_dir.join("config.toml"), preset.to_toml())?;
+    std::fs::write(opts.run_dir.join("sim.toml"), sim.to_toml_string())?;
+    let run_id = opts.run_dir.file_name().map_or_else(|| "run".into(), |n| n.to_string_lossy().into_owned());
+    let orchestrator = Arc::new(Mutex::new(Orchestrator::new(
+        run_id,
+        preset.seed,
+        opts.token.clone(),
+        Curriculum::new(curriculum_config(&preset)),
+    )));
+    let shared = Arc::new(Mutex::new(Shared::default()));
+    let o = orchestrator.clone();
+    let run_state: Arc<dyn Fn() -> String + Send + Sync> = Arc::new(move || lock(&o).curriculum_json());
+    let settings = LearnerSettings {
+        run_dir: opts.run_dir.clone(),
+        profile: preset.sim.profile.clone(),
+        tolerance_updates: preset.service.tolerance_updates,
+        publish_every_updates: preset.service.publish_every_updates,
+        checkpoint_every_updates: preset.service.checkpoint_every_updates,
+        max_policy_lag: preset.service.max_policy_lag,
+        replay_capacity: preset.run.replay_capacity,
+        seed: preset.seed,
+        token: opts.token.clone(),
+    };
+    let has_checkpoint = legnav_learner::checkpoint_dir(&opts.run_dir).join("state.postcard").exists();
+    let core = if opts.resume && has_checkpoint {
+        let (core, saved) = LearnerCore::resume(settings, shared.clone(), run_state)
+            .with_context(|| format!("resuming the learner from {}", opts.run_dir.display()))?;
+        if let Ok(c) = serde_json::from_str::<Curriculum>(&saved) {
+            lock(&orchestrator).curriculum = c;
+        }
+        core
+    } else {
+        if has_checkpoint {
+            bail!("{} already holds a checkpoint; pass --resume to continue it", opts.run_dir.display());
+        }
+        let learner = OffPolicy::new(preset.learner.clone(), sim.observation_len(), 2, preset.seed)
+            .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
+        LearnerCore::new(learner, settings, shared.clone(), run_state)
+    };
+    let layout = core.learner.config().replay_layout(sim.observation_len());
+    let batch = core.learner.config().batch_size;
+    let expect = Expect {
+        layout: Layout {
+            observation_len: layout.observation_len(),
+            global_len: layout.global,
+            frame_len: layout.frame_len,
+        },
+        action_len: 2,
+        max_transitions: 1 << 16,
+    };
+    let (commands, learner_thread) = legnav_learner::spawn(core)?;
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let stopped = Arc::new(tokio::sync::Notify::new());
+    let o = orchestrator.clone();
+    let registered: Arc<dyn Fn(u32) -> bool + Send + Sync> = Arc::new(move |id| lock(&o).is_registered(id));
+    let learner_service = LearnerService {
+        shared: shared.clone(),
+        commands: commands.clone(),
+        expect,
+        max_policy_lag: preset.service.max_policy_lag,
+        is_registered: registered,
+        token: opts.token.clone(),
+        stopped: stopped.clone(),
+    };
+    let s = shared.clone();
+    let snapshot: Arc<dyn Fn() -> LearnerSnapshot + Send + Sync> = Arc::new(move || {
+        let s = lock(&s);
+        LearnerSnapshot {
+            updates: s.limiter.updates,
+            inserted: s.limiter.inserted,
+            replay_size: s.replay_size,
+            weights_version: s.weights_version,
+            grad_steps_per_s: s.grad_steps_per_s,
+            samples_per_insert: s.limiter.samples_per_insert(batch),
+            rejected: s.rejected.values().sum(),
+            rejected_by_reason: s.rejected.clone(),
+        }
+    });
+    let orchestrator_service = OrchestratorService { state: orchestrator.clone(), learner: snapshot.clone() };
+    let run_dir = opts.run_dir.clone();
+    let budget = preset.service.total_env_steps;
+    let stop_commands = commands.clone();
+    let result: Result<()> = rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(&opts.listen)
+            .await
+            .with_context(|| format!("binding the learner to {}", opts.listen))?;
+        let addr = listener.local_addr()?;
+        legnav_policy::checkpoint::write_atomically(&run_dir.join(ADDR_FILE), addr.to_string().as_bytes())?;
+        info!(%addr, run_dir = %run_dir.display(), "learner and orchestrator listening");
+        let max = legnav_proto::MAX_MESSAGE_BYTES;
+        let shutdown = {
+            let stopped = stopped.clone();
+            let commands = stop_commands;
+            let orchestrator = orchestrator.clone();
+            let snapshot = snapshot.clone();
+            async move {
+                let mut last = (Instant::now(), 0u64);
+                let mut tick = tokio::time::interval(Duration::from_secs(5));
+                let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+                let reason = loop {
+                    tokio::select! {
+                        _ = stopped.notified() => break None,
+                        _ = tokio::signal::ctrl_c() => break Some("interrupt"),
+                        Some(()) = async { match term.as_mut() { Some(t) => t.recv().await, None => std::future::pending().await } } => break Some("terminate"),
+                        _ = tick.tick() => {
+                            let l = snapshot();
+                            let status = lock(&orchestrator).status(&l);
+                            let c = status.curriculum.unwrap_or_default();
+                            let r = status.recent_outcomes.unwrap_or_default();
+                            let rate = (l.inserted - last.1) as f64 / last.0.elapsed().as_secs_f64();
+                            last = (Instant::now(), l.inserted);
+                            info!(
+                                env_steps = l.inserted,
+                                env_steps_per_s = format!("{rate:.0}"),
+                                updates = l.updates,
+                                grad_steps_per_s = format!("{:.2}", l.grad_steps_per_s),
+                                success = format!("{:.3}", r.goal),
+                                episodes = r.episodes,
+                                level = c.level,
+                                goal_distance = c.max_goal_distance,
+                                weights_version = l.weights_version,
+                                actors = status.actors.iter().filter(|a| a.alive).count(),
+                                "progress"
+                            );
+                            if budget > 0 && l.inserted >= budget {
+                                break Some("budget spent");
+                            }
+                        }
+                    }
+                };
+                if let Some(reason) = reason {
+                    info!(reason, "stopping: writing the final checkpoint");
+                    let (tx, rx) = tokio::sync::oneshot::channel();
+                    if commands.send(legnav_learner::Command::Shutdown(tx)).is_ok() {
+                        match rx.await {
+                            Ok(Ok(())) => {}
+                            Ok(Err(e)) => tracing::error!(error = %e, "final checkpoint failed"),
+                            Err(_) => tracing::error!("the learner thread ended without a final checkpoint"),
+                        }
+                    }
+                }
+            }
+        };
+        tonic::transport::Server::builder()
+            .http2_keepalive_interval(Some(Duration::from_secs(10)))
+            .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+            .add_service(
+                pb::learner_server::LearnerServer::new(learner_service)
+                    .max_decoding_message_size(max)
+                    .max_encoding_message_size(max),
+            )
+            .add_service(pb::orchestrator_server::OrchestratorServer::new(orchestrator_service))
+            .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), shutdown)
+            .await
+            .context("serving gRPC")?;
+        Ok(())
+    });
+    drop(commands);
+    let _ = learner_thread.join();
+    let _ = std::fs::remove_file(opts.run_dir.join(ADDR_FILE));
+    result
+}
+
+pub fn status(addr: &str, json: bool) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let s = rt.block_on(async {
+        let mut c = pb::orchestrator_client::OrchestratorClient::connect(addr.to_string())
+            .await
+            .with_context(|| format!("connecting to {addr}"))?;
+        anyhow::Ok(c.get_status(pb::StatusRequest {}).await?.into_inner())
+    })?;
+    if json {
+        println!("{}", serde_json::to_string(&status_json(&s))?);
+        return Ok(());
+    }
+    let c = s.curriculum.clone().unwrap_or_default();
+    let r = s.recent_outcomes.unwrap_or_default();
+    println!(
+        "run {}  env steps {}  updates {}  weights v{}",
+        s.run_id, s.transitions_inserted, s.learner_updates, s.weights_version
+    );
+    println!(
+        "env steps/s {:.0}  gradient steps/s {:.2}  samples/insert {:.2}  replay {}",
+        s.env_steps_per_s, s.grad_steps_per_s, s.samples_per_insert, s.replay_size
+    );
+    println!(
+        "curriculum v{}: level {} {:?}, goal ≤ {:.1} m, ghost {:.2}, rolling success {:.3} (highest {:.3})",
+        c.version,
+        c.level,
+        c.unlocked_scenarios,
+        c.max_goal_distance,
+        c.ghost_probability,
+        c.rolling_success,
+        c.highest_success
+    );
+    println!(
+        "last {} episodes: goal {:.3} obstacle {:.3} wall {:.3} active {:.3} passive {:.3} timeout {:.3}",
+        r.episodes, r.goal, r.obstacle, r.wall, r.active_collision, r.passive_collision, r.timeout
+    );
+    for a in &s.actors {
+        println!(
+            "actor {:>3} {:<20} {} {:>6.1}s ago  env steps {:>8}  weights v{} (lag {})  {:.0}/s",
+            a.actor_id,
+            a.name,
+            if a.alive { "alive" } else { "DEAD " },
+            a.seconds_since_heartbeat,
+            a.env_steps,
+            a.weights_version,
+            a.policy_lag,
+            a.env_steps_per_s
+        );
+    }
+    if s.rejected_messages > 0 {
+        println!("rejected messages: {} {:?}", s.rejected_messages, s.rejected_by_reason);
+    }
+    Ok(())
+}
+
+fn status_json(s: &pb::RunStatus) -> serde_json::Value {
+    let c = s.curriculum.clone().unwrap_or_default();
+    let r = s.recent_outcomes.unwrap_or_default();
+    serde_json::json!({
+        "run_id": s.run_id,
+        "env_steps": s.transitions_inserted,
+        "learner_updates": s.learner_updates,
+        "replay_size": s.replay_size,
+        "weights_version": s.weights_version,
+        "env_steps_per_s": s.env_steps_per_s,
+        "grad_steps_per_s": s.grad_steps_per_s,
+        "samples_per_insert": s.samples_per_insert,
+        "curriculum": {"version": c.version, "level": c.level, "unlocked": c.unlocked_scenarios,
+            "max_goal_distance": c.max_goal_distance, "ghost_probability": c.ghost_probability,
+            "rolling_success": c.rolling_success, "highest_success": c.highest_success},
+        "recent_outcomes": {"episodes": r.episodes, "goal": r.goal, "obstacle": r.obstacle, "wall": r.wall,
+            "active_collision": r.active_collision, "passive_collision": r.passive_collision, "timeout": r.timeout},
+        "actors": s.actors.iter().map(|a| serde_json::json!({"actor_id": a.actor_id, "name": a.name, "alive": a.alive,
+            "env_steps": a.env_steps, "weights_version": a.weights_version, "policy_lag": a.policy_lag})).collect::<Vec<_>>(),
+        "rejected_messages": s.rejected_messages,
+        "rejected_by_reason": s.rejected_by_reason,
+    })
+}
+
+pub struct TrainServiceOptions {
+    pub preset: TrainPreset,
+    pub run_dir: PathBuf,
+    pub resume: bool,
+    pub token: Option<String>,
+}
+
+fn exe() -> Result<PathBuf> {
+    std::env::current_exe().context("locating the legnav binary")
+}
+
+fn spawn_learner(o: &TrainServiceOptions, resume: bool) -> Result<Child> {
+    let _ = std::fs::remove_file(o.run_dir.join(ADDR_FILE));
+    let mut cmd = Command::new(exe()?);
+    cmd.arg("learner")
+        .arg("--config")
+        .arg(o.run_dir.join("config.toml"))
+        .arg("--run-dir")
+        .arg(&o.run_dir)
+        .arg("--listen")
+        .arg("127.0.0.1:0");
+    if resume {
+        cmd.arg("--resume");
+    }
+    if let Some(t) = &o.token {
+        cmd.arg("--token").arg(t);
+    }
+    cmd.stdin(Stdio::null()).spawn().context("starting the learner process")
+}
+
+fn wait_for_addr(run_dir: &Path, learner: &mut Child) -> Result<String> {
+    let start = Instant::now();
+    loop {
+        if let Ok(a) = std::fs::read_to_string(run_dir.join(ADDR_FILE)) {
+            return Ok(format!("http://{}", a.trim()));
+        }
+        if let Some(status) = learner.try_wait()? {
+            bail!("the learner exited during start-up ({status})");
+        }
+        if start.elapsed() > Duration::from_secs(120) {
+            bail!("the learner did not start listening within 120 s");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn spawn_actor(o: &TrainServiceOptions, addr: &str, id: usize) -> Result<Child> {
+    let s = &o.preset.service;
+    let mut cmd = Command::new(exe()?);
+    cmd.args(["actor", "--learner", addr, "--id", &id.to_string(), "--name", &format!("actor-{id}")])
+        .args(["--envs", &s.envs_per_actor.to_string(), "--chunk-steps", &s.chunk_steps.to_string()])
+        .args(["--profile", &o.preset.sim.profile]);
+    if let Some(t) = &o.token {
+        cmd.arg("--token").arg(t);
+    }
+    cmd.stdin(Stdio::null()).spawn().with_context(|| format!("starting actor {id}"))
+}
+
+struct Supervised {
+    child: Option<Child>,
+    restarts: u32,
+    next_start: Instant,
+}
+
+/// `legnav train`: the learner (orchestrator embedded) and N actors as child processes.
+/// Crashed actors restart with exponential backoff and rejoin with their id; a crashed
+/// learner restarts from its checkpoint and the actors reconnect by themselves. Ctrl-C or
+/// SIGTERM asks the learner for a final checkpoint, then stops everything.
+pub fn run_train(o: TrainServiceOptions) -> Result<()> {
+    std::fs::create_dir_all(&o.run_dir).with_context(|| format!("creating {}", o.run_dir.display()))?;
+    let has_checkpoint = legnav_learner::checkpoint_dir(&o.run_dir).join("state.postcard").exists();
+    if has_checkpoint && !o.resume {
+        bail!("{} already holds a run; continue it with --resume {0}", o.run_dir.display());
+    }
+    if !o.resume {
+        std::fs::write(o.run_dir.join("config.toml"), o.preset.to_toml())?;
+    }
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    {
+        let stop = stop.clone();
+        rt.spawn(async move {
+            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                Some(()) = async { match term.as_mut() { Some(t) => t.recv().await, None => std::future::pending().await } } => {}
+            }
+            stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        });
+    }
+    let mut learner = spawn_learner(&o, o.resume)?;
+    let mut addr = wait_for_addr(&o.run_dir, &mut learner)?;
+    info!(%addr, actors = o.preset.service.actors, "service up");
+    let mut actors: Vec<Supervised> = (0..o.preset.service.actors)
+        .map(|id| {
+            Ok(Supervised {
+                child: Some(spawn_actor(&o, &addr, id)?),
+                restarts: 0,
+                next_start: Instant::now(),
+            })
+        })
+        .collect::<Result<_>>()?;
+    let outcome = loop {
+        rt.block_on(async { tokio::time::sleep(Duration::from_millis(200)).await });
+        if stop.load(std::sync::atomic::Ordering::SeqCst) {
+            info!("stopping: asking the learner for a final checkpoint");
+            let reply = rt.block_on(async {
+                let mut c = pb::learner_client::LearnerClient::connect(addr.clone()).await?;
+                anyhow::Ok(
+                    c.shutdown(pb::ShutdownRequest { token: o.token.clone().unwrap_or_default() })
+                        .await?
+                        .into_inner(),
+                )
+            });
+            match reply {
+                Ok(r) => info!(checkpoint = r.checkpoint_written, "learner stopped"),
+                Err(e) => tracing::warn!(error = %e, "the learner did not confirm its final checkpoint"),
+            }
+            break Ok(());
+        }
+        if let Some(status) = learner.try_wait()? {
+            if status.success() {
+                info!("the learner finished");
+                break Ok(());
+            }
+            tracing::warn!(%status, "the learner died; restarting it from its checkpoint");
+            learner = spawn_learner(&o, true)?;
+            addr = wait_for_addr(&o.run_dir, &mut learner)?;
+            // Actors reconnect on their own, but to the new port: restart them against it.
+            for a in &mut actors {
+                if let Some(mut c) = a.child.take() {
+                    let _ = c.kill();
+                    let _ = c.wait();
+                }
+                a.next_start = Instant::now();
+            }
+        }
+        for (id, a) in actors.iter_mut().enumerate() {
+            if let Some(c) = &mut a.child
+                && let Some(status) = c.try_wait()?
+            {
+                a.restarts += 1;
+                let backoff = Duration::from_millis(500) * 2u32.saturating_pow(a.restarts.min(5));
+                tracing::warn!(actor = id, %status, restarts = a.restarts, ?backoff, "actor exited; restarting");
+                a.child = None;
+                a.next_start = Instant::now() + backoff;
+            }
+            if a.child.is_none() && Instant::now() >= a.next_start {
+                a.child = Some(spawn_actor(&o, &addr, id)?);
+            }
+        }
+    };
+    for a in &mut actors {
+        if let Some(mut c) = a.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while learner.try_wait()?.is_none() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    if learner.try_wait()?.is_none() {
+        let _ = learner.kill();
+    }
+    outcome
+}

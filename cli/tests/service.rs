@@ -1,0 +1,233 @@
+//! The distributed service with real processes over real gRPC on 127.0.0.1.
+#![allow(clippy::unwrap_used)]
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use legnav_proto::chunk::{ChunkBuilder, Layout};
+use legnav_proto::v1 as pb;
+use serde_json::Value;
+
+fn legnav() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_legnav"));
+    c.env("RUST_LOG", "info").stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null());
+    c
+}
+
+struct Killed(Vec<Child>);
+impl Drop for Killed {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn wait_addr(dir: &Path) -> String {
+    let start = Instant::now();
+    loop {
+        if let Ok(a) = std::fs::read_to_string(dir.join("learner.addr")) {
+            return format!("http://{}", a.trim());
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "the learner never started listening");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn status(addr: &str) -> Option<Value> {
+    let out = Command::new(env!("CARGO_BIN_EXE_legnav"))
+        .args(["status", "--addr", addr, "--json"])
+        .output()
+        .ok()?;
+    out.status.success().then(|| serde_json::from_slice(&out.stdout).ok()).flatten()
+}
+
+/// Polls the status until `ok` holds (or fails the test after `secs`).
+fn wait_status(addr: &str, secs: u64, what: &str, ok: impl Fn(&Value) -> bool) -> Value {
+    let start = Instant::now();
+    let mut last = Value::Null;
+    while start.elapsed() < Duration::from_secs(secs) {
+        if let Some(s) = status(addr) {
+            if ok(&s) {
+                return s;
+            }
+            last = s;
+        }
+        std::thread::sleep(Duration::from_millis(250));
+    }
+    panic!("timed out waiting for {what}; last status: {last}");
+}
+
+fn terminate(child: &mut Child) {
+    Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    let start = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        assert!(start.elapsed() < Duration::from_secs(60), "did not stop on SIGTERM");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn u(v: &Value, k: &str) -> u64 {
+    v[k].as_u64().unwrap_or(0)
+}
+
+/// Learner (orchestrator embedded) + one actor: trajectories flow, updates happen, weights
+/// versions advance and reach the actor, the curriculum is visible; SIGTERM writes a final
+/// checkpoint, and a restarted learner continues from it with monotone counters.
+#[test]
+fn two_process_smoke_over_grpc_and_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let learner = legnav()
+        .args(["learner", "--preset", "smoke", "--run-dir", run_s, "--listen", "127.0.0.1:0"])
+        .spawn()
+        .unwrap();
+    let mut procs = Killed(vec![learner]);
+    let addr = wait_addr(&run);
+    let actor =
+        legnav().args(["actor", "--learner", &addr, "--envs", "4", "--chunk-steps", "16"]).spawn().unwrap();
+    procs.0.push(actor);
+    let s = wait_status(&addr, 80, "updates and weights at the actor", |s| {
+        u(s, "learner_updates") > 0
+            && u(s, "weights_version") >= 2
+            && u(&s["actors"][0], "weights_version") >= 1
+    });
+    assert!(s["curriculum"]["unlocked"].as_array().unwrap().iter().any(|x| x == "random"));
+    assert_eq!(s["rejected_messages"], 0, "{s}");
+    assert!(s["actors"][0]["alive"].as_bool().unwrap());
+    terminate(&mut procs.0[0]);
+    assert!(run.join("checkpoint/state.postcard").exists());
+    assert!(run.join("policy.safetensors").exists());
+    let before = (u(&s, "learner_updates"), u(&s, "weights_version"));
+    // Restart with --resume on a new port; the actor reconnects on its own only to the same
+    // address, so start a fresh one.
+    let _ = std::fs::remove_file(run.join("learner.addr"));
+    let learner = legnav()
+        .args(["learner", "--run-dir", run_s, "--listen", "127.0.0.1:0", "--resume"])
+        .spawn()
+        .unwrap();
+    procs.0.push(learner);
+    let addr = wait_addr(&run);
+    let s = status(&addr).unwrap_or(Value::Null);
+    let s = if s.is_null() { wait_status(&addr, 20, "status", |_| true) } else { s };
+    assert!(
+        u(&s, "learner_updates") >= before.0,
+        "resumed at {} updates, had {}",
+        u(&s, "learner_updates"),
+        before.0
+    );
+    assert!(u(&s, "weights_version") >= before.1, "weights version went back");
+    assert!(u(&s, "replay_size") > 0, "replay came back with the checkpoint");
+}
+
+/// Malformed, wrong-shape, NaN, oversize, wrong-version chunks and an unregistered actor are
+/// rejected with a reason and counted; the learner keeps serving.
+#[test]
+fn bad_messages_are_rejected_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let learner = legnav()
+        .args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
+        .spawn()
+        .unwrap();
+    let _procs = Killed(vec![learner]);
+    let addr = wait_addr(&run);
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let mut orch = pb::orchestrator_client::OrchestratorClient::connect(addr.clone()).await.unwrap();
+        let reg = orch
+            .register(pb::RegisterRequest {
+                protocol_version: 1,
+                name: "test".into(),
+                requested_id: -1,
+                token: String::new(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let layout = Layout { observation_len: 662, global_len: 14, frame_len: 216 };
+        let mut b = ChunkBuilder::new(layout, 2, 1, pb::FloatEncoding::F32);
+        let obs = vec![0.5f32; 662];
+        b.start(&obs);
+        b.record(&[0.0, 0.0], &[0.1], &[false], &[false], &obs, &obs);
+        let good = b.finish(reg.actor_id, 0, 0, 1, &[0]);
+        let mut nan_rewards = good.rewards.to_vec();
+        nan_rewards[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+        let bad = vec![
+            pb::TrajectoryChunk { protocol_version: 7, ..good.clone() },
+            pb::TrajectoryChunk { observation_len: 100, ..good.clone() },
+            pb::TrajectoryChunk { rewards: nan_rewards.into(), ..good.clone() },
+            pb::TrajectoryChunk { num_envs: 5000, steps: 5000, ..good.clone() },
+            pb::TrajectoryChunk { actor_id: 999, ..good.clone() },
+            good.clone(),
+        ];
+        let mut client = pb::learner_client::LearnerClient::connect(addr.clone()).await.unwrap();
+        let (tx, rx) = tokio::sync::mpsc::channel(8);
+        let mut acks = client
+            .push_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+            .unwrap()
+            .into_inner();
+        let mut accepted = Vec::new();
+        for c in bad {
+            tx.send(c).await.unwrap();
+            let ack = acks.message().await.unwrap().unwrap();
+            accepted.push((ack.accepted, ack.reason));
+        }
+        let flags: Vec<bool> = accepted.iter().map(|a| a.0).collect();
+        assert_eq!(flags, vec![false, false, false, false, false, true], "{accepted:?}");
+        assert!(accepted[0].1.contains("protocol version"), "{}", accepted[0].1);
+        assert!(accepted[2].1.contains("non-finite"), "{}", accepted[2].1);
+        assert!(accepted[4].1.contains("not registered"), "{}", accepted[4].1);
+        // An undecodable message ends that stream, not the learner.
+        let s = orch.get_status(pb::StatusRequest {}).await.unwrap().into_inner();
+        for reason in ["version", "shape", "non_finite", "oversize", "unknown_actor"] {
+            assert_eq!(s.rejected_by_reason.get(reason), Some(&1), "{reason}: {:?}", s.rejected_by_reason);
+        }
+        assert_eq!(s.transitions_inserted, 1);
+        let hb = orch.send_heartbeat(pb::Heartbeat { actor_id: 4242, ..Default::default() }).await;
+        assert_eq!(hb.unwrap_err().code(), tonic::Code::PermissionDenied);
+    });
+}
+
+/// `legnav train`: an actor killed with SIGKILL is restarted by the supervisor, rejoins under
+/// its id with recent weights, and the learner keeps training throughout.
+#[test]
+fn supervisor_restarts_a_killed_actor() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let train =
+        legnav().args(["train", "--preset", "smoke", "--run-dir", run.to_str().unwrap()]).spawn().unwrap();
+    let mut procs = Killed(vec![train]);
+    let addr = wait_addr(&run);
+    let s = wait_status(&addr, 80, "training under way", |s| {
+        u(s, "learner_updates") > 0 && u(s, "weights_version") >= 2
+    });
+    let inserted = u(&s, "env_steps");
+    let supervisor = procs.0[0].id().to_string();
+    let out = Command::new("pgrep").args(["-P", &supervisor, "-f", "legnav actor"]).output().unwrap();
+    let pid = String::from_utf8_lossy(&out.stdout).trim().to_string();
+    assert!(!pid.is_empty(), "no actor child found");
+    Command::new("kill").args(["-KILL", &pid]).status().unwrap();
+    // A new actor process appears, registers as actor 0 again and streams again.
+    let start = Instant::now();
+    loop {
+        let out = Command::new("pgrep").args(["-P", &supervisor, "-f", "legnav actor"]).output().unwrap();
+        let now = String::from_utf8_lossy(&out.stdout).trim().to_string();
+        if !now.is_empty() && now != pid {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "the actor was not restarted");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let s = wait_status(&addr, 60, "the restarted actor streaming", |s| {
+        u(s, "env_steps") > inserted + 128 && s["actors"].as_array().unwrap().len() == 1
+    });
+    let lag = u(&s["actors"][0], "policy_lag");
+    assert!(lag <= 20, "the rejoined actor runs old weights (lag {lag})");
+    terminate(&mut procs.0[0]);
+    assert!(run.join("checkpoint/state.postcard").exists(), "final checkpoint on SIGTERM");
+}

@@ -1,0 +1,163 @@
+//! The learner's gRPC service.
+
+use std::pin::Pin;
+use std::sync::mpsc::{SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use legnav_proto::chunk::{Expect, validate};
+use legnav_proto::v1 as pb;
+use legnav_proto::v1::learner_server::Learner;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::{Command, Shared, locked};
+
+#[derive(Clone)]
+pub struct LearnerService {
+    pub shared: Arc<Mutex<Shared>>,
+    pub commands: SyncSender<Command>,
+    pub expect: Expect,
+    pub max_policy_lag: u64,
+    pub is_registered: Arc<dyn Fn(u32) -> bool + Send + Sync>,
+    pub token: Option<String>,
+    /// Notified once the learner has written its final checkpoint on a shutdown request.
+    pub stopped: Arc<tokio::sync::Notify>,
+}
+
+fn rejected(seq: u64, reason: String, version: u64) -> pb::ChunkAck {
+    pb::ChunkAck { seq, accepted: false, reason, weights_version: version }
+}
+
+impl LearnerService {
+    /// Validates, applies back-pressure, hands the chunk to the learner thread and waits until
+    /// it is in replay.
+    async fn ingest(&self, chunk: pb::TrajectoryChunk) -> Result<pb::ChunkAck, Status> {
+        let seq = chunk.seq;
+        let version = locked(&self.shared).weights_version;
+        let decoded = match validate(&chunk, &self.expect) {
+            Ok(d) => d,
+            Err(e) => {
+                locked(&self.shared).reject(e.label());
+                tracing::warn!(actor = chunk.actor_id, seq, reason = %e, "rejected a chunk");
+                return Ok(rejected(seq, e.to_string(), version));
+            }
+        };
+        if !(self.is_registered)(decoded.actor_id) {
+            locked(&self.shared).reject("unknown_actor");
+            tracing::warn!(actor = decoded.actor_id, "rejected a chunk from an unregistered actor");
+            return Ok(rejected(seq, format!("actor {} is not registered", decoded.actor_id), version));
+        }
+        if version.saturating_sub(decoded.weights_version) > self.max_policy_lag {
+            locked(&self.shared).reject("stale");
+            return Ok(rejected(
+                seq,
+                format!("made by weights {} while the newest are {version}", decoded.weights_version),
+                version,
+            ));
+        }
+        loop {
+            let (may, stopped) = {
+                let s = locked(&self.shared);
+                (s.limiter.may_insert(), s.stopped)
+            };
+            if stopped {
+                return Err(Status::unavailable("the learner is shutting down"));
+            }
+            if may {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(2)).await;
+        }
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let mut command = Command::Chunk(Box::new(decoded), tx);
+        loop {
+            match self.commands.try_send(command) {
+                Ok(()) => break,
+                Err(TrySendError::Full(c)) => {
+                    command = c;
+                    tokio::time::sleep(Duration::from_millis(1)).await;
+                }
+                Err(TrySendError::Disconnected(_)) => {
+                    return Err(Status::unavailable("the learner has stopped"));
+                }
+            }
+        }
+        rx.await.map_err(|_| Status::unavailable("the learner stopped before inserting the chunk"))?;
+        Ok(pb::ChunkAck {
+            seq,
+            accepted: true,
+            reason: String::new(),
+            weights_version: locked(&self.shared).weights_version,
+        })
+    }
+}
+
+type AckStream = Pin<Box<dyn Stream<Item = Result<pb::ChunkAck, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Learner for LearnerService {
+    type PushTrajectoriesStream = AckStream;
+
+    async fn push_trajectories(
+        &self,
+        request: Request<Streaming<pb::TrajectoryChunk>>,
+    ) -> Result<Response<Self::PushTrajectoriesStream>, Status> {
+        let mut inbound = request.into_inner();
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        let this = self.clone();
+        tokio::spawn(async move {
+            while let Some(message) = inbound.next().await {
+                let reply = match message {
+                    Ok(chunk) => this.ingest(chunk).await,
+                    Err(status) => {
+                        // Undecodable or oversize messages end the stream; the actor reconnects.
+                        locked(&this.shared).reject("malformed");
+                        tracing::warn!(%status, "bad message on a trajectory stream");
+                        Err(status)
+                    }
+                };
+                let failed = reply.is_err();
+                if tx.send(reply).await.is_err() || failed {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+    }
+
+    async fn get_weights(
+        &self,
+        request: Request<pb::WeightsRequest>,
+    ) -> Result<Response<pb::Weights>, Status> {
+        let have = request.get_ref().have_version;
+        let s = locked(&self.shared);
+        match &s.weights {
+            Some(w) if w.version > have => Ok(Response::new((**w).clone())),
+            _ => Ok(Response::new(pb::Weights { version: s.weights_version, ..Default::default() })),
+        }
+    }
+
+    async fn shutdown(
+        &self,
+        request: Request<pb::ShutdownRequest>,
+    ) -> Result<Response<pb::ShutdownReply>, Status> {
+        if let Some(t) = &self.token
+            && &request.get_ref().token != t
+        {
+            locked(&self.shared).reject("auth");
+            return Err(Status::unauthenticated("wrong or missing run token"));
+        }
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        self.commands
+            .try_send(Command::Shutdown(tx))
+            .map_err(|_| Status::unavailable("the learner has stopped"))?;
+        let result = rx.await.map_err(|_| Status::internal("the learner thread ended without replying"))?;
+        self.stopped.notify_waiters();
+        self.stopped.notify_one();
+        match result {
+            Ok(()) => Ok(Response::new(pb::ShutdownReply { checkpoint_written: true })),
+            Err(e) => Err(Status::internal(format!("final checkpoint failed: {e}"))),
+        }
+    }
+}

@@ -1,0 +1,229 @@
+//! The curriculum of `DECISIONS.md` / `legnav-sim-code.md` §9: rolling success
+//! r ← 0.9·r + 0.1·s over successive windows of episodes, monotone on the highest r seen, and
+//! piecewise-linear anchors for the goal distance (which rises at most 0.2 m per update), the
+//! ghost probability and the highest unlocked scenario (truncated to an integer).
+
+use serde::{Deserialize, Serialize};
+
+/// Rolling success in %, and the values at each anchor.
+const SUCCESS_ANCHORS: [f64; 9] = [0.0, 20.0, 35.0, 50.0, 60.0, 70.0, 82.0, 90.0, 100.0];
+const GOAL_DISTANCE: [f64; 9] = [1.5, 1.5, 2.5, 4.0, 6.0, 7.5, 9.0, 9.0, 9.0];
+const GHOST: [f64; 9] = [0.0, 0.0, 0.0, 0.0, 0.05, 0.15, 0.4, 0.7, 1.0];
+const MAX_SCENARIO: [f64; 9] = [0.0, 1.0, 2.0, 3.0, 5.0, 6.0, 6.0, 6.0, 6.0];
+
+/// The training scenarios in unlock order.
+pub const TRAINING_SCENARIOS: [&str; 7] = [
+    "random",
+    "parallel-traffic",
+    "perpendicular-traffic",
+    "circular-traffic",
+    "bottleneck",
+    "intersection",
+    "static-groups",
+];
+
+/// `np.interp`: linear between anchors, clamped at the ends.
+pub fn interp(x: f64, xs: &[f64], ys: &[f64]) -> f64 {
+    if x <= xs[0] {
+        return ys[0];
+    }
+    for k in 1..xs.len() {
+        if x <= xs[k] {
+            let w = (x - xs[k - 1]) / (xs[k] - xs[k - 1]);
+            return ys[k - 1] + w * (ys[k] - ys[k - 1]);
+        }
+    }
+    ys[ys.len() - 1]
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CurriculumConfig {
+    pub enabled: bool,
+    /// Episodes folded into one update of the rolling success.
+    pub window_episodes: usize,
+    /// Largest rise of the goal distance per update, metres.
+    pub max_distance_step: f64,
+    /// Ghost probability follows the anchors (legnav-sim profile); otherwise it stays at
+    /// `fixed_ghost_probability` (the paper trains in ghost mode throughout).
+    pub ghost_follows_curriculum: bool,
+    pub fixed_ghost_probability: f64,
+    /// Starting goal distance and scenarios when disabled.
+    pub fixed_goal_distance: f64,
+    pub fixed_scenarios: Vec<String>,
+}
+
+impl Default for CurriculumConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            window_episodes: 200,
+            max_distance_step: 0.2,
+            ghost_follows_curriculum: false,
+            fixed_ghost_probability: 1.0,
+            fixed_goal_distance: 9.0,
+            fixed_scenarios: vec!["random".into()],
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Curriculum {
+    pub cfg: CurriculumConfig,
+    pub version: u64,
+    pub rolling: f64,
+    pub highest: f64,
+    pub goal_distance: f64,
+    pub max_scenario: usize,
+    pub ghost_probability: f64,
+    window_goals: usize,
+    window_episodes: usize,
+    pub updates: u64,
+}
+
+impl Curriculum {
+    pub fn new(cfg: CurriculumConfig) -> Self {
+        let (goal_distance, ghost) = if cfg.enabled {
+            (
+                GOAL_DISTANCE[0],
+                if cfg.ghost_follows_curriculum { GHOST[0] } else { cfg.fixed_ghost_probability },
+            )
+        } else {
+            (cfg.fixed_goal_distance, cfg.fixed_ghost_probability)
+        };
+        Self {
+            cfg,
+            version: 1,
+            rolling: 0.0,
+            highest: 0.0,
+            goal_distance,
+            max_scenario: 0,
+            ghost_probability: ghost,
+            window_goals: 0,
+            window_episodes: 0,
+            updates: 0,
+        }
+    }
+
+    /// Scenario names each reset draws from.
+    pub fn unlocked(&self) -> Vec<String> {
+        if self.cfg.enabled {
+            TRAINING_SCENARIOS[..=self.max_scenario].iter().map(|s| s.to_string()).collect()
+        } else {
+            self.cfg.fixed_scenarios.clone()
+        }
+    }
+
+    /// Counts one finished episode; returns true when the state changed (new version).
+    pub fn record(&mut self, success: bool) -> bool {
+        self.window_episodes += 1;
+        self.window_goals += usize::from(success);
+        if self.window_episodes < self.cfg.window_episodes.max(1) {
+            return false;
+        }
+        let batch = self.window_goals as f64 / self.window_episodes as f64;
+        self.window_goals = 0;
+        self.window_episodes = 0;
+        self.update(batch)
+    }
+
+    /// One curriculum update with the success share `batch` ∈ [0, 1] of a window.
+    pub fn update(&mut self, batch: f64) -> bool {
+        self.updates += 1;
+        self.rolling = 0.9 * self.rolling + 0.1 * batch;
+        self.highest = self.highest.max(self.rolling);
+        if !self.cfg.enabled {
+            return false;
+        }
+        let pct = 100.0 * self.highest;
+        let target = interp(pct, &SUCCESS_ANCHORS, &GOAL_DISTANCE);
+        let distance = if target > self.goal_distance {
+            (self.goal_distance + self.cfg.max_distance_step).min(target)
+        } else {
+            self.goal_distance
+        };
+        let scenario = (interp(pct, &SUCCESS_ANCHORS, &MAX_SCENARIO) as usize).max(self.max_scenario);
+        let ghost = if self.cfg.ghost_follows_curriculum {
+            interp(pct, &SUCCESS_ANCHORS, &GHOST).max(self.ghost_probability)
+        } else {
+            self.ghost_probability
+        };
+        let changed = distance != self.goal_distance
+            || scenario != self.max_scenario
+            || ghost != self.ghost_probability;
+        self.goal_distance = distance;
+        self.max_scenario = scenario;
+        self.ghost_probability = ghost;
+        if changed {
+            self.version += 1;
+        }
+        changed
+    }
+
+    pub fn to_proto(&self) -> legnav_proto::v1::CurriculumState {
+        legnav_proto::v1::CurriculumState {
+            version: self.version,
+            level: self.max_scenario as u32,
+            rolling_success: self.rolling,
+            highest_success: self.highest,
+            unlocked_scenarios: self.unlocked(),
+            max_goal_distance: self.goal_distance as f32,
+            ghost_probability: self.ghost_probability as f32,
+            exploration_scale: 1.0,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn interpolation_matches_numpy_by_hand() {
+        // 55 % lies halfway between 50 (3) and 60 (5): 4, the bottleneck (§9's unlock table).
+        assert_eq!(interp(55.0, &SUCCESS_ANCHORS, &MAX_SCENARIO), 4.0);
+        assert_eq!(interp(27.5, &SUCCESS_ANCHORS, &GOAL_DISTANCE), 2.0);
+        assert_eq!(interp(-1.0, &SUCCESS_ANCHORS, &GHOST), 0.0);
+        assert_eq!(interp(100.0, &SUCCESS_ANCHORS, &GHOST), 1.0);
+        assert!((interp(65.0, &SUCCESS_ANCHORS, &GHOST) - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn rolling_success_distance_rate_and_monotone_unlocks() {
+        let mut c = Curriculum::new(CurriculumConfig { window_episodes: 2, ..Default::default() });
+        // Two successes: batch 1.0, r = 0.1 (10 %): distance target 1.5, nothing changes.
+        assert!(!c.record(true));
+        assert!(!c.record(true));
+        assert!((c.rolling - 0.1).abs() < 1e-12);
+        assert_eq!((c.goal_distance, c.max_scenario, c.version), (1.5, 0, 1));
+        // Keep succeeding: r → 0.19, 0.271 (27.1 %: distance target 1.5 + 7.1/15 ≈ 1.973,
+        // scenario 1 unlocked).
+        c.update(1.0);
+        c.update(1.0);
+        assert!((c.rolling - 0.271).abs() < 1e-12);
+        assert!((c.goal_distance - 1.7).abs() < 1e-12, "the distance rises by at most 0.2 m");
+        assert_eq!(c.max_scenario, 1);
+        assert_eq!(c.unlocked(), vec!["random", "parallel-traffic"]);
+        let v = c.version;
+        // A run of failures lowers r but never withdraws a level (monotone on the highest).
+        for _ in 0..10 {
+            c.update(0.0);
+        }
+        assert!(c.rolling < 0.1);
+        assert_eq!(c.max_scenario, 1);
+        assert!(c.goal_distance >= 1.7);
+        assert!(c.version >= v);
+    }
+
+    #[test]
+    fn disabled_curriculum_keeps_its_fixed_settings() {
+        let cfg = CurriculumConfig { enabled: false, fixed_goal_distance: 3.0, ..Default::default() };
+        let mut c = Curriculum::new(cfg);
+        for _ in 0..50 {
+            c.update(1.0);
+        }
+        assert_eq!((c.goal_distance, c.version), (3.0, 1));
+        assert_eq!(c.unlocked(), vec!["random"]);
+        assert!(c.rolling > 0.9);
+    }
+}
