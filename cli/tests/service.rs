@@ -60,8 +60,24 @@ fn wait_status(addr: &str, secs: u64, what: &str, ok: impl Fn(&Value) -> bool) -
     panic!("timed out waiting for {what}; last status: {last}");
 }
 
+fn signal(pid: u32, sig: nix::sys::signal::Signal) {
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), sig).unwrap();
+}
+
+/// Child processes of `pid` whose command line contains `needle` (from /proc, no pgrep).
+fn children(pid: u32, needle: &str) -> Vec<u32> {
+    let list = std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/children")).unwrap_or_default();
+    list.split_whitespace()
+        .filter_map(|p| p.parse::<u32>().ok())
+        .filter(|p| {
+            let cmd = std::fs::read(format!("/proc/{p}/cmdline")).unwrap_or_default();
+            String::from_utf8_lossy(&cmd).replace('\0', " ").contains(needle)
+        })
+        .collect()
+}
+
 fn terminate(child: &mut Child) {
-    Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    signal(child.id(), nix::sys::signal::Signal::SIGTERM);
     let start = Instant::now();
     while child.try_wait().unwrap().is_none() {
         assert!(start.elapsed() < Duration::from_secs(60), "did not stop on SIGTERM");
@@ -207,17 +223,16 @@ fn supervisor_restarts_a_killed_actor() {
         u(s, "learner_updates") > 0 && u(s, "weights_version") >= 2
     });
     let inserted = u(&s, "env_steps");
-    let supervisor = procs.0[0].id().to_string();
-    let out = Command::new("pgrep").args(["-P", &supervisor, "-f", "legnav actor"]).output().unwrap();
-    let pid = String::from_utf8_lossy(&out.stdout).trim().to_string();
-    assert!(!pid.is_empty(), "no actor child found");
-    Command::new("kill").args(["-KILL", &pid]).status().unwrap();
+    let supervisor = procs.0[0].id();
+    let actors = children(supervisor, " actor ");
+    assert_eq!(actors.len(), 1, "one actor child expected");
+    let pid = actors[0];
+    signal(pid, nix::sys::signal::Signal::SIGKILL);
     // A new actor process appears, registers as actor 0 again and streams again.
     let start = Instant::now();
     loop {
-        let out = Command::new("pgrep").args(["-P", &supervisor, "-f", "legnav actor"]).output().unwrap();
-        let now = String::from_utf8_lossy(&out.stdout).trim().to_string();
-        if !now.is_empty() && now != pid {
+        let now = children(supervisor, " actor ");
+        if !now.is_empty() && !now.contains(&pid) {
             break;
         }
         assert!(start.elapsed() < Duration::from_secs(30), "the actor was not restarted");
