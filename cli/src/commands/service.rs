@@ -40,6 +40,14 @@ pub fn load_preset(preset: Option<&str>, config: Option<&Path>) -> Result<TrainP
     })
 }
 
+/// The resolved preset a run directory was started with.
+pub fn run_preset(dir: &Path) -> Result<TrainPreset> {
+    let path = dir.join("config.toml");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("{} is not a run directory (no config.toml)", dir.display()))?;
+    Ok(TrainPreset::from_toml(&text, &path.display().to_string())?)
+}
+
 fn curriculum_config(p: &TrainPreset) -> CurriculumConfig {
     CurriculumConfig {
         enabled: p.curriculum.enabled,

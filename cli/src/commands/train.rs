@@ -76,13 +76,8 @@ struct ProgressLine<'a> {
 
 fn load_preset(opts: &TrainOptions) -> Result<TrainPreset> {
     let mut preset = match (&opts.config, &opts.preset) {
-        (Some(path), _) => {
-            let text =
-                std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-            TrainPreset::from_toml(&text, &path.display().to_string())?
-        }
-        (None, Some(name)) => TrainPreset::builtin(name)?,
         (None, None) => TrainPreset::builtin("sac-quick")?,
+        (config, preset) => super::service::load_preset(preset.as_deref(), config.as_deref())?,
     };
     if let Some(steps) = opts.steps {
         preset.run.total_env_steps = steps;
@@ -105,9 +100,7 @@ fn default_run_dir(preset: &TrainPreset) -> PathBuf {
 pub fn run(opts: &TrainOptions) -> Result<()> {
     let (preset, run_dir, mut trainer) = match &opts.resume {
         Some(dir) => {
-            let text = std::fs::read_to_string(dir.join("config.toml"))
-                .with_context(|| format!("{} is not a run directory (no config.toml)", dir.display()))?;
-            let mut preset = TrainPreset::from_toml(&text, &dir.join("config.toml").display().to_string())?;
+            let mut preset = super::service::run_preset(dir)?;
             if let Some(steps) = opts.steps {
                 preset.run.total_env_steps = steps;
             }
