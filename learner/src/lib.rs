@@ -175,10 +175,7 @@ impl LearnerCore {
                 let cfg = self.learner.config();
                 let weights = pb::Weights {
                     version,
-                    algo: match cfg.critic {
-                        legnav_policy::offpolicy::CriticKind::Twin => "sac".into(),
-                        legnav_policy::offpolicy::CriticKind::Quantile { .. } => "tqc".into(),
-                    },
+                    algo: cfg.critic.algo_name().into(),
                     model: cfg.encoder.name().into(),
                     crc32: crc32fast::hash(&bytes),
                     policy: bytes.into(),

@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::acting::Policy;
 use crate::encoder::{Encoder, EncoderSpec};
 use crate::nets::Actor;
-use crate::offpolicy::{CriticKind, OffPolicy, OffPolicyConfig};
+use crate::offpolicy::{OffPolicy, OffPolicyConfig};
 
 pub const FORMAT: &str = "legnav-checkpoint";
 pub const FORMAT_VERSION: u32 = 1;
@@ -117,13 +117,9 @@ struct Collect {
     out: Vec<NamedTensor>,
 }
 
-impl Collect {
-    fn name(&self) -> String {
-        std::iter::once(self.prefix.as_str())
-            .chain(self.path.iter().map(String::as_str))
-            .collect::<Vec<_>>()
-            .join(".")
-    }
+/// `prefix.a.b.c`: the tensor name of a parameter at module path `[a, b, c]`.
+fn tensor_name(prefix: &str, path: &[String]) -> String {
+    std::iter::once(prefix).chain(path.iter().map(String::as_str)).collect::<Vec<_>>().join(".")
 }
 
 impl ModuleVisitor for Collect {
@@ -138,7 +134,12 @@ impl ModuleVisitor for Collect {
         let shape = t.dims().to_vec();
         let n = shape.iter().product();
         let values = t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap_or_else(|_| vec![f32::NAN; n]);
-        self.out.push(NamedTensor { name: self.name(), id: param.id.val(), shape, values });
+        self.out.push(NamedTensor {
+            name: tensor_name(&self.prefix, &self.path),
+            id: param.id.val(),
+            shape,
+            values,
+        });
     }
 }
 
@@ -160,13 +161,6 @@ struct Load<'a> {
 }
 
 impl Load<'_> {
-    fn name(&self) -> String {
-        std::iter::once(self.prefix.as_str())
-            .chain(self.path.iter().map(String::as_str))
-            .collect::<Vec<_>>()
-            .join(".")
-    }
-
     fn tensor<const D: usize>(&self, name: &str, like: &Tensor<D>) -> Result<Tensor<D>, CheckpointError> {
         let view = self
             .file
@@ -203,7 +197,7 @@ impl ModuleMapper for Load<'_> {
         if self.error.is_some() {
             return param;
         }
-        let name = self.name();
+        let name = tensor_name(&self.prefix, &self.path);
         let current = param.val();
         match self.tensor(&name, &current) {
             Ok(t) => {
@@ -265,10 +259,7 @@ impl OffPolicy {
             version: FORMAT_VERSION,
             model: self.cfg.encoder.clone(),
             actor_hidden: self.cfg.actor_hidden.clone(),
-            algo: match self.cfg.critic {
-                CriticKind::Twin => "sac".into(),
-                CriticKind::Quantile { .. } => "tqc".into(),
-            },
+            algo: self.cfg.critic.algo_name().into(),
             observation_len: self.observation_len(),
             action_len: self.action_len(),
             profile: profile.map(str::to_string),
@@ -342,8 +333,6 @@ pub struct TrainerState<S> {
     pub extra: S,
 }
 
-const OPTIMISERS: [&str; 5] = ["actor", "critic", "encoder", "encoder_actor", "alpha"];
-
 impl OffPolicy {
     fn all_tensors(&self) -> Vec<NamedTensor> {
         let mut t = Vec::new();
@@ -356,14 +345,27 @@ impl OffPolicy {
         t
     }
 
-    fn optimiser(&self, name: &str) -> &burn::optim::ModuleOptimizer {
-        match name {
-            "actor" => &self.optimisers.actor,
-            "critic" => &self.optimisers.critic,
-            "encoder" => &self.optimisers.encoder,
-            "encoder_actor" => &self.optimisers.encoder_actor,
-            _ => &self.optimisers.alpha,
-        }
+    /// Every Adam state with the file stem it is saved under.
+    fn optimisers_mut(&mut self) -> [(&'static str, &mut burn::optim::ModuleOptimizer); 5] {
+        let o = &mut self.optimisers;
+        [
+            ("actor", &mut o.actor),
+            ("critic", &mut o.critic),
+            ("encoder", &mut o.encoder),
+            ("encoder_actor", &mut o.encoder_actor),
+            ("alpha", &mut o.alpha),
+        ]
+    }
+
+    fn optimisers(&self) -> [(&'static str, &burn::optim::ModuleOptimizer); 5] {
+        let o = &self.optimisers;
+        [
+            ("actor", &o.actor),
+            ("critic", &o.critic),
+            ("encoder", &o.encoder),
+            ("encoder_actor", &o.encoder_actor),
+            ("alpha", &o.alpha),
+        ]
     }
 
     /// Writes a trainer checkpoint to `dir` (replacing any previous one there atomically);
@@ -394,8 +396,8 @@ impl OffPolicy {
             .map_err(|e| fail(e.to_string()))?;
         let nets = serialise(&tensors, HashMap::from([(HEADER_KEY.to_string(), header)])).map_err(fail)?;
         std::fs::write(tmp.join("networks.safetensors"), nets).map_err(io(&tmp))?;
-        for name in OPTIMISERS {
-            let bytes = self.optimiser(name).to_record().into_bytes().map_err(|e| fail(format!("{e:?}")))?;
+        for (name, optimiser) in self.optimisers() {
+            let bytes = optimiser.to_record().into_bytes().map_err(|e| fail(format!("{e:?}")))?;
             std::fs::write(tmp.join(format!("optim-{name}.bpk")), &bytes[..]).map_err(io(&tmp))?;
         }
         let state = TrainerState {
@@ -447,18 +449,11 @@ impl OffPolicy {
         nets.critics = load(nets.critics.clone(), "critics", &file, ids, &what)?;
         nets.targets = load(nets.targets.clone(), "targets", &file, ids, &what)?;
         nets.log_alpha = load(nets.log_alpha.clone(), "log_alpha", &file, ids, &what)?;
-        for name in OPTIMISERS {
+        for (name, slot) in learner.optimisers_mut() {
             let path = dir.join(format!("optim-{name}.bpk"));
             let bytes = std::fs::read(&path).map_err(io(&path))?;
             let record = OptimizerRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
                 .map_err(|e| CheckpointError::State(path.display().to_string(), format!("{e:?}")))?;
-            let slot = match name {
-                "actor" => &mut learner.optimisers.actor,
-                "critic" => &mut learner.optimisers.critic,
-                "encoder" => &mut learner.optimisers.encoder,
-                "encoder_actor" => &mut learner.optimisers.encoder_actor,
-                _ => &mut learner.optimisers.alpha,
-            };
             // Keep the configured optimiser (its ε) and give it the saved moments.
             let configured = std::mem::replace(slot, burn::optim::AdamConfig::new().init());
             *slot = configured.load_record(record);

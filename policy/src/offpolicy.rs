@@ -40,6 +40,16 @@ pub struct EncoderGradients {
     pub actor_scale: f32,
 }
 
+impl CriticKind {
+    /// The algorithm this critic head makes: `sac` or `tqc` (as written in policy headers).
+    pub fn algo_name(&self) -> &'static str {
+        match self {
+            Self::Twin => "sac",
+            Self::Quantile { .. } => "tqc",
+        }
+    }
+}
+
 /// Which encoder the next action a' ~ π(·|s') is computed from, for the critic target.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
