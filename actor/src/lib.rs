@@ -164,6 +164,8 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
     let started = Instant::now();
     let mut episodes = Vec::new();
 
+    // Step buffers, reused: the observations acted on and the next ones (final ones at ends).
+    let (mut obs, mut next) = (vec![0.0f32; n * o], vec![0.0f32; n * o]);
     // One outbound stream of chunks, one inbound stream of acks.
     let (mut chunk_tx, mut acks) = open_stream(&rt, &mut c)?;
     loop {
@@ -190,13 +192,13 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
         }
         builder.start(venv.observations());
         for _ in 0..cfg.chunk_steps {
-            let obs = venv.observations().to_vec();
+            obs.copy_from_slice(venv.observations());
             let actions = match &policy {
                 Some(p) => p.act_cached(&mut cache, &obs, &starts, ActMode::Stochastic, &mut rng),
                 None => (0..2 * n).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
             };
             venv.step_normalised(&actions)?;
-            let mut next = venv.observations().to_vec();
+            next.copy_from_slice(venv.observations());
             for i in 0..n {
                 returns[i] += venv.rewards()[i];
                 lengths[i] += 1;

@@ -9,9 +9,9 @@ use legnav_policy::calf::{CalfConfig, ScanPadding};
 use legnav_policy::encoder::EncoderSpec;
 use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
 use legnav_policy::replay::{Batch, ReplayBuffer};
-use legnav_sim::batch::BatchEnv;
+use legnav_policy::train::OffPolicyTrainer;
 use legnav_sim::{SimConfig, VecEnv};
-use rand::{RngExt, SeedableRng};
+use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 use serde::Serialize;
 
@@ -107,33 +107,19 @@ fn fill_replay(
     transitions: usize,
     seed: u64,
 ) -> Result<ReplayBuffer> {
+    // The training loop itself, with a warm-up that never ends: uniform random actions and no
+    // gradient steps.
+    let cfg = OffPolicyConfig { learning_starts: usize::MAX, ..cfg.clone() };
+    let learner = OffPolicy::new(cfg, sim.observation_len(), 2, seed).map_err(anyhow::Error::msg)?;
+    let mut trainer = OffPolicyTrainer::new(learner, seed, transitions);
     let model = legnav_sim::SimModel::new(sim.clone())?;
     let settings = model.settings_for(&["random"], 9.0)?;
-    let envs = 64;
-    let mut venv = VecEnv::with_model(model, envs, seed, settings)?;
-    venv.reset()?;
-    let o = venv.observation_len();
-    let mut buffer = cfg.replay_buffer(o, 2, transitions);
-    let mut rng = Pcg64Mcg::seed_from_u64(seed);
-    let mut obs = venv.observations().to_vec();
-    while buffer.len() < transitions {
-        let actions: Vec<f32> = (0..2 * envs).map(|_| rng.random_range(-1.0f32..1.0)).collect();
-        venv.step_normalised(&actions)?;
-        for i in 0..envs {
-            let ended = venv.terminated()[i] || venv.truncated()[i];
-            let src = if ended { venv.final_observations() } else { venv.observations() };
-            buffer.push(
-                i as u64,
-                &obs[i * o..(i + 1) * o],
-                &actions[2 * i..2 * i + 2],
-                venv.rewards()[i],
-                &src[i * o..(i + 1) * o],
-                venv.terminated()[i],
-            );
-        }
-        obs.copy_from_slice(venv.observations());
+    let mut venv = VecEnv::with_model(model, 64, seed, settings)?;
+    trainer.begin(&mut venv)?;
+    while trainer.state.buffer.len() < transitions {
+        trainer.step(&mut venv)?;
     }
-    Ok(buffer)
+    Ok(trainer.state.buffer)
 }
 
 fn time<F: FnMut() -> Result<()>>(seconds: f64, min_iterations: u64, mut f: F) -> Result<(f64, u64)> {
