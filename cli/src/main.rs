@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use legnav::commands::{bench, learner, render, scan, scenarios, service, step, train};
+use legnav::commands::{bench, eval, learner, render, scan, scenarios, service, step, train};
 use legnav::profile::{ConfigArgs, ScenarioArgs};
 
 // burn's CPU backend allocates and frees large tensors on every operation; glibc hands them
@@ -23,6 +23,13 @@ struct Cli {
     log_format: LogFormat,
     #[command(subcommand)]
     command: Command,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum SuiteArg {
+    Table,
+    Dashboard,
+    Custom,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -87,6 +94,40 @@ enum Command {
         /// Hide the pedestrians' body rings and headings.
         #[arg(long)]
         no_bodies: bool,
+    },
+    /// Evaluate policies and planners the way the paper does: the table (Table 3), the dashboard
+    /// (Fig. 9 and 10) or a custom grid, into Markdown / CSV / JSON / PNG and per-episode JSONL.
+    Eval {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// `zero`, `straight`, `dwa[:FILE.toml]`, `mppi[:FILE.toml]` or a policy file; `LABEL=SPEC`
+        /// names the row. Give it once per method.
+        #[arg(long = "policy", required = true)]
+        policies: Vec<String>,
+        #[arg(long, value_enum, default_value = "table")]
+        suite: SuiteArg,
+        /// Episodes per cell (per scenario for the table, per scenario and v_max for the dashboard).
+        #[arg(long, default_value_t = 32)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Scenarios (default: the six test scenarios).
+        #[arg(long, value_delimiter = ',')]
+        scenarios: Vec<String>,
+        /// Fixed v_max values for `--suite custom` (default: U[0.2, 2.0] per episode).
+        #[arg(long, value_delimiter = ',')]
+        vmax: Vec<f32>,
+        /// Evaluate only the first waypoint of multi-waypoint scenarios (the public code's table).
+        #[arg(long)]
+        first_waypoint: bool,
+        /// Extra scenario files (TOML) to evaluate on.
+        #[arg(long, value_name = "FILE")]
+        scenario_file: Vec<PathBuf>,
+        /// Environments stepped together.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
     },
     /// The built-in scenarios.
     Scenarios {
@@ -342,6 +383,42 @@ fn run(cli: Cli) -> Result<()> {
             height,
             bodies: !no_bodies,
         }),
+        Command::Eval {
+            config,
+            policies,
+            suite,
+            episodes,
+            seed,
+            scenarios,
+            vmax,
+            first_waypoint,
+            scenario_file,
+            batch,
+            out,
+        } => {
+            let suite = match suite {
+                SuiteArg::Table => legnav_eval::SuiteKind::Table,
+                SuiteArg::Dashboard => legnav_eval::SuiteKind::Dashboard,
+                SuiteArg::Custom => legnav_eval::SuiteKind::Custom,
+            };
+            let result = eval::run(&eval::EvalOptions {
+                cfg: config.load()?,
+                policies,
+                suite,
+                scenarios,
+                vmax,
+                episodes,
+                seed,
+                first_waypoint,
+                scenario_files: scenario_file,
+                batch,
+                out,
+            })?;
+            for f in &result.files {
+                println!("{}", f.display());
+            }
+            Ok(())
+        }
         Command::Scenarios { what: ScenariosCommand::List } => {
             print!("{}", scenarios::list()?);
             Ok(())

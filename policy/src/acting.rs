@@ -142,6 +142,26 @@ impl TokenCache {
     pub fn invalidate(&mut self) {
         self.filled.iter_mut().for_each(|f| *f = false);
     }
+
+    /// Keeps the rows with `keep[i]`, in order, so a batch whose finished rows are dropped
+    /// goes on using the cached tokens of the rows that remain.
+    pub fn retain_rows(&mut self, keep: &[bool]) {
+        let (rows, frames, width) = self.shape;
+        if rows == 0 {
+            return;
+        }
+        assert_eq!(keep.len(), rows, "one flag per cached row");
+        let row_len = frames * width;
+        let mut out = 0;
+        for (i, _) in keep.iter().enumerate().filter(|(_, k)| **k) {
+            self.tokens.copy_within(i * row_len..(i + 1) * row_len, out * row_len);
+            self.filled[out] = self.filled[i];
+            out += 1;
+        }
+        self.tokens.truncate(out * row_len);
+        self.filled.truncate(out);
+        self.shape = (out, frames, width);
+    }
 }
 
 #[cfg(test)]
@@ -157,8 +177,8 @@ mod tests {
         CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(24, 3, 5) }
     }
 
-    /// Stepping a fake FIFO stack for several steps with episode restarts: the cached path gives
-    /// the same actions as the full forward pass every step.
+    /// Stepping a fake FIFO stack for several steps with episode restarts and rows leaving the
+    /// batch: the cached path gives the same actions as the full forward pass every step.
     #[test]
     fn token_cache_equals_the_full_forward_pass() {
         let dev = crate::cpu_device();
@@ -168,7 +188,7 @@ mod tests {
         let encoder = Encoder::new(&spec, &dev);
         let actor = Actor::new(spec.feature_len(cfg.observation_len()), &[], 2, &dev);
         let policy = Policy::new(encoder, actor, cfg.observation_len(), 2, dev);
-        let (rows, (g, n, r)) = (4, (cfg.global_len, cfg.frames, cfg.rays));
+        let (mut rows, (g, n, r)) = (4, (cfg.global_len, cfg.frames, cfg.rays));
         let mut rng = Pcg64Mcg::seed_from_u64(3);
         let frame = |rng: &mut Pcg64Mcg| -> Vec<f32> {
             (0..r).map(|_| rand::RngExt::random_range(rng, 0.0f32..1.0)).collect()
@@ -197,6 +217,16 @@ mod tests {
                     stack.drain(..r);
                     stack.extend(frame(&mut rng));
                 }
+            }
+            // Rows 0 and 2 finish at step 7: the batch shrinks and the cache follows it.
+            if step == 7 {
+                let keep = [false, true, false, true];
+                cache.retain_rows(&keep);
+                let mut k = keep.iter();
+                stacks.retain(|_| *k.next().unwrap());
+                let mut k = keep.iter();
+                starts.retain(|_| *k.next().unwrap());
+                rows = stacks.len();
             }
         }
     }

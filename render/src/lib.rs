@@ -16,7 +16,8 @@ use legnav_sim::lidar::RayCorruption;
 use legnav_sim::reward::RewardParts;
 use tiny_skia::{Color, FillRule, Paint, PathBuilder, Pixmap, Stroke, Transform};
 
-const FONT: &[u8] = include_bytes!("../assets/DejaVuSansMono.ttf");
+/// The bundled DejaVu Sans Mono, for anything that draws text (frames, charts).
+pub const FONT: &[u8] = include_bytes!("../assets/DejaVuSansMono.ttf");
 const FONT_PX: f32 = 13.0;
 const LINE: i32 = 17;
 

@@ -292,6 +292,10 @@ pub struct EpisodeConfig {
     pub vmax_override: Option<[f32; 2]>,
     /// Probability that an episode runs in ghost mode (pedestrians ignore the robot).
     pub ghost_probability: f32,
+    /// Keep only the first waypoint of multi-waypoint chains (the public code's evaluation
+    /// table); by default an episode succeeds at the last waypoint.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub first_waypoint_only: bool,
 }
 
 impl Default for SimConfig {
@@ -522,7 +526,14 @@ mod tests {
                 vmax_span: 1.8
             }
         );
-        assert_eq!(c.episode, EpisodeConfig { vmax_override: Some([0.2, 2.0]), ghost_probability: 1.0 });
+        assert_eq!(
+            c.episode,
+            EpisodeConfig {
+                vmax_override: Some([0.2, 2.0]),
+                ghost_probability: 1.0,
+                first_waypoint_only: false
+            }
+        );
         assert_eq!(c.observation_len(), 662);
     }
 
@@ -613,7 +624,10 @@ mod tests {
         );
         assert_eq!(c.observation.layout, ObservationLayout::LegnavSim);
         assert_eq!((c.observation.frames, c.observation.distance_scale), (3, 16.970563));
-        assert_eq!(c.episode, EpisodeConfig { vmax_override: None, ghost_probability: 0.0 });
+        assert_eq!(
+            c.episode,
+            EpisodeConfig { vmax_override: None, ghost_probability: 0.0, first_waypoint_only: false }
+        );
     }
 
     #[test]

@@ -252,6 +252,9 @@ impl Env {
             env: self.index,
             episode: self.episode,
         })?;
+        if cfg.episode.first_waypoint_only {
+            self.spec.waypoints.truncate(1);
+        }
         let [lo, hi] = cfg.episode.vmax_override.unwrap_or(self.spec.vmax_range);
         let v_max = lo + (hi - lo) * self.rng.random::<f32>();
         self.robot = RobotState {

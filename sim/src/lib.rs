@@ -18,6 +18,7 @@ pub mod expr;
 pub mod gait;
 pub mod geometry;
 pub mod lidar;
+pub mod observation;
 pub mod pendulum;
 pub mod reward;
 pub mod robot;

@@ -1,4 +1,5 @@
 pub mod bench;
+pub mod eval;
 pub mod learner;
 pub mod render;
 pub mod scan;

@@ -1,0 +1,164 @@
+//! `legnav eval`: policies and planners over an evaluation suite, into the paper's table and
+//! dashboard.
+
+use std::io::{BufWriter, IsTerminal, Write};
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use legnav_eval::controllers::ControllerSpec;
+use legnav_eval::report::{self, dashboard};
+use legnav_eval::runner::{self, ControllerRun, Suite, SuiteKind};
+use legnav_sim::SimConfig;
+use serde_json::json;
+
+pub struct EvalOptions {
+    pub cfg: SimConfig,
+    pub policies: Vec<String>,
+    pub suite: SuiteKind,
+    pub scenarios: Vec<String>,
+    pub vmax: Vec<f32>,
+    pub episodes: usize,
+    pub seed: u64,
+    pub first_waypoint: bool,
+    pub scenario_files: Vec<PathBuf>,
+    pub batch: usize,
+    pub out: PathBuf,
+}
+
+/// What `legnav eval` wrote.
+pub struct EvalOutput {
+    pub runs: Vec<ControllerRun>,
+    pub files: Vec<PathBuf>,
+}
+
+pub fn run(opts: &EvalOptions) -> Result<EvalOutput> {
+    if opts.policies.is_empty() {
+        bail!("give at least one --policy (zero, straight, dwa, mppi, or a policy file)");
+    }
+    let specs = opts.policies.iter().map(|p| ControllerSpec::parse(p)).collect::<Result<Vec<_>, _>>()?;
+    let mut labels = std::collections::HashSet::new();
+    if let Some(dup) = specs.iter().find(|s| !labels.insert(s.label.clone())) {
+        bail!("two policies are labelled {:?}; name them with LABEL=SPEC", dup.label);
+    }
+    // Build every controller once before running anything, so a bad policy file fails at once.
+    for s in &specs {
+        s.build(&opts.cfg).with_context(|| format!("policy {:?}", s.label))?;
+    }
+    let mut suite = Suite::new(opts.suite, &opts.scenarios, &opts.vmax, opts.episodes, opts.seed)?;
+    suite.first_waypoint_only = opts.first_waypoint;
+    suite.scenario_files = opts.scenario_files.clone();
+    suite.batch = opts.batch.max(1);
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
+    write_resolved(&opts.out, &suite, &opts.cfg, &specs)?;
+
+    let total = suite.total_episodes() * specs.len();
+    let bar = progress_bar(total as u64);
+    let mut runs = Vec::new();
+    for (k, spec) in specs.iter().enumerate() {
+        bar.set_message(spec.label.clone());
+        let done_before = k * suite.total_episodes();
+        let run =
+            runner::run(&suite, &opts.cfg, spec, &|done, _| bar.set_position((done_before + done) as u64))
+                .with_context(|| format!("evaluating {:?}", spec.label))?;
+        tracing::info!(
+            policy = %run.label,
+            episodes = run.records.len(),
+            seconds = run.seconds,
+            episodes_per_s = run.episodes_per_s(),
+            "evaluated"
+        );
+        runs.push(run);
+    }
+    bar.finish_and_clear();
+    let files = write_outputs(&opts.out, &suite, &runs)?;
+    Ok(EvalOutput { runs, files })
+}
+
+fn progress_bar(total: u64) -> indicatif::ProgressBar {
+    if !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(total);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(
+        "{msg:>12} [{bar:40}] {pos}/{len} episodes, {per_sec}, eta {eta}",
+    ) {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar
+}
+
+/// The suite, the simulator configuration and every controller's parameters.
+fn write_resolved(out: &Path, suite: &Suite, cfg: &SimConfig, specs: &[ControllerSpec]) -> Result<()> {
+    let resolved = json!({
+        "suite": suite,
+        "controllers": specs.iter().map(|s| json!({"label": s.label, "type": s.family(), "spec": s.describe()})).collect::<Vec<_>>(),
+        "legnav_version": env!("CARGO_PKG_VERSION"),
+    });
+    write(&out.join("eval-config.json"), &serde_json::to_vec_pretty(&resolved)?)?;
+    write(&out.join("sim-config.toml"), cfg.to_toml_string().as_bytes())
+}
+
+fn write(path: &Path, bytes: &[u8]) -> Result<()> {
+    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+}
+
+fn write_outputs(out: &Path, suite: &Suite, runs: &[ControllerRun]) -> Result<Vec<PathBuf>> {
+    let mut files = Vec::new();
+    let path = out.join("episodes.jsonl");
+    let mut w =
+        BufWriter::new(std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?);
+    for rec in runs.iter().flat_map(|r| &r.records) {
+        serde_json::to_writer(&mut w, rec)?;
+        w.write_all(b"\n")?;
+    }
+    w.flush().with_context(|| format!("writing {}", path.display()))?;
+    files.push(path);
+
+    let records: Vec<_> = runs.iter().flat_map(|r| r.records.iter().cloned()).collect();
+    let rows = report::rows(runs);
+    let per_scenario = report::grouped(&records, |r| r.scenario.clone());
+    let caption = match suite.kind {
+        SuiteKind::Table => format!(
+            "Test scenarios, v_max ~ U[0.2, 2.0] m/s, humans reacting, {} episodes per scenario, seed {}{}.",
+            suite.episodes_per_cell,
+            suite.seed,
+            if suite.first_waypoint_only { ", first waypoint only" } else { ", full waypoint chains" }
+        ),
+        _ => format!(
+            "{} cells ({} episodes each), humans reacting, seed {}.",
+            suite.cells.len(),
+            suite.episodes_per_cell,
+            suite.seed
+        ),
+    };
+    for (name, text) in [
+        ("table.md", report::markdown(&rows, &per_scenario, &caption)),
+        ("table.csv", report::csv(&rows)),
+        (
+            "table.json",
+            serde_json::to_string_pretty(
+                &json!({"caption": caption, "rows": rows, "per_scenario": per_scenario}),
+            )?,
+        ),
+        ("throughput.json", serde_json::to_string_pretty(&report::throughput(runs))?),
+    ] {
+        let path = out.join(name);
+        write(&path, text.as_bytes())?;
+        files.push(path);
+    }
+    if suite.kind == SuiteKind::Dashboard {
+        let path = out.join("dashboard.png");
+        dashboard::write_dashboard(&records, &path)?;
+        files.push(path);
+        for run in runs {
+            let path = out.join(format!("vmax-study-{}.png", file_safe(&run.label)));
+            dashboard::write_vmax_study(&records, &run.label, &path)?;
+            files.push(path);
+        }
+    }
+    Ok(files)
+}
+
+fn file_safe(label: &str) -> String {
+    label.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
+}

@@ -1,0 +1,135 @@
+//! `legnav eval` end to end: a learned policy file and the planners over the dashboard suite,
+//! reproducible tables, and clear errors for bad policies.
+#![allow(clippy::unwrap_used)]
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use legnav_eval::runner::EpisodeRecord;
+use legnav_policy::calf::CalfConfig;
+use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
+
+fn legnav(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_legnav")).args(args).output().expect("legnav runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// An untrained CALF-SAC policy file for the `profile` observation (662 values).
+fn policy_file(dir: &Path, name: &str, profile: &str, obs_len: usize) -> String {
+    let frames = 3;
+    let global = 3 * frames + 5;
+    let calf = CalfConfig::paper((obs_len - global) / frames, frames, global);
+    let learner = OffPolicy::new(OffPolicyConfig::calf_sac(calf), obs_len, 2, 5).unwrap();
+    let path = dir.join(name);
+    std::fs::write(&path, learner.policy_bytes(0, Some(profile)).unwrap()).unwrap();
+    path.to_str().unwrap().to_string()
+}
+
+#[test]
+fn dashboard_suite_with_a_learned_policy_and_planners() {
+    let dir = tempfile::tempdir().unwrap();
+    let calf = policy_file(dir.path(), "calf.safetensors", "paper", 662);
+    let out = dir.path().join("eval");
+    let out_s = out.to_str().unwrap();
+    let calf_spec = format!("CALF={calf}");
+    let args = [
+        "eval",
+        "--policy",
+        &calf_spec,
+        "--policy",
+        "mppi",
+        "--policy",
+        "zero",
+        "--suite",
+        "dashboard",
+        "--scenarios",
+        "converging-crowds,u-turn-corridor",
+        "--episodes",
+        "2",
+        "--seed",
+        "3",
+        "--out",
+        out_s,
+    ];
+    let o = legnav(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
+    let records: Vec<EpisodeRecord> = lines.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(records.len(), 3 * 2 * 7 * 2, "3 methods × 2 scenarios × 7 v_max × 2 episodes");
+    for r in records.iter().filter(|r| r.controller == "CALF") {
+        assert_eq!(r.vmax_range[0], r.v_max, "the dashboard fixes v_max per cell");
+    }
+    let table = std::fs::read_to_string(out.join("table.md")).unwrap();
+    for method in ["| CALF | E2E RL |", "| MPPI | Model-Based |", "| zero | Reference |"] {
+        assert!(table.contains(method), "{method} missing from\n{table}");
+    }
+    let csv = std::fs::read_to_string(out.join("table.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 4, "header + 3 methods");
+    assert!(csv.starts_with("method,type,episodes,sr,sr_lo,sr_hi,acr"));
+    for png in ["dashboard.png", "vmax-study-CALF.png", "vmax-study-MPPI.png"] {
+        let bytes = std::fs::read(out.join(png)).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG", "{png}");
+        assert!(bytes.len() > 20_000, "{png} is {} bytes: an empty picture?", bytes.len());
+    }
+    let resolved: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("eval-config.json")).unwrap()).unwrap();
+    assert_eq!(resolved["suite"]["kind"], "dashboard");
+    assert_eq!(resolved["controllers"][1]["spec"]["config"]["samples"], 256);
+    assert!(out.join("sim-config.toml").exists() && out.join("throughput.json").exists());
+
+    // The same seed gives the same tables, byte for byte.
+    let again = dir.path().join("again");
+    let mut args2 = args.to_vec();
+    let last = args2.len() - 1;
+    args2[last] = again.to_str().unwrap();
+    assert!(legnav(&args2).status.success());
+    for f in ["table.md", "table.csv", "table.json", "episodes.jsonl"] {
+        assert_eq!(
+            std::fs::read(out.join(f)).unwrap(),
+            std::fs::read(again.join(f)).unwrap(),
+            "{f} differs between two runs with the same seed"
+        );
+    }
+}
+
+#[test]
+fn bad_policies_are_refused_with_the_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("eval");
+    let out_s = out.to_str().unwrap();
+    let run = |policy: &str| legnav(&["eval", "--policy", policy, "--episodes", "1", "--out", out_s]);
+
+    let o = run("/nonexistent/policy.safetensors");
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("nor an existing policy file"), "{}", stderr(&o));
+
+    let garbage = dir.path().join("garbage.safetensors");
+    std::fs::write(&garbage, b"not a policy").unwrap();
+    let o = run(garbage.to_str().unwrap());
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("garbage.safetensors"), "{}", stderr(&o));
+
+    let small = policy_file(dir.path(), "small.safetensors", "paper", 3 * 24 + 14);
+    let o = run(&small);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("reads 86 observation values") && stderr(&o).contains("662"),
+        "{}",
+        stderr(&o)
+    );
+
+    let other = policy_file(dir.path(), "code.safetensors", "legnav-sim", 662);
+    let o = run(&other);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--profile legnav-sim"), "{}", stderr(&o));
+
+    let dwa_cfg = dir.path().join("dwa.toml");
+    std::fs::write(&dwa_cfg, "v_sampels = 3\n").unwrap();
+    let o = run(&format!("dwa:{}", dwa_cfg.display()));
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("v_sampels"), "{}", stderr(&o));
+    assert!(!out.join("table.md").exists(), "nothing is written when a policy is refused");
+}
