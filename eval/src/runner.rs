@@ -87,6 +87,13 @@ impl Suite {
             SuiteKind::Custom if vmax.is_empty() => vec![TABLE_VMAX],
             SuiteKind::Custom => vmax.iter().map(|&v| [v, v]).collect(),
         };
+        if kind != SuiteKind::Custom && !vmax.is_empty() {
+            return Err(EvalError::Spec(
+                format!("{vmax:?}"),
+                "fixed v_max values apply to the custom suite only (table and dashboard fix their own)"
+                    .into(),
+            ));
+        }
         if let Some(v) = vmax.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
             return Err(EvalError::Spec(format!("{v}"), "v_max values must be positive".into()));
         }
@@ -288,4 +295,30 @@ pub fn run_batch(
             (m, v, steps)
         })
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn suites_have_the_papers_cells() {
+        let table = Suite::new(SuiteKind::Table, &[], &[], 4, 0).unwrap();
+        assert_eq!(table.cells.len(), 6);
+        assert!(table.cells.iter().all(|c| c.vmax == [0.2, 2.0]));
+        let dash = Suite::new(SuiteKind::Dashboard, &["s-corridor".into()], &[], 2, 0).unwrap();
+        let grid: Vec<f32> = dash.cells.iter().map(|c| c.vmax[0]).collect();
+        assert_eq!(grid, VMAX_GRID);
+        assert_eq!(dash.total_episodes(), 14);
+        let cfg = dash.cell_config(&SimConfig::default(), &dash.cells[3]);
+        assert_eq!((cfg.episode.vmax_override, cfg.episode.ghost_probability), (Some([1.0, 1.0]), 0.0));
+    }
+
+    #[test]
+    fn bad_suites_are_refused() {
+        let err = |k, v: &[f32], n| Suite::new(k, &[], v, n, 0).unwrap_err().to_string();
+        assert!(err(SuiteKind::Table, &[1.0], 4).contains("custom suite only"));
+        assert!(err(SuiteKind::Custom, &[-1.0], 4).contains("positive"));
+        assert!(err(SuiteKind::Custom, &[], 0).contains("at least one episode"));
+    }
 }
