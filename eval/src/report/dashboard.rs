@@ -140,6 +140,12 @@ fn line_vs_vmax(
             .draw_series(points.iter().map(|&p| Circle::new(p, 3, c.filled())))
             .map_err(|e| e.to_string())?;
     }
+    draw_legend(&mut chart)
+}
+
+type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+fn draw_legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>) -> Result<(), String> {
     chart
         .configure_series_labels()
         .background_style(WHITE.mix(0.8))
@@ -148,8 +154,6 @@ fn line_vs_vmax(
         .draw()
         .map_err(|e| e.to_string())
 }
-
-type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
 /// A chart whose x axis is one slot per label (methods, scenarios), slots at 0, 1, 2, ….
 fn category_chart<'a, 'b>(
@@ -286,7 +290,7 @@ fn aggregate_outcomes(area: &Area<'_>, names: &[String], records: &[EpisodeRecor
         (OutcomeClass::PassiveCollision, RGBColor(255, 127, 14), "passive"),
         (OutcomeClass::Timeout, RGBColor(127, 127, 127), "timeout"),
     ];
-    for (ci, (class, c, label)) in classes.iter().enumerate() {
+    for (ci, (_, c, label)) in classes.iter().enumerate() {
         let mut rects = Vec::new();
         for (i, name) in names.iter().enumerate() {
             let mine: Vec<&EpisodeRecord> = records.iter().filter(|r| &r.controller == name).collect();
@@ -308,15 +312,8 @@ fn aggregate_outcomes(area: &Area<'_>, names: &[String], records: &[EpisodeRecor
             .map_err(|e| e.to_string())?
             .label(*label)
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], c.filled()));
-        let _ = class;
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 11))
-        .draw()
-        .map_err(|e| e.to_string())
+    draw_legend(&mut chart)
 }
 
 /// Runs cut short by the step budget count as timeouts in the picture.
@@ -378,13 +375,7 @@ pub fn write_vmax_study(records: &[EpisodeRecord], method: &str, path: &Path) ->
                 .label(label)
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], col.stroke_width(2)));
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 11))
-            .draw()
-            .map_err(|e| err(e.to_string()))?;
+        draw_legend(&mut chart).map_err(&err)?;
     }
     root.present().map_err(|e| err(e.to_string()))
 }
