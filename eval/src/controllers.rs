@@ -105,8 +105,12 @@ impl ControllerSpec {
     /// Builds the controller for observations of `cfg`.
     pub fn build(&self, cfg: &SimConfig) -> Result<Box<dyn Controller>, EvalError> {
         Ok(match &self.kind {
-            ControllerKind::Zero => Box::new(Reference { cfg: cfg.clone(), straight: false }),
-            ControllerKind::Straight => Box::new(Reference { cfg: cfg.clone(), straight: true }),
+            ControllerKind::Zero => {
+                Box::new(Reference { cfg: cfg.clone(), straight: false, rows: Vec::new() })
+            }
+            ControllerKind::Straight => {
+                Box::new(Reference { cfg: cfg.clone(), straight: true, rows: Vec::new() })
+            }
             ControllerKind::Dwa(c) => Box::new(Dwa::new(c.clone(), cfg)),
             ControllerKind::Mppi(c) => Box::new(Mppi::new(c.clone(), cfg)),
             ControllerKind::Learned(path) => Box::new(Learned::load(path, cfg)?),
@@ -134,22 +138,23 @@ const STRAIGHT_TURN_GAIN: f32 = 2.0;
 struct Reference {
     cfg: SimConfig,
     straight: bool,
+    /// No per-episode state; one slot per row for [`plan_rows`].
+    rows: Vec<()>,
 }
 
 impl Controller for Reference {
-    fn begin(&mut self, _: &[u64], _: u64) {}
+    fn begin(&mut self, episodes: &[u64], _: u64) {
+        self.rows = vec![(); episodes.len()];
+    }
     fn act(&mut self, obs: &[f32], active: &[bool], out: &mut [[f32; 2]]) {
-        let len = obs.len() / active.len().max(1);
-        let mut ranges = vec![0.0; self.cfg.lidar.rays];
-        for i in (0..active.len()).filter(|&i| active[i]) {
-            out[i] = if self.straight {
-                let view = decode(&self.cfg, &obs[i * len..(i + 1) * len], &mut ranges);
-                let w = self.cfg.robot.omega_max;
+        let (straight, w) = (self.straight, self.cfg.robot.omega_max);
+        plan_rows(&self.cfg, obs, active, &mut self.rows, out, |_, view, _| {
+            if straight {
                 [view.v_max, (STRAIGHT_TURN_GAIN * view.goal.angle()).clamp(-w, w)]
             } else {
                 [0.0, 0.0]
-            };
-        }
+            }
+        });
     }
 }
 

@@ -192,8 +192,8 @@ pub fn run(
         for chunk in ids.chunks(suite.batch.max(1)) {
             let mut envs: Vec<Env> = chunk.iter().map(|&k| Env::new(model.clone(), env_seed, k)).collect();
             let out = run_batch(&mut envs, &settings, controller.as_mut(), chunk, env_seed)?;
-            for (&k, (metrics, v_max, steps)) in chunk.iter().zip(out) {
-                env_steps += steps as u64;
+            for (&k, (metrics, v_max)) in chunk.iter().zip(out) {
+                env_steps += metrics.steps as u64;
                 records.push(EpisodeRecord {
                     controller: spec.label.clone(),
                     scenario: cell.scenario.clone(),
@@ -237,14 +237,14 @@ struct Slot {
     done: Option<EpisodeMetrics>,
 }
 
-/// Resets `envs`, steps them until each ends once, and returns (metrics, v_max, steps) per env.
+/// Resets `envs`, steps them until each ends once, and returns (metrics, v_max) per env.
 pub fn run_batch(
     envs: &mut [Env],
     settings: &legnav_sim::EpisodeSettings,
     controller: &mut dyn Controller,
     episodes: &[u64],
     seed: u64,
-) -> Result<Vec<(EpisodeMetrics, f32, u32)>, EvalError> {
+) -> Result<Vec<(EpisodeMetrics, f32)>, EvalError> {
     let Some(first) = envs.first() else { return Ok(Vec::new()) };
     let model = first.model().clone();
     let params = MetricParams::from_config(&model.cfg);
@@ -289,11 +289,7 @@ pub fn run_batch(
     Ok(slots
         .into_iter()
         .zip(v_max)
-        .map(|(s, v)| {
-            let m = s.done.expect("every episode ends by its step limit");
-            let steps = m.steps;
-            (m, v, steps)
-        })
+        .map(|(s, v)| (s.done.expect("every episode ends by its step limit"), v))
         .collect())
 }
 
