@@ -81,6 +81,19 @@ enum Command {
         /// Replay this trace instead of simulating.
         #[arg(long, value_name = "FILE")]
         trace: Option<PathBuf>,
+        /// Re-run an evaluated episode from this `legnav eval --out` directory, with its
+        /// controller (pick it with --controller, --cell and --episode as in episodes.jsonl).
+        #[arg(long, value_name = "DIR", conflicts_with = "trace")]
+        eval: Option<PathBuf>,
+        /// With --eval: the controller's label (default: the first evaluated).
+        #[arg(long, requires = "eval")]
+        controller: Option<String>,
+        /// With --eval: the cell (`cell` in episodes.jsonl).
+        #[arg(long, default_value_t = 0, requires = "eval")]
+        cell: usize,
+        /// With --eval: the episode within the cell (`episode` in episodes.jsonl).
+        #[arg(long, default_value_t = 0, requires = "eval")]
+        episode: u64,
         /// `.gif` for the animation, `.png` for the last frame.
         #[arg(long, value_name = "FILE")]
         out: Option<PathBuf>,
@@ -364,6 +377,10 @@ fn run(cli: Cli) -> Result<()> {
             steps,
             max_goal_distance,
             trace,
+            eval,
+            controller,
+            cell,
+            episode,
             out,
             frames,
             width,
@@ -377,6 +394,7 @@ fn run(cli: Cli) -> Result<()> {
             steps,
             max_goal_distance,
             trace,
+            eval: eval.map(|dir| render::EvalEpisode { dir, controller, cell, episode }),
             out,
             frames,
             width,

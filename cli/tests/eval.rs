@@ -93,6 +93,64 @@ fn dashboard_suite_with_a_learned_policy_and_planners() {
             "{f} differs between two runs with the same seed"
         );
     }
+
+    // Any evaluated episode replays with its controller: one frame per step plus the start,
+    // and the replayed metrics equal the record.
+    for (label, cell, episode) in [("CALF", 3, 1), ("MPPI", 9, 0)] {
+        let rec =
+            records.iter().find(|r| r.controller == label && r.cell == cell && r.episode == episode).unwrap();
+        let frames = dir.path().join(format!("frames-{label}"));
+        let cell_s = cell.to_string();
+        let episode_s = episode.to_string();
+        let o = legnav(&[
+            "render",
+            "--eval",
+            out_s,
+            "--controller",
+            label,
+            "--cell",
+            &cell_s,
+            "--episode",
+            &episode_s,
+            "--frames",
+            frames.to_str().unwrap(),
+            "--width",
+            "160",
+            "--height",
+            "120",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(stderr(&o).contains("matches episodes.jsonl"), "{}", stderr(&o));
+        assert_eq!(std::fs::read_dir(&frames).unwrap().count(), rec.metrics.steps as usize + 1, "{label}");
+    }
+    // A record that the replay does not reproduce is reported, not silently drawn.
+    let edited: String = lines
+        .lines()
+        .map(|l| {
+            let mut r: EpisodeRecord = serde_json::from_str(l).unwrap();
+            if r.controller == "MPPI" && r.cell == 9 && r.episode == 0 {
+                r.metrics.steps += 1;
+            }
+            serde_json::to_string(&r).unwrap() + "\n"
+        })
+        .collect();
+    std::fs::write(out.join("episodes.jsonl"), edited).unwrap();
+    let gif = dir.path().join("mppi.gif");
+    let o = legnav(&[
+        "render",
+        "--eval",
+        out_s,
+        "--controller",
+        "MPPI",
+        "--cell",
+        "9",
+        "--out",
+        gif.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("differs from episodes.jsonl"), "{}", stderr(&o));
+    let o = legnav(&["render", "--eval", out_s, "--controller", "DWA", "--out", gif.to_str().unwrap()]);
+    assert!(!o.status.success() && stderr(&o).contains("no controller \"DWA\""), "{}", stderr(&o));
 }
 
 #[test]

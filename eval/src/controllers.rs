@@ -131,6 +131,38 @@ impl ControllerSpec {
     }
 }
 
+impl ControllerSpec {
+    /// The inverse of [`ControllerSpec::describe`]: a controller as an evaluation's resolved
+    /// config recorded it (a policy path is read as written there, relative to the working
+    /// directory of the evaluation).
+    pub fn from_description(label: &str, value: &serde_json::Value) -> Result<Self, EvalError> {
+        let bad = |why: String| EvalError::Spec(label.to_string(), why);
+        fn config<T: serde::de::DeserializeOwned>(
+            value: &serde_json::Value,
+            bad: &dyn Fn(String) -> EvalError,
+        ) -> Result<T, EvalError> {
+            serde_json::from_value(value["config"].clone()).map_err(|e| bad(format!("planner config: {e}")))
+        }
+        let kind = match value["kind"].as_str() {
+            Some("zero") => ControllerKind::Zero,
+            Some("straight") => ControllerKind::Straight,
+            Some("dwa") => ControllerKind::Dwa(config(value, &bad)?),
+            Some("mppi") => ControllerKind::Mppi(config(value, &bad)?),
+            Some("policy") => {
+                let path = value["path"].as_str().ok_or_else(|| bad("policy without a \"path\"".into()))?;
+                if !Path::new(path).is_file() {
+                    return Err(bad(format!(
+                        "policy file {path} not found (paths are relative to where the evaluation ran)"
+                    )));
+                }
+                ControllerKind::Learned(PathBuf::from(path))
+            }
+            other => return Err(bad(format!("unknown controller kind {other:?}"))),
+        };
+        Ok(Self { label: label.to_string(), kind })
+    }
+}
+
 /// ω = gain·bearing for the `straight` reference.
 const STRAIGHT_TURN_GAIN: f32 = 2.0;
 

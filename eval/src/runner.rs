@@ -177,21 +177,12 @@ pub fn run(
     let mut records = Vec::with_capacity(suite.total_episodes());
     let mut env_steps = 0;
     for (c, cell) in suite.cells.iter().enumerate() {
-        let cfg = suite.cell_config(base, cell);
-        let mut scenarios = legnav_sim::scenario::builtin_scenarios();
-        for (origin, text) in &files {
-            let parsed = legnav_sim::scenario_file::FileScenario::from_toml(text, origin)
-                .map_err(|e| EvalError::Spec(origin.clone(), e.to_string()))?;
-            scenarios.push(Box::new(parsed));
-        }
-        let model = SimModel::with_scenarios(cfg, scenarios)?;
-        let mut settings = model.settings_for(&[cell.scenario.as_str()], suite.max_goal_distance)?;
-        settings.ghost_probability = 0.0;
+        let (model, settings) = cell_model(suite, base, cell, &files)?;
         let env_seed = derive_seed(suite.seed, c as u64);
         let ids: Vec<u64> = (0..suite.episodes_per_cell as u64).collect();
         for chunk in ids.chunks(suite.batch.max(1)) {
             let mut envs: Vec<Env> = chunk.iter().map(|&k| Env::new(model.clone(), env_seed, k)).collect();
-            let out = run_batch(&mut envs, &settings, controller.as_mut(), chunk, env_seed)?;
+            let out = run_batch(&mut envs, &settings, controller.as_mut(), chunk, env_seed, None)?;
             for (&k, (metrics, v_max)) in chunk.iter().zip(out) {
                 env_steps += metrics.steps as u64;
                 records.push(EpisodeRecord {
@@ -217,6 +208,59 @@ pub fn run(
     })
 }
 
+/// The simulator model and episode settings of one cell.
+fn cell_model(
+    suite: &Suite,
+    base: &SimConfig,
+    cell: &Cell,
+    files: &[(String, String)],
+) -> Result<(std::sync::Arc<SimModel>, legnav_sim::EpisodeSettings), EvalError> {
+    let mut scenarios = legnav_sim::scenario::builtin_scenarios();
+    for (origin, text) in files {
+        let parsed = legnav_sim::scenario_file::FileScenario::from_toml(text, origin)
+            .map_err(|e| EvalError::Spec(origin.clone(), e.to_string()))?;
+        scenarios.push(Box::new(parsed));
+    }
+    let model = SimModel::with_scenarios(suite.cell_config(base, cell), scenarios)?;
+    let mut settings = model.settings_for(&[cell.scenario.as_str()], suite.max_goal_distance)?;
+    settings.ghost_probability = 0.0;
+    Ok((model, settings))
+}
+
+/// Re-runs episode `episode` of cell `cell` exactly as [`run`] ran it: the same seeds and the
+/// same batch of neighbours (a learned policy's batched arithmetic then matches bit for bit).
+/// `watch` sees that episode's environment after its reset and after every step, the last one
+/// included. Returns its metrics and v_max.
+pub fn replay(
+    suite: &Suite,
+    base: &SimConfig,
+    spec: &ControllerSpec,
+    cell: usize,
+    episode: u64,
+    watch: &mut dyn FnMut(&Env),
+) -> Result<(EpisodeMetrics, f32), EvalError> {
+    let cell_spec = suite.cells.get(cell).ok_or_else(|| {
+        EvalError::Spec(format!("cell {cell}"), format!("the suite has {} cells", suite.cells.len()))
+    })?;
+    if episode >= suite.episodes_per_cell as u64 {
+        return Err(EvalError::Spec(
+            format!("episode {episode}"),
+            format!("the suite runs {} episodes per cell", suite.episodes_per_cell),
+        ));
+    }
+    let files = read_scenario_files(&suite.scenario_files)?;
+    let (model, settings) = cell_model(suite, base, cell_spec, &files)?;
+    let env_seed = derive_seed(suite.seed, cell as u64);
+    let batch = suite.batch.max(1) as u64;
+    let first = episode / batch * batch;
+    let chunk: Vec<u64> = (first..(first + batch).min(suite.episodes_per_cell as u64)).collect();
+    let mut envs: Vec<Env> = chunk.iter().map(|&k| Env::new(model.clone(), env_seed, k)).collect();
+    let mut controller = spec.build(base)?;
+    let row = (episode - first) as usize;
+    let mut out = run_batch(&mut envs, &settings, controller.as_mut(), &chunk, env_seed, Some((row, watch)))?;
+    Ok(out.swap_remove(row))
+}
+
 /// (path, text) of every scenario file, each parsed once so a bad file fails before any episode.
 fn read_scenario_files(paths: &[std::path::PathBuf]) -> Result<Vec<(String, String)>, EvalError> {
     paths
@@ -238,12 +282,15 @@ struct Slot {
 }
 
 /// Resets `envs`, steps them until each ends once, and returns (metrics, v_max) per env.
+/// `watch = Some((row, f))` calls `f` with that environment after its reset and each of its
+/// steps.
 pub fn run_batch(
     envs: &mut [Env],
     settings: &legnav_sim::EpisodeSettings,
     controller: &mut dyn Controller,
     episodes: &[u64],
     seed: u64,
+    mut watch: Option<(usize, &mut dyn FnMut(&Env))>,
 ) -> Result<Vec<(EpisodeMetrics, f32)>, EvalError> {
     let Some(first) = envs.first() else { return Ok(Vec::new()) };
     let model = first.model().clone();
@@ -256,6 +303,11 @@ pub fn run_batch(
         env.reset(settings, row)?;
         let r = env.robot();
         slot.trace.begin(Vec2::new(r.x, r.y), env.remaining_waypoints(), env.info().min_shoe_gap);
+    }
+    if let Some((row, f)) = watch.as_mut()
+        && let Some(env) = envs.get(*row)
+    {
+        f(env);
     }
     let v_max: Vec<f32> = envs.iter().map(|e| e.robot().v_max).collect();
     controller.begin(episodes, seed);
@@ -282,6 +334,11 @@ pub fn run_batch(
                     slot.done = Some(slot.trace.finish(&info.events, &params));
                 }
             });
+        if let Some((row, f)) = watch.as_mut()
+            && active.get(*row) == Some(&true)
+        {
+            f(&envs[*row]);
+        }
         for (a, slot) in active.iter_mut().zip(&slots) {
             *a = slot.done.is_none();
         }

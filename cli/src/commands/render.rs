@@ -1,11 +1,13 @@
-//! `legnav render`: an episode (live, or replayed from a `legnav step` trace) as a GIF, one
-//! PNG frame, or a PNG sequence.
+//! `legnav render`: an episode (live, replayed from a `legnav step` trace, or re-run from an
+//! evaluation's records with its controller) as a GIF, one PNG frame, or a PNG sequence.
 
 use std::io::{BufRead, BufReader, BufWriter};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
+use legnav_eval::ControllerSpec;
+use legnav_eval::runner::{EpisodeRecord, Suite};
 use legnav_render::{GifWriter, PedestrianView, Renderer, Snapshot, reward_terms};
 use legnav_sim::geometry::{Circle, OrientedBox, Segment, Vec2};
 use legnav_sim::lidar::RayCorruption;
@@ -24,11 +26,21 @@ pub struct RenderOptions {
     pub steps: u64,
     pub max_goal_distance: f32,
     pub trace: Option<PathBuf>,
+    pub eval: Option<EvalEpisode>,
     pub out: Option<PathBuf>,
     pub frames: Option<PathBuf>,
     pub width: u32,
     pub height: u32,
     pub bodies: bool,
+}
+
+/// One episode of a `legnav eval` output directory.
+pub struct EvalEpisode {
+    pub dir: PathBuf,
+    /// The controller's label (default: the first of the evaluation).
+    pub controller: Option<String>,
+    pub cell: usize,
+    pub episode: u64,
 }
 
 /// Where frames go.
@@ -96,9 +108,11 @@ pub fn run(opts: &RenderOptions) -> Result<()> {
     let mut renderer = Renderer::new(opts.width, opts.height)?;
     let mut out = Output::new(opts)?;
     let delay = ((opts.cfg.dt * 100.0).round() as u16).max(2);
-    match &opts.trace {
-        Some(trace) => replay(trace, opts, &mut renderer, &mut out, delay)?,
-        None => live(opts, &mut renderer, &mut out, delay)?,
+    match (&opts.trace, &opts.eval) {
+        (Some(_), Some(_)) => bail!("give either --trace or --eval, not both"),
+        (Some(trace), None) => replay(trace, opts, &mut renderer, &mut out, delay)?,
+        (None, Some(pick)) => evaluated(pick, opts, &mut renderer, &mut out)?,
+        (None, None) => live(opts, &mut renderer, &mut out, delay)?,
     }
     let frames = out.finish(&renderer)?;
     tracing::info!(frames, seconds = start.elapsed().as_secs_f64(), "rendered");
@@ -128,6 +142,81 @@ fn live(opts: &RenderOptions, renderer: &mut Renderer, out: &mut Output, delay: 
         if info.outcome.is_some() {
             env.reset(&settings, &mut obs)?;
             totals = RewardParts::default();
+        }
+    }
+    Ok(())
+}
+
+/// Re-runs one evaluated episode with its controller, from the evaluation's resolved suite,
+/// simulator config and controller description, and checks it against its JSONL record.
+fn evaluated(
+    pick: &EvalEpisode,
+    opts: &RenderOptions,
+    renderer: &mut Renderer,
+    out: &mut Output,
+) -> Result<()> {
+    let read = |name: &str| -> Result<String> {
+        let path = pick.dir.join(name);
+        std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {} (an `legnav eval` --out directory?)", path.display()))
+    };
+    let resolved: Value = serde_json::from_str(&read("eval-config.json")?).context("eval-config.json")?;
+    let suite: Suite =
+        serde_json::from_value(resolved["suite"].clone()).context("eval-config.json: \"suite\"")?;
+    let cfg = SimConfig::from_toml_str(&read("sim-config.toml")?).context("sim-config.toml")?;
+    let controllers =
+        resolved["controllers"].as_array().context("eval-config.json: no \"controllers\" list")?;
+    let entry = match &pick.controller {
+        Some(label) => {
+            controllers.iter().find(|c| c["label"].as_str() == Some(label.as_str())).with_context(|| {
+                let known: Vec<&str> = controllers.iter().filter_map(|c| c["label"].as_str()).collect();
+                format!("no controller {label:?} in this evaluation (it has {known:?})")
+            })?
+        }
+        None => controllers.first().context("the evaluation lists no controller")?,
+    };
+    let label = entry["label"].as_str().context("controller without a \"label\"")?;
+    let spec = ControllerSpec::from_description(label, &entry["spec"])?;
+    let delay = ((cfg.dt * 100.0).round() as u16).max(2);
+    let mut totals = RewardParts::default();
+    let mut first = true;
+    let mut failure = None;
+    let mut watch = |env: &Env| {
+        if failure.is_some() {
+            return;
+        }
+        if !first {
+            accumulate(&mut totals, &env.info().reward);
+        }
+        first = false;
+        let mut snap = Snapshot::from_env(env, &totals);
+        snap.show_bodies = opts.bodies;
+        renderer.draw(&snap);
+        failure = out.add(renderer, delay).err();
+    };
+    let (metrics, v_max) =
+        legnav_eval::runner::replay(&suite, &cfg, &spec, pick.cell, pick.episode, &mut watch)?;
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    let recorded = read("episodes.jsonl")?
+        .lines()
+        .filter_map(|l| serde_json::from_str::<EpisodeRecord>(l).ok())
+        .find(|r| r.controller == label && r.cell == pick.cell && r.episode == pick.episode);
+    match recorded {
+        Some(r) if r.metrics == metrics && r.v_max == v_max => {
+            tracing::info!(controller = label, outcome = ?metrics.outcome, steps = metrics.steps, "replayed; matches episodes.jsonl")
+        }
+        Some(r) => bail!(
+            "the replay differs from episodes.jsonl ({:?} after {} steps recorded, {:?} after {} replayed): \
+             the policy file, a scenario file or the code changed since the evaluation",
+            r.metrics.outcome,
+            r.metrics.steps,
+            metrics.outcome,
+            metrics.steps
+        ),
+        None => {
+            tracing::warn!(controller = label, "episodes.jsonl has no record of this episode to compare with")
         }
     }
     Ok(())
