@@ -281,6 +281,9 @@ struct Slot {
     done: Option<EpisodeMetrics>,
 }
 
+/// A row of a batch to observe, and what observes it.
+pub type Watch<'a> = (usize, &'a mut dyn FnMut(&Env));
+
 /// Resets `envs`, steps them until each ends once, and returns (metrics, v_max) per env.
 /// `watch = Some((row, f))` calls `f` with that environment after its reset and each of its
 /// steps.
@@ -290,7 +293,7 @@ pub fn run_batch(
     controller: &mut dyn Controller,
     episodes: &[u64],
     seed: u64,
-    mut watch: Option<(usize, &mut dyn FnMut(&Env))>,
+    mut watch: Option<Watch<'_>>,
 ) -> Result<Vec<(EpisodeMetrics, f32)>, EvalError> {
     let Some(first) = envs.first() else { return Ok(Vec::new()) };
     let model = first.model().clone();
