@@ -8,6 +8,9 @@ use std::process::{Command, Output};
 use legnav_eval::runner::EpisodeRecord;
 use legnav_policy::calf::CalfConfig;
 use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
+use legnav_policy::tagd::TagdConfig;
+use legnav_sim::SimConfig;
+use legnav_sim::observation::ObservationScale;
 
 fn legnav(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_legnav")).args(args).output().expect("legnav runs")
@@ -151,6 +154,67 @@ fn dashboard_suite_with_a_learned_policy_and_planners() {
     assert!(stderr(&o).contains("differs from episodes.jsonl"), "{}", stderr(&o));
     let o = legnav(&["render", "--eval", out_s, "--controller", "DWA", "--out", gif.to_str().unwrap()]);
     assert!(!o.status.success() && stderr(&o).contains("no controller \"DWA\""), "{}", stderr(&o));
+}
+
+/// An untrained TAGD-SAC policy file for `sim`'s observation.
+fn tagd_file(dir: &Path, name: &str, sim: &SimConfig) -> String {
+    let tagd = TagdConfig::public_code(ObservationScale::of(sim));
+    let learner = OffPolicy::new(OffPolicyConfig::tagd_sac(tagd), sim.observation_len(), 2, 7).unwrap();
+    let path = dir.join(name);
+    std::fs::write(&path, learner.policy_bytes(0, Some("paper")).unwrap()).unwrap();
+    path.to_str().unwrap().to_string()
+}
+
+/// TAGD and VanillaE2E policy files evaluate beside CALF; a TAGD policy that decodes the
+/// observation with another control period is refused.
+#[test]
+fn tagd_and_mlp_policies_evaluate() {
+    let dir = tempfile::tempdir().unwrap();
+    let paper = SimConfig::profile("paper").unwrap();
+    let tagd = format!("TAGD={}", tagd_file(dir.path(), "tagd.safetensors", &paper));
+    let mlp_learner = OffPolicy::new(
+        OffPolicyConfig {
+            encoder: legnav_policy::encoder::EncoderSpec::Flat,
+            actor_hidden: vec![128, 128],
+            critic_hidden: vec![128, 128],
+            ..OffPolicyConfig::sac()
+        },
+        662,
+        2,
+        1,
+    )
+    .unwrap();
+    let mlp_path = dir.path().join("mlp.safetensors");
+    std::fs::write(&mlp_path, mlp_learner.policy_bytes(0, Some("paper")).unwrap()).unwrap();
+    let mlp = format!("VanillaE2E={}", mlp_path.display());
+    let out = dir.path().join("eval");
+    let o = legnav(&[
+        "eval",
+        "--policy",
+        &tagd,
+        "--policy",
+        &mlp,
+        "--suite",
+        "custom",
+        "--scenarios",
+        "s-corridor",
+        "--vmax",
+        "1.0",
+        "--episodes",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let table = std::fs::read_to_string(out.join("table.md")).unwrap();
+    assert!(table.contains("| TAGD | E2E RL |") && table.contains("| VanillaE2E | E2E RL |"), "{table}");
+
+    let mut slow = paper.clone();
+    slow.dt *= 2.0;
+    let other = tagd_file(dir.path(), "tagd-slow.safetensors", &slow);
+    let o = legnav(&["eval", "--policy", &other, "--episodes", "1", "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("TAGD encoder decodes observations"), "{}", stderr(&o));
 }
 
 #[test]

@@ -291,6 +291,15 @@ pub fn check_compatible(header: &PolicyHeader, cfg: &SimConfig) -> Result<(), St
             trained.observation.layout, cfg.observation.layout
         ));
     }
+    if let legnav_policy::encoder::EncoderSpec::Tagd(t) = &header.model
+        && t.scale != legnav_sim::observation::ObservationScale::of(cfg)
+    {
+        return Err(format!(
+            "its TAGD encoder decodes observations as {:?}, the evaluation's simulator writes {:?}",
+            t.scale,
+            legnav_sim::observation::ObservationScale::of(cfg)
+        ));
+    }
     if header.action_squashing != "tanh-gaussian" {
         return Err(format!("unknown action squashing `{}`", header.action_squashing));
     }

@@ -1,11 +1,12 @@
 //! The observation encoder in front of the actor and critic heads: the identity (the heads read
-//! the raw observation, as the MLP baselines and Pendulum do) or CALF.
+//! the raw observation, as the MLP baselines and Pendulum do), CALF, or TAGD.
 
 use burn::module::Module;
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::calf::{Calf, CalfConfig};
+use crate::tagd::{Tagd, TagdConfig};
 
 /// Which encoder a model uses; part of every checkpoint header.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -14,6 +15,7 @@ pub enum EncoderSpec {
     /// No encoder: the heads' MLPs see the flat observation (VanillaE2E, Pendulum).
     Flat,
     Calf(CalfConfig),
+    Tagd(TagdConfig),
 }
 
 impl EncoderSpec {
@@ -22,6 +24,7 @@ impl EncoderSpec {
         match self {
             Self::Flat => obs_len,
             Self::Calf(c) => c.embedding_len(),
+            Self::Tagd(c) => c.embedding_len(),
         }
     }
 
@@ -42,6 +45,20 @@ impl EncoderSpec {
                 }
                 Ok(())
             }
+            Self::Tagd(c) => {
+                c.validate()?;
+                let expected = c.scale.observation_len();
+                if expected != obs_len {
+                    return Err(format!(
+                        "tagd expects {expected} observation values ({} frames × {} rays + {} global), \
+                         the environment gives {obs_len}",
+                        c.scale.frames,
+                        c.scale.rays,
+                        c.scale.global_len()
+                    ));
+                }
+                Ok(())
+            }
         }
     }
 
@@ -50,6 +67,7 @@ impl EncoderSpec {
         match self {
             Self::Flat => "mlp",
             Self::Calf(_) => "calf",
+            Self::Tagd(_) => "tagd",
         }
     }
 }
@@ -57,24 +75,27 @@ impl EncoderSpec {
 #[derive(Module, Debug)]
 pub struct Encoder {
     pub calf: Option<Calf>,
+    pub tagd: Option<Tagd>,
 }
 
 impl Encoder {
     pub fn new(spec: &EncoderSpec, device: &Device) -> Self {
         match spec {
-            EncoderSpec::Flat => Self { calf: None },
-            EncoderSpec::Calf(cfg) => Self { calf: Some(Calf::new(cfg, device)) },
+            EncoderSpec::Flat => Self { calf: None, tagd: None },
+            EncoderSpec::Calf(cfg) => Self { calf: Some(Calf::new(cfg, device)), tagd: None },
+            EncoderSpec::Tagd(cfg) => Self { calf: None, tagd: Some(Tagd::new(cfg, device)) },
         }
     }
 
     pub fn forward(&self, obs: Tensor<2>) -> Tensor<2> {
-        match &self.calf {
-            Some(calf) => calf.forward(obs),
-            None => obs,
+        match (&self.calf, &self.tagd) {
+            (Some(calf), _) => calf.forward(obs),
+            (None, Some(tagd)) => tagd.forward(obs),
+            (None, None) => obs,
         }
     }
 
     pub fn is_identity(&self) -> bool {
-        self.calf.is_none()
+        self.calf.is_none() && self.tagd.is_none()
     }
 }

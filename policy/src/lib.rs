@@ -3,6 +3,7 @@
 //!
 //! - [`calf`]: the paper's CALF encoder (per-frame 1D-CNN tokens, temporal self-attention,
 //!   fusion MLP); [`encoder`] puts it (or nothing, for MLP baselines) in front of the heads.
+//! - [`tagd`]: the TAGD baseline's encoder (sector descriptors, spatial and temporal attention).
 //! - [`nets`]: MLP actor (tanh-squashed Gaussian) and critics (scalar or quantile heads).
 //! - [`acting`]: the inference copy of a policy, batched, with CALF's per-frame token cache.
 //! - [`replay`]: a uniform replay buffer that stores each LiDAR frame once.
@@ -10,7 +11,7 @@
 //! - [`checkpoint`]: policy files (safetensors + header) and exact-resume trainer checkpoints.
 //! - [`train`]: the single-process off-policy loop over any [`legnav_sim::batch::BatchEnv`].
 //!
-//! Not built yet (issue 4): TAGD, PPO.
+//! Not built yet (issue 4): PPO.
 
 pub mod acting;
 pub mod calf;
@@ -20,6 +21,7 @@ pub mod nets;
 pub mod offpolicy;
 pub mod preset;
 pub mod replay;
+pub mod tagd;
 pub mod train;
 
 /// The CPU device every learner uses: burn's pure-Rust `flex` backend (chosen by measurement,

@@ -161,10 +161,40 @@ impl OffPolicyConfig {
         }
     }
 
+    /// TAGD with a SAC head, sized as the public code's TAGD (`legnav-sim-code.md` §11: actor
+    /// and critics 128-64-64, γ 0.98, τ 0.005, lr 3e-4, batch 256, buffer 600 k). The public
+    /// code trains it with DDPG and a separate encoder per network; here the one encoder is
+    /// trained by the critics and by the actor at full scale, with SAC's entropy tuning.
+    pub fn tagd_sac(tagd: crate::tagd::TagdConfig) -> Self {
+        Self {
+            critic: CriticKind::Twin,
+            encoder: EncoderSpec::Tagd(tagd),
+            actor_hidden: vec![128, 64, 64],
+            critic_hidden: vec![128, 64, 64],
+            encoder_gradients: EncoderGradients { from_critic: true, actor_scale: 1.0 },
+            next_action_features: NextActionFeatures::Target,
+            learning_rate: 3e-4,
+            alpha_learning_rate: None,
+            gamma: 0.98,
+            tau: 0.005,
+            batch_size: 256,
+            buffer_size: 600_000,
+            learning_starts: 10_000,
+            initial_alpha: 1.0,
+            target_entropy: Some(-2.0),
+            adam_epsilon: 1e-8,
+            updates_per_transition: 50.0 / 2048.0,
+            replay_precision: FramePrecision::F16,
+        }
+    }
+
     /// How the replay buffer splits observations: frames shared between stacks under CALF.
     pub fn replay_layout(&self, obs_len: usize) -> ObsLayout {
         match &self.encoder {
             EncoderSpec::Calf(c) => ObsLayout { global: c.global_len, frames: c.frames, frame_len: c.rays },
+            EncoderSpec::Tagd(c) => {
+                ObsLayout { global: c.scale.global_len(), frames: c.scale.frames, frame_len: c.scale.rays }
+            }
             EncoderSpec::Flat => ObsLayout::flat(obs_len),
         }
     }

@@ -94,8 +94,9 @@ pub struct RunSection {
     pub log_every_env_steps: usize,
 }
 
-const BUILTIN: [(&str, &str); 3] = [
+const BUILTIN: [(&str, &str); 4] = [
     ("sac-quick", include_str!("../presets/sac-quick.toml")),
+    ("tagd-sac-quick", include_str!("../presets/tagd-sac-quick.toml")),
     ("tqc-quick", include_str!("../presets/tqc-quick.toml")),
     ("smoke", include_str!("../presets/smoke.toml")),
 ];
@@ -162,6 +163,17 @@ impl TrainPreset {
         if self.run.replay_capacity == 0 {
             return Err("run.replay_capacity must be positive".into());
         }
+        // TAGD decodes its own input: its numbers must be the simulator's.
+        if let crate::encoder::EncoderSpec::Tagd(t) = &self.learner.encoder {
+            let sim = legnav_sim::SimConfig::profile(&self.sim.profile).map_err(|e| e.to_string())?;
+            let actual = legnav_sim::observation::ObservationScale::of(&sim);
+            if t.scale != actual {
+                return Err(format!(
+                    "learner.encoder.scale {:?} is not the `{}` profile's observation {actual:?}",
+                    t.scale, self.sim.profile
+                ));
+            }
+        }
         Ok(())
     }
 
@@ -181,7 +193,7 @@ mod tests {
         for name in TrainPreset::builtin_names() {
             let p = TrainPreset::builtin(name).unwrap();
             assert_eq!(p.name, name);
-            assert!(matches!(p.learner.encoder, EncoderSpec::Calf(_)));
+            assert!(matches!(p.learner.encoder, EncoderSpec::Calf(_) | EncoderSpec::Tagd(_)));
             let again = TrainPreset::from_toml(&p.to_toml(), "round trip").unwrap();
             assert_eq!(p, again);
         }
@@ -201,5 +213,8 @@ mod tests {
         let e = TrainPreset::from_toml(&text, "my.toml").unwrap_err().to_string();
         assert!(e.contains("sim.envs"), "{e}");
         assert!(TrainPreset::builtin("nope").unwrap_err().to_string().contains("sac-quick"));
+        let text = include_str!("../presets/tagd-sac-quick.toml").replace("dt = 0.", "dt = 1.");
+        let e = TrainPreset::from_toml(&text, "tagd.toml").unwrap_err().to_string();
+        assert!(e.contains("learner.encoder.scale") && e.contains("`paper` profile"), "{e}");
     }
 }

@@ -24,28 +24,89 @@ pub fn ray_angle(i: usize, rays: usize) -> f32 {
     -std::f32::consts::PI + i as f32 * std::f32::consts::TAU / rays as f32
 }
 
+/// The numbers that turn an observation row back into physical units, without the rest of the
+/// simulator configuration: what a network that decodes its own input (TAGD) carries in its
+/// checkpoint header.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObservationScale {
+    pub frames: usize,
+    pub rays: usize,
+    /// LiDAR d_max and the robot radius (a range r is stored as (d_max − r)/(d_max − radius)).
+    pub range: f32,
+    pub robot_radius: f32,
+    /// Goal offsets and distances are stored divided by this.
+    pub distance_scale: f32,
+    pub vmax_span: f32,
+    pub vmax_offset: f32,
+    pub omega_max: f32,
+    /// The control period: odometry from the applied velocity covers this time.
+    pub dt: f32,
+}
+
+impl ObservationScale {
+    pub fn of(cfg: &SimConfig) -> Self {
+        let o = &cfg.observation;
+        Self {
+            frames: o.frames,
+            rays: cfg.lidar.rays,
+            range: cfg.lidar.range,
+            robot_radius: cfg.robot.radius,
+            distance_scale: o.distance_scale,
+            vmax_span: o.vmax_span,
+            vmax_offset: o.vmax_offset,
+            omega_max: cfg.robot.omega_max,
+            dt: cfg.dt,
+        }
+    }
+
+    /// Values per observation row: the goal stack, the kin vector and the scans.
+    pub fn observation_len(&self) -> usize {
+        self.frames * (3 + self.rays) + 5
+    }
+
+    /// Values before the first scan (goal stack + kin vector).
+    pub fn global_len(&self) -> usize {
+        3 * self.frames + 5
+    }
+
+    /// The goal in the robot frame of frame `k` (0 the oldest, `frames − 1` the newest).
+    pub fn frame_goal(&self, obs: &[f32], k: usize) -> Vec2 {
+        Vec2::new(obs[3 * k], obs[3 * k + 1]) * self.distance_scale
+    }
+
+    /// Frame `k`'s ranges in metres into `ranges` (length `rays`).
+    pub fn frame_ranges(&self, obs: &[f32], k: usize, ranges: &mut [f32]) {
+        let start = self.global_len() + k * self.rays;
+        let span = self.range - self.robot_radius;
+        for (d, inv) in ranges.iter_mut().zip(&obs[start..start + self.rays]) {
+            *d = self.range - inv * span;
+        }
+    }
+
+    /// The newest frame's goal and the kin vector.
+    pub fn view(&self, obs: &[f32]) -> ObservationView {
+        let kin = &obs[3 * self.frames..3 * self.frames + 5];
+        let v_max = kin[2] * self.vmax_span + self.vmax_offset;
+        ObservationView {
+            goal: self.frame_goal(obs, self.frames - 1),
+            goal_distance: kin[3] * self.distance_scale,
+            v: kin[0] * v_max.max(1e-3),
+            omega: kin[1] * self.omega_max,
+            v_max,
+        }
+    }
+}
+
 /// Decodes `obs` (one row of `cfg`'s layout) and writes the newest scan's ranges in metres into
 /// `ranges` (length `cfg.lidar.rays`). Ranges are only as exact as the normalisation allows:
 /// anything at or beyond d_max reads as d_max, and a zeroed (pepper) ray reads as the robot radius.
 pub fn decode(cfg: &SimConfig, obs: &[f32], ranges: &mut [f32]) -> ObservationView {
-    let o = &cfg.observation;
-    let (n, rays) = (o.frames, cfg.lidar.rays);
-    assert_eq!(obs.len(), cfg.observation_len(), "observation row length");
-    assert_eq!(ranges.len(), rays, "range buffer length");
-    let pose = &obs[3 * (n - 1)..3 * n];
-    let kin = &obs[3 * n..3 * n + 5];
-    let v_max = kin[2] * o.vmax_span + o.vmax_offset;
-    let span = cfg.lidar.range - cfg.robot.radius;
-    for (d, inv) in ranges.iter_mut().zip(&obs[3 * n + 5 + (n - 1) * rays..]) {
-        *d = cfg.lidar.range - inv * span;
-    }
-    ObservationView {
-        goal: Vec2::new(pose[0], pose[1]) * o.distance_scale,
-        goal_distance: kin[3] * o.distance_scale,
-        v: kin[0] * v_max.max(1e-3),
-        omega: kin[1] * cfg.robot.omega_max,
-        v_max,
-    }
+    let scale = ObservationScale::of(cfg);
+    assert_eq!(obs.len(), scale.observation_len(), "observation row length");
+    assert_eq!(ranges.len(), scale.rays, "range buffer length");
+    scale.frame_ranges(obs, scale.frames - 1, ranges);
+    scale.view(obs)
 }
 
 #[cfg(test)]

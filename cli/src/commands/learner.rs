@@ -9,7 +9,9 @@ use legnav_policy::calf::{CalfConfig, ScanPadding};
 use legnav_policy::encoder::EncoderSpec;
 use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
 use legnav_policy::replay::{Batch, ReplayBuffer};
+use legnav_policy::tagd::TagdConfig;
 use legnav_policy::train::OffPolicyTrainer;
+use legnav_sim::observation::ObservationScale;
 use legnav_sim::{SimConfig, VecEnv};
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
@@ -22,6 +24,18 @@ pub enum ModelKind {
     Calf,
     /// VanillaE2E: MLP heads on the flat 662-d observation.
     Mlp,
+    /// TAGD: sector descriptors with spatial and temporal attention (SAC head).
+    Tagd,
+}
+
+impl ModelKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Calf => "calf",
+            Self::Mlp => "mlp",
+            Self::Tagd => "tagd",
+        }
+    }
 }
 
 pub use super::bench::RlAlgo;
@@ -48,6 +62,17 @@ pub fn learner_config(
             critic_hidden: vec![128, 128],
             ..base
         },
+        ModelKind::Tagd => {
+            let tagd = TagdConfig::public_code(ObservationScale::of(sim));
+            match algo {
+                RlAlgo::Sac => OffPolicyConfig::tagd_sac(tagd),
+                RlAlgo::Tqc => OffPolicyConfig {
+                    critic: OffPolicyConfig::tqc().critic,
+                    target_entropy: Some(-2.0),
+                    ..OffPolicyConfig::tagd_sac(tagd)
+                },
+            }
+        }
     }
 }
 
@@ -71,10 +96,7 @@ pub fn summary(model: ModelKind, algo: RlAlgo, sim: &SimConfig) -> Result<ModelS
     let (encoder, actor, per_critic) = learner.parameter_counts();
     let critics = learner.critic_count();
     Ok(ModelSummary {
-        model: match model {
-            ModelKind::Calf => "calf",
-            ModelKind::Mlp => "mlp",
-        },
+        model: model.name(),
         algo: algo.name(),
         observation_len: obs,
         encoder,
@@ -146,10 +168,7 @@ pub fn bench(
         bail!("nothing to time: give --batch and/or --act-batch sizes");
     }
     let mut results = Vec::new();
-    let model_name = match model {
-        ModelKind::Calf => "calf",
-        ModelKind::Mlp => "mlp",
-    };
+    let model_name = model.name();
     let obs_len = sim.observation_len();
     for &algo in algos {
         for &b in batches {
@@ -187,7 +206,7 @@ pub fn bench(
             buffer.sample(rows, &mut rng, &mut batch);
             let cached = [false, true];
             for use_cache in cached {
-                if use_cache && matches!(model, ModelKind::Mlp) {
+                if use_cache && model != ModelKind::Calf {
                     continue;
                 }
                 let mut cache = TokenCache::default();

@@ -142,10 +142,12 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
     trainer.begin(&mut venv)?;
     info!(
         preset = %preset.name,
+        model = preset.learner.encoder.name(),
+        algo = preset.learner.critic.algo_name(),
         run_dir = %run_dir.display(),
         envs = preset.sim.envs,
         steps = preset.run.total_env_steps,
-        "training CALF single-process"
+        "training single-process"
     );
     let mut progress_file = std::fs::OpenOptions::new()
         .create(true)
