@@ -300,7 +300,8 @@ enum BenchCommand {
         #[arg(long, value_enum, default_value = "pendulum")]
         env: bench::RlEnv,
         #[arg(long, value_enum, default_value = "sac")]
-        algo: bench::RlAlgo,
+        algo: bench::RlBenchAlgo,
+        /// Env steps of training (PPO rounds up to whole rollouts).
         #[arg(long, default_value_t = 20_000)]
         steps: usize,
         #[arg(long, default_value_t = 1)]

@@ -165,7 +165,7 @@ fn tagd_file(dir: &Path, name: &str, sim: &SimConfig) -> String {
     path.to_str().unwrap().to_string()
 }
 
-/// TAGD and VanillaE2E policy files evaluate beside CALF; a TAGD policy that decodes the
+/// TAGD, VanillaE2E and CALF-PPO policy files evaluate; a TAGD policy that decodes the
 /// observation with another control period is refused.
 #[test]
 fn tagd_and_mlp_policies_evaluate() {
@@ -187,6 +187,11 @@ fn tagd_and_mlp_policies_evaluate() {
     let mlp_path = dir.path().join("mlp.safetensors");
     std::fs::write(&mlp_path, mlp_learner.policy_bytes(0, Some("paper")).unwrap()).unwrap();
     let mlp = format!("VanillaE2E={}", mlp_path.display());
+    let calf = CalfConfig::paper(216, 3, 14);
+    let ppo = legnav_policy::ppo::Ppo::new(legnav_policy::ppo::PpoConfig::calf(calf), 662, 2, 2).unwrap();
+    let ppo_path = dir.path().join("calf-ppo.safetensors");
+    std::fs::write(&ppo_path, ppo.policy_bytes(0, Some("paper")).unwrap()).unwrap();
+    let ppo = format!("CALF_PPO={}", ppo_path.display());
     let out = dir.path().join("eval");
     let o = legnav(&[
         "eval",
@@ -194,6 +199,8 @@ fn tagd_and_mlp_policies_evaluate() {
         &tagd,
         "--policy",
         &mlp,
+        "--policy",
+        &ppo,
         "--suite",
         "custom",
         "--scenarios",
@@ -207,7 +214,9 @@ fn tagd_and_mlp_policies_evaluate() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
-    assert!(table.contains("| TAGD | E2E RL |") && table.contains("| VanillaE2E | E2E RL |"), "{table}");
+    for row in ["| TAGD | E2E RL |", "| VanillaE2E | E2E RL |", "| CALF_PPO | E2E RL |"] {
+        assert!(table.contains(row), "{row} missing from\n{table}");
+    }
 
     let mut slow = paper.clone();
     slow.dt *= 2.0;

@@ -300,7 +300,7 @@ pub fn check_compatible(header: &PolicyHeader, cfg: &SimConfig) -> Result<(), St
             legnav_sim::observation::ObservationScale::of(cfg)
         ));
     }
-    if header.action_squashing != "tanh-gaussian" {
+    if !legnav_policy::checkpoint::SQUASHINGS.contains(&header.action_squashing.as_str()) {
         return Err(format!("unknown action squashing `{}`", header.action_squashing));
     }
     Ok(())

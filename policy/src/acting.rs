@@ -6,7 +6,7 @@ use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::encoder::Encoder;
-use crate::nets::Actor;
+use crate::nets::{Actor, GaussianActor};
 
 /// Standard-normal noise from our own generator (not the device's), so that a run can be
 /// checkpointed and resumed bit for bit.
@@ -31,11 +31,30 @@ pub enum ActMode {
     Stochastic,
 }
 
+/// How a policy turns its features into actions in [−1, 1].
+#[derive(Clone, Debug)]
+pub enum PolicyHead {
+    /// SAC / TQC: a = tanh(u), u ~ N(μ(s), σ(s)); deterministic a = tanh(μ).
+    Squashed(Actor),
+    /// PPO: a = clip(u, −1, 1), u ~ N(μ(s), σ); deterministic a = clip(μ, −1, 1).
+    Clipped(GaussianActor),
+}
+
+impl PolicyHead {
+    /// The name written in policy headers (`action_squashing`).
+    pub fn squashing(&self) -> &'static str {
+        match self {
+            Self::Squashed(_) => "tanh-gaussian",
+            Self::Clipped(_) => "clipped-gaussian",
+        }
+    }
+}
+
 /// An inference copy of a policy.
 #[derive(Clone, Debug)]
 pub struct Policy {
     pub encoder: Encoder,
-    pub actor: Actor,
+    pub head: PolicyHead,
     obs_len: usize,
     action_len: usize,
     device: Device,
@@ -43,7 +62,17 @@ pub struct Policy {
 
 impl Policy {
     pub fn new(encoder: Encoder, actor: Actor, obs_len: usize, action_len: usize, device: Device) -> Self {
-        Self { encoder, actor, obs_len, action_len, device }
+        Self { encoder, head: PolicyHead::Squashed(actor), obs_len, action_len, device }
+    }
+
+    pub fn with_head(
+        encoder: Encoder,
+        head: PolicyHead,
+        obs_len: usize,
+        action_len: usize,
+        device: Device,
+    ) -> Self {
+        Self { encoder, head, obs_len, action_len, device }
     }
     pub fn observation_len(&self) -> usize {
         self.obs_len
@@ -54,11 +83,22 @@ impl Policy {
 
     fn head<R: Rng + ?Sized>(&self, features: Tensor<2>, mode: ActMode, rng: &mut R) -> Vec<f32> {
         let rows = features.dims()[0];
-        let a = match mode {
-            ActMode::Deterministic => self.actor.deterministic(features),
-            ActMode::Stochastic => {
+        let a = match (&self.head, mode) {
+            (PolicyHead::Squashed(actor), ActMode::Deterministic) => actor.deterministic(features),
+            (PolicyHead::Squashed(actor), ActMode::Stochastic) => {
                 let noise = normal_noise(rng, rows, self.action_len, &self.device);
-                self.actor.sample(features, noise).action
+                actor.sample(features, noise).action
+            }
+            (PolicyHead::Clipped(actor), mode) => {
+                let (mean, log_std) = actor.distribution(features);
+                let u = match mode {
+                    ActMode::Deterministic => mean,
+                    ActMode::Stochastic => {
+                        let noise = normal_noise(rng, rows, self.action_len, &self.device);
+                        mean + noise * log_std.exp().unsqueeze_dim::<2>(0)
+                    }
+                };
+                u.clamp(-1.0, 1.0)
             }
         };
         to_vec(a)

@@ -20,9 +20,9 @@ use burn::prelude::*;
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 use serde::{Deserialize, Serialize};
 
-use crate::acting::Policy;
+use crate::acting::{Policy, PolicyHead};
 use crate::encoder::{Encoder, EncoderSpec};
-use crate::nets::Actor;
+use crate::nets::{Activation, Actor, GaussianActor};
 use crate::offpolicy::{OffPolicy, OffPolicyConfig};
 
 pub const FORMAT: &str = "legnav-checkpoint";
@@ -59,6 +59,9 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io { path: path.to_path_buf(), source }
 }
 
+/// The action squashings a policy file may declare.
+pub const SQUASHINGS: [&str; 2] = ["tanh-gaussian", "clipped-gaussian"];
+
 /// What a policy file says about itself.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -74,8 +77,13 @@ pub struct PolicyHeader {
     /// Simulator profile and observation layout the policy was trained on, when known.
     pub profile: Option<String>,
     pub observation_layout: Option<String>,
-    /// How actions map to commands: `tanh-gaussian` (a = tanh(u), v = (a₀+1)/2·v_max, ω = a₁·ω_max).
+    /// How actions map to commands: `tanh-gaussian` (a = tanh(u), the SAC / TQC head) or
+    /// `clipped-gaussian` (a = clip(u, −1, 1), PPO's state-independent σ); then
+    /// v = (a₀+1)/2·v_max, ω = a₁·ω_max.
     pub action_squashing: String,
+    /// The nonlinearity of the actor's hidden layers (files without it: ReLU).
+    #[serde(default)]
+    pub actor_activation: Activation,
     /// Gradient steps behind these weights.
     pub updates: u64,
     pub weights_version: u64,
@@ -93,7 +101,7 @@ impl PolicyHeader {
             return Err(CheckpointError::Version { what: what.into(), found: self.version });
         }
         self.model.validate(self.observation_len).map_err(|e| CheckpointError::Header(what.into(), e))?;
-        if self.action_squashing != "tanh-gaussian" {
+        if !SQUASHINGS.contains(&self.action_squashing.as_str()) {
             return Err(CheckpointError::Header(
                 what.into(),
                 format!("action squashing `{}` is not supported", self.action_squashing),
@@ -265,6 +273,7 @@ impl OffPolicy {
             profile: profile.map(str::to_string),
             observation_layout: None,
             action_squashing: "tanh-gaussian".into(),
+            actor_activation: Activation::Relu,
             updates: self.updates,
             weights_version,
         }
@@ -272,13 +281,21 @@ impl OffPolicy {
 
     /// The current policy as a policy file (also the weights blob the learner broadcasts).
     pub fn policy_bytes(&self, weights_version: u64, profile: Option<&str>) -> Result<Vec<u8>, String> {
-        let header = self.policy_header(weights_version, profile);
-        let mut tensors = Vec::new();
-        collect(&self.nets.encoder, "encoder", &mut tensors);
-        collect(&self.nets.actor, "actor", &mut tensors);
-        let json = serde_json::to_string(&header).map_err(|e| e.to_string())?;
-        serialise(&tensors, HashMap::from([(HEADER_KEY.to_string(), json)]))
+        policy_file_bytes(&self.policy_header(weights_version, profile), &self.nets.encoder, &self.nets.actor)
     }
+}
+
+/// A policy file of an encoder and an actor head under `header`.
+pub(crate) fn policy_file_bytes<A: Module>(
+    header: &PolicyHeader,
+    encoder: &Encoder,
+    actor: &A,
+) -> Result<Vec<u8>, String> {
+    let mut tensors = Vec::new();
+    collect(encoder, "encoder", &mut tensors);
+    collect(actor, "actor", &mut tensors);
+    let json = serde_json::to_string(header).map_err(|e| e.to_string())?;
+    serialise(&tensors, HashMap::from([(HEADER_KEY.to_string(), json)]))
 }
 
 /// Reads a policy file's header without building the model.
@@ -297,12 +314,20 @@ pub fn load_policy(bytes: &[u8], what: &str) -> Result<(PolicyHeader, Policy), C
     let device = crate::cpu_device();
     let features = header.model.feature_len(header.observation_len);
     let encoder = Encoder::new(&header.model, &device);
-    let actor = Actor::new(features, &header.actor_hidden, header.action_len, &device);
     let probe = encoder.forward(Tensor::<2>::zeros([1, header.observation_len], &device));
-    let _ = actor.distribution(probe);
     let encoder = load(encoder, "encoder", &file, None, what)?;
-    let actor = load(actor, "actor", &file, None, what)?;
-    let policy = Policy::new(encoder, actor, header.observation_len, header.action_len, device);
+    let (hidden, actions) = (&header.actor_hidden, header.action_len);
+    let head = if header.action_squashing == "clipped-gaussian" {
+        let actor =
+            GaussianActor::new(features, hidden, header.actor_activation, actions, 0.0, false, &device);
+        let _ = actor.distribution(probe);
+        PolicyHead::Clipped(load(actor, "actor", &file, None, what)?)
+    } else {
+        let actor = Actor::new(features, hidden, actions, &device);
+        let _ = actor.distribution(probe);
+        PolicyHead::Squashed(load(actor, "actor", &file, None, what)?)
+    };
+    let policy = Policy::with_head(encoder, head, header.observation_len, actions, device);
     Ok((header, policy))
 }
 

@@ -11,7 +11,7 @@
 //! - [`checkpoint`]: policy files (safetensors + header) and exact-resume trainer checkpoints.
 //! - [`train`]: the single-process off-policy loop over any [`legnav_sim::batch::BatchEnv`].
 //!
-//! Not built yet (issue 4): PPO.
+//! - [`ppo`]: PPO (GAE, clipped surrogate, global gradient-norm clipping) on any encoder.
 
 pub mod acting;
 pub mod calf;
@@ -19,6 +19,7 @@ pub mod checkpoint;
 pub mod encoder;
 pub mod nets;
 pub mod offpolicy;
+pub mod ppo;
 pub mod preset;
 pub mod replay;
 pub mod tagd;

@@ -207,13 +207,22 @@ pub fn evaluate(
     learner: &mut OffPolicy,
     max_steps: usize,
 ) -> Result<Vec<f32>, legnav_sim::SimError> {
+    evaluate_policy(env, learner.policy(), max_steps)
+}
+
+/// [`evaluate`] for any policy (PPO's, or one loaded from a policy file).
+pub fn evaluate_policy(
+    env: &mut dyn BatchEnv,
+    policy: &crate::acting::Policy,
+    max_steps: usize,
+) -> Result<Vec<f32>, legnav_sim::SimError> {
     let n = env.num_envs();
     env.reset_all()?;
     let mut returns = vec![0.0f32; n];
     let mut done = vec![false; n];
     let mut unused = Pcg64Mcg::seed_from_u64(0);
     for _ in 0..max_steps {
-        let actions = learner.act(env.observations(), n, ActMode::Deterministic, &mut unused);
+        let actions = policy.act(env.observations(), n, ActMode::Deterministic, &mut unused);
         env.step_normalised(&actions)?;
         for i in 0..n {
             if !done[i] {
