@@ -2,16 +2,15 @@
 //! transport: the distributed service reuses these pieces unchanged.
 //!
 //! - [`calf`]: the paper's CALF encoder (per-frame 1D-CNN tokens, temporal self-attention,
-//!   fusion MLP); [`encoder`] puts it (or nothing, for MLP baselines) in front of the heads.
+//!   fusion MLP); [`encoder`] puts it (or TAGD, or nothing for MLP baselines) in front of the heads.
 //! - [`tagd`]: the TAGD baseline's encoder (sector descriptors, spatial and temporal attention).
-//! - [`nets`]: MLP actor (tanh-squashed Gaussian) and critics (scalar or quantile heads).
+//! - [`nets`]: MLP actors (tanh-squashed Gaussian; clipped Gaussian for PPO) and critics (scalar or quantile heads).
 //! - [`acting`]: the inference copy of a policy, batched, with CALF's per-frame token cache.
 //! - [`replay`]: a uniform replay buffer that stores each LiDAR frame once.
 //! - [`offpolicy`]: SAC with automatic entropy tuning and TQC, as pure update functions.
 //! - [`checkpoint`]: policy files (safetensors + header) and exact-resume trainer checkpoints.
-//! - [`train`]: the single-process off-policy loop over any [`legnav_sim::batch::BatchEnv`].
-//!
 //! - [`ppo`]: PPO (GAE, clipped surrogate, global gradient-norm clipping) on any encoder.
+//! - [`train`]: the single-process off-policy loop over any [`legnav_sim::batch::BatchEnv`].
 
 pub mod acting;
 pub mod calf;
