@@ -171,7 +171,11 @@ fn tagd_file(dir: &Path, name: &str, sim: &SimConfig) -> String {
 fn tagd_and_mlp_policies_evaluate() {
     let dir = tempfile::tempdir().unwrap();
     let paper = SimConfig::profile("paper").unwrap();
-    let tagd = format!("TAGD={}", tagd_file(dir.path(), "tagd.safetensors", &paper));
+    // A training run directory stands for its latest policy file.
+    let run_dir = dir.path().join("tagd-run");
+    std::fs::create_dir(&run_dir).unwrap();
+    tagd_file(&run_dir, "policy.safetensors", &paper);
+    let tagd = format!("TAGD={}", run_dir.display());
     let mlp_learner = OffPolicy::new(
         OffPolicyConfig {
             encoder: legnav_policy::encoder::EncoderSpec::Flat,
@@ -235,7 +239,7 @@ fn bad_policies_are_refused_with_the_reason() {
 
     let o = run("/nonexistent/policy.safetensors");
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("nor an existing policy file"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("nor a training run directory"), "{}", stderr(&o));
 
     let garbage = dir.path().join("garbage.safetensors");
     std::fs::write(&garbage, b"not a policy").unwrap();

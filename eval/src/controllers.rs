@@ -35,6 +35,9 @@ pub trait Controller: Send {
     fn act(&mut self, obs: &[f32], active: &[bool], out: &mut [[f32; 2]]);
 }
 
+/// The latest policy file inside a training run directory (`legnav train --run-dir`).
+pub const RUN_POLICY_FILE: &str = "policy.safetensors";
+
 /// Which controller, as written on the command line: `zero`, `straight`, `dwa[:FILE.toml]`,
 /// `mppi[:FILE.toml]` or the path of a policy file; `LABEL=SPEC` names its table row.
 #[derive(Clone, Debug, PartialEq)]
@@ -77,9 +80,14 @@ impl ControllerSpec {
             "dwa" => ControllerKind::Dwa(load(file, &bad)?),
             "mppi" => ControllerKind::Mppi(load(file, &bad)?),
             path if Path::new(path).is_file() => ControllerKind::Learned(PathBuf::from(path)),
+            // A training run directory: its latest policy file.
+            path if Path::new(path).join(RUN_POLICY_FILE).is_file() => {
+                ControllerKind::Learned(Path::new(path).join(RUN_POLICY_FILE))
+            }
             other => {
                 return Err(bad(format!(
-                    "not a controller name (zero, straight, dwa, mppi) nor an existing policy file: {other}"
+                    "not a controller name (zero, straight, dwa, mppi), an existing policy file nor a \
+                     training run directory holding {RUN_POLICY_FILE}: {other}"
                 )));
             }
         };
