@@ -113,7 +113,7 @@ enum Command {
     Eval {
         #[command(flatten)]
         config: ConfigArgs,
-        /// `zero`, `straight`, `dwa[:FILE.toml]`, `mppi[:FILE.toml]` , a policy file or a run directory; `LABEL=SPEC`
+        /// `zero`, `straight`, `dwa[:FILE.toml]`, `mppi[:FILE.toml]`, a policy file or a run directory; `LABEL=SPEC`
         /// names the row. Give it once per method.
         #[arg(long = "policy", required = true)]
         policies: Vec<String>,
