@@ -233,6 +233,8 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
             );
         }
         env_steps += (n * cfg.chunk_steps) as u64;
+        metrics::counter!("legnav_actor_env_steps_total").increment((n * cfg.chunk_steps) as u64);
+        metrics::gauge!("legnav_actor_weights_version").set(weights_version as f64);
         let chunk = builder.finish(id, seq, weights_version, curriculum.version, &env_ids);
         seq += 1;
         // Send and wait for the ack (one chunk in flight: the learner's back-pressure).
@@ -258,6 +260,7 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
             }
         };
         if !ack.accepted {
+            metrics::counter!("legnav_actor_chunks_rejected_total").increment(1);
             tracing::warn!(actor = id, seq = ack.seq, reason = %ack.reason, "chunk rejected");
         }
         let rate = env_steps as f64 / started.elapsed().as_secs_f64();

@@ -3,3 +3,4 @@
 
 pub mod commands;
 pub mod profile;
+pub mod telemetry;

@@ -185,6 +185,10 @@ enum Command {
         /// Shared secret actors must present.
         #[arg(long, env = "LEGNAV_TOKEN")]
         token: Option<String>,
+        /// The learner's Prometheus `/metrics` (port 0: any free port, written to
+        /// RUN_DIR/metrics.addr; `off`: none). With a fixed port P, actor i serves on P + 1 + i.
+        #[arg(long, default_value = "127.0.0.1:0")]
+        metrics_addr: String,
     },
     /// The learner role (with the orchestrator embedded), for clusters and `legnav train`.
     Learner {
@@ -202,6 +206,9 @@ enum Command {
         resume: bool,
         #[arg(long, env = "LEGNAV_TOKEN")]
         token: Option<String>,
+        /// Prometheus `/metrics` (port 0: any free port, written to DIR/metrics.addr; `off`).
+        #[arg(long, default_value = "127.0.0.1:0")]
+        metrics_addr: String,
     },
     /// The actor role: steps B environments and streams trajectories to the learner.
     Actor {
@@ -229,6 +236,9 @@ enum Command {
         /// Give up after the learner has been unreachable this many seconds.
         #[arg(long, default_value_t = 60)]
         connect_timeout: u64,
+        /// Prometheus `/metrics` (port 0: any free port, logged; `off`).
+        #[arg(long, default_value = "127.0.0.1:0")]
+        metrics_addr: String,
     },
     /// A live view of a running training.
     Status {
@@ -478,6 +488,7 @@ fn run(cli: Cli) -> Result<()> {
             envs_per_actor,
             transport,
             token,
+            metrics_addr,
         } => {
             if single_process {
                 return train::run(&train::TrainOptions {
@@ -533,9 +544,16 @@ fn run(cli: Cli) -> Result<()> {
                 p.seed = s;
             }
             p.validate().map_err(anyhow::Error::msg)?;
-            service::run_train(service::TrainServiceOptions { preset: p, run_dir, resume, token })
+            let metrics_addr = legnav::telemetry::parse_addr(&metrics_addr)?;
+            service::run_train(service::TrainServiceOptions {
+                preset: p,
+                run_dir,
+                resume,
+                token,
+                metrics_addr,
+            })
         }
-        Command::Learner { preset, config, run_dir, listen, resume, token } => {
+        Command::Learner { preset, config, run_dir, listen, resume, token, metrics_addr } => {
             let preset = if resume && config.is_none() && preset.is_none() {
                 let path = run_dir.join("config.toml");
                 let text =
@@ -544,7 +562,15 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 service::load_preset(preset.as_deref(), config.as_deref())?
             };
-            service::run_learner(service::LearnerOptions { preset, run_dir, listen, resume, token })
+            let metrics_addr = legnav::telemetry::parse_addr(&metrics_addr)?;
+            service::run_learner(service::LearnerOptions {
+                preset,
+                run_dir,
+                listen,
+                resume,
+                token,
+                metrics_addr,
+            })
         }
         Command::Actor {
             learner,
@@ -557,9 +583,13 @@ fn run(cli: Cli) -> Result<()> {
             token,
             max_steps,
             connect_timeout,
+            metrics_addr,
         } => {
             if envs == 0 || chunk_steps == 0 {
                 anyhow::bail!("--envs and --chunk-steps must be at least 1");
+            }
+            if let Some(addr) = legnav::telemetry::parse_addr(&metrics_addr)? {
+                legnav::telemetry::serve(addr)?;
             }
             let steps = legnav_actor::run(&legnav_actor::ActorConfig {
                 learner,

@@ -57,6 +57,8 @@ pub struct Shared {
 impl Shared {
     pub fn reject(&mut self, reason: &str) {
         *self.rejected.entry(reason.to_string()).or_default() += 1;
+        metrics::counter!("legnav_rejected_messages_total", "reason" => reason.to_string(), "process" => "learner")
+            .increment(1);
     }
 }
 
@@ -160,6 +162,8 @@ impl LearnerCore {
             );
         });
         self.state.limiter.inserted(chunk.transitions() as u64);
+        metrics::counter!("legnav_env_steps_total").increment(chunk.transitions() as u64);
+        metrics::gauge!("legnav_replay_size").set(self.state.buffer.len() as f64);
         let mut s = locked(&self.shared);
         s.limiter = self.state.limiter.clone();
         s.replay_size = self.state.buffer.len() as u64;
@@ -180,6 +184,7 @@ impl LearnerCore {
                     crc32: crc32fast::hash(&bytes),
                     policy: bytes.into(),
                 };
+                metrics::gauge!("legnav_weights_version").set(version as f64);
                 let mut s = locked(&self.shared);
                 s.weights = Some(Arc::new(weights));
                 s.weights_version = version;
@@ -213,6 +218,7 @@ impl LearnerCore {
         self.state.buffer.sample(b, &mut self.state.rng, &mut self.batch);
         let losses = self.learner.update(&self.batch);
         self.state.limiter.updated();
+        record_losses(&losses);
         let u = self.learner.updates();
         if u == 1 || u.is_multiple_of(self.settings.publish_every_updates) {
             self.publish();
@@ -276,6 +282,16 @@ impl LearnerCore {
         }
         locked(&self.shared).stopped = true;
     }
+}
+
+/// One gradient step's numbers, for the `/metrics` endpoint.
+fn record_losses(l: &legnav_policy::offpolicy::Losses) {
+    metrics::counter!("legnav_grad_steps_total").increment(1);
+    metrics::gauge!("legnav_loss", "loss" => "critic").set(f64::from(l.critic));
+    metrics::gauge!("legnav_loss", "loss" => "actor").set(f64::from(l.actor));
+    metrics::gauge!("legnav_loss", "loss" => "alpha").set(f64::from(l.alpha_loss));
+    metrics::gauge!("legnav_entropy_coefficient").set(f64::from(l.alpha));
+    metrics::gauge!("legnav_policy_entropy").set(f64::from(l.entropy));
 }
 
 /// Starts the learner thread; returns the command channel.

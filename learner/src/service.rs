@@ -48,7 +48,9 @@ impl LearnerService {
             tracing::warn!(actor = decoded.actor_id, "rejected a chunk from an unregistered actor");
             return Ok(rejected(seq, format!("actor {} is not registered", decoded.actor_id), version));
         }
-        if version.saturating_sub(decoded.weights_version) > self.max_policy_lag {
+        let lag = version.saturating_sub(decoded.weights_version);
+        metrics::histogram!("legnav_policy_lag_versions").record(lag as f64);
+        if lag > self.max_policy_lag {
             locked(&self.shared).reject("stale");
             return Ok(rejected(
                 seq,

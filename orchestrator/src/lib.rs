@@ -74,6 +74,34 @@ impl Orchestrator {
 
     fn reject(&mut self, reason: &str) {
         *self.rejected.entry(reason.to_string()).or_default() += 1;
+        metrics::counter!(
+            "legnav_rejected_messages_total",
+            "reason" => reason.to_string(),
+            "process" => "orchestrator"
+        )
+        .increment(1);
+    }
+
+    /// Sets the curriculum and actor gauges of the `/metrics` endpoint to the current state.
+    pub fn export_metrics(&self) {
+        let c = &self.curriculum;
+        metrics::gauge!("legnav_curriculum_level").set(c.max_scenario as f64);
+        metrics::gauge!("legnav_curriculum_version").set(c.version as f64);
+        metrics::gauge!("legnav_curriculum_rolling_success").set(c.rolling);
+        metrics::gauge!("legnav_goal_distance_max_m").set(c.goal_distance);
+        metrics::gauge!("legnav_ghost_probability").set(c.ghost_probability);
+        let unlocked = c.unlocked();
+        let mut names: Vec<String> = curriculum::TRAINING_SCENARIOS.iter().map(|s| s.to_string()).collect();
+        names.extend(unlocked.iter().filter(|u| !names.contains(u)).cloned().collect::<Vec<_>>());
+        for name in names {
+            let value = if unlocked.contains(&name) { 1.0 } else { 0.0 };
+            metrics::gauge!("legnav_scenario_unlocked", "scenario" => name).set(value);
+        }
+        let now = Instant::now();
+        for (id, a) in &self.actors {
+            let up = if now - a.last_seen < LIVENESS_TIMEOUT { 1.0 } else { 0.0 };
+            metrics::gauge!("legnav_actor_up", "actor" => id.to_string()).set(up);
+        }
     }
 
     fn check_token(&mut self, token: &str) -> Result<(), Status> {
@@ -158,6 +186,12 @@ impl Orchestrator {
             }
             self.recent.episodes += 1;
             self.recent.counts[outcome as usize - 1] += 1;
+            metrics::counter!(
+                "legnav_episodes_total",
+                "outcome" => outcome.as_str_name().trim_start_matches("OUTCOME_").to_ascii_lowercase(),
+                "scenario" => e.scenario.clone()
+            )
+            .increment(1);
             if self.curriculum.record(outcome == pb::Outcome::Goal) {
                 let c = &self.curriculum;
                 tracing::info!(
@@ -169,6 +203,7 @@ impl Orchestrator {
                 );
             }
         }
+        self.export_metrics();
         Ok(self.curriculum.to_proto())
     }
 

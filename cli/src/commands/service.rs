@@ -26,7 +26,11 @@ pub struct LearnerOptions {
     pub listen: String,
     pub resume: bool,
     pub token: Option<String>,
+    pub metrics_addr: Option<std::net::SocketAddr>,
 }
+
+/// File in the run directory holding the learner's `/metrics` address.
+pub const METRICS_ADDR_FILE: &str = "metrics.addr";
 
 pub fn load_preset(preset: Option<&str>, config: Option<&Path>) -> Result<TrainPreset> {
     Ok(match (config, preset) {
@@ -79,6 +83,14 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         opts.token.clone(),
         Curriculum::new(curriculum_config(&preset)),
     )));
+    let _ = std::fs::remove_file(opts.run_dir.join(METRICS_ADDR_FILE));
+    if let Some(addr) = opts.metrics_addr {
+        let bound = crate::telemetry::serve(addr)?;
+        legnav_policy::checkpoint::write_atomically(
+            &opts.run_dir.join(METRICS_ADDR_FILE),
+            bound.to_string().as_bytes(),
+        )?;
+    }
     let shared = Arc::new(Mutex::new(Shared::default()));
     let o = orchestrator.clone();
     let run_state: Arc<dyn Fn() -> String + Send + Sync> = Arc::new(move || lock(&o).curriculum_json());
@@ -167,7 +179,9 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
             let snapshot = snapshot.clone();
             async move {
                 let mut last = (Instant::now(), 0u64);
-                let mut tick = tokio::time::interval(Duration::from_secs(5));
+                // Every second: the metrics gauges and the step budget; every fifth: a log line.
+                let mut tick = tokio::time::interval(Duration::from_secs(1));
+                let mut ticks = 0u64;
                 let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
                 let reason = loop {
                     tokio::select! {
@@ -176,6 +190,14 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                         Some(()) = async { match term.as_mut() { Some(t) => t.recv().await, None => std::future::pending().await } } => break Some("terminate"),
                         _ = tick.tick() => {
                             let l = snapshot();
+                            lock(&orchestrator).export_metrics();
+                            ticks += 1;
+                            if budget > 0 && l.inserted >= budget {
+                                break Some("budget spent");
+                            }
+                            if !ticks.is_multiple_of(5) {
+                                continue;
+                            }
                             let status = lock(&orchestrator).status(&l);
                             let c = status.curriculum.unwrap_or_default();
                             let r = status.recent_outcomes.unwrap_or_default();
@@ -194,9 +216,6 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                                 actors = status.actors.iter().filter(|a| a.alive).count(),
                                 "progress"
                             );
-                            if budget > 0 && l.inserted >= budget {
-                                break Some("budget spent");
-                            }
                         }
                     }
                 };
@@ -317,6 +336,7 @@ pub struct TrainServiceOptions {
     pub run_dir: PathBuf,
     pub resume: bool,
     pub token: Option<String>,
+    pub metrics_addr: Option<std::net::SocketAddr>,
 }
 
 fn exe() -> Result<PathBuf> {
@@ -332,7 +352,9 @@ fn spawn_learner(o: &TrainServiceOptions, resume: bool) -> Result<Child> {
         .arg("--run-dir")
         .arg(&o.run_dir)
         .arg("--listen")
-        .arg("127.0.0.1:0");
+        .arg("127.0.0.1:0")
+        .arg("--metrics-addr")
+        .arg(o.metrics_addr.map_or_else(|| "off".to_string(), |a| a.to_string()));
     if resume {
         cmd.arg("--resume");
     }
@@ -363,11 +385,25 @@ fn spawn_actor(o: &TrainServiceOptions, addr: &str, id: usize) -> Result<Child> 
     let mut cmd = Command::new(exe()?);
     cmd.args(["actor", "--learner", addr, "--id", &id.to_string(), "--name", &format!("actor-{id}")])
         .args(["--envs", &s.envs_per_actor.to_string(), "--chunk-steps", &s.chunk_steps.to_string()])
-        .args(["--profile", &o.preset.sim.profile]);
+        .args(["--profile", &o.preset.sim.profile])
+        .args(["--metrics-addr", &actor_metrics_addr(o.metrics_addr, id)]);
     if let Some(t) = &o.token {
         cmd.arg("--token").arg(t);
     }
     cmd.stdin(Stdio::null()).spawn().with_context(|| format!("starting actor {id}"))
+}
+
+/// Actor i's `/metrics`: beside the learner's fixed port P at P + 1 + i, any free port when
+/// the learner's is 0, none when it has none.
+fn actor_metrics_addr(learner: Option<std::net::SocketAddr>, id: usize) -> String {
+    match learner {
+        None => "off".into(),
+        Some(a) if a.port() == 0 => a.to_string(),
+        Some(mut a) => {
+            a.set_port(a.port().saturating_add(1 + id as u16));
+            a.to_string()
+        }
+    }
 }
 
 struct Supervised {
@@ -404,7 +440,9 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
     }
     let mut learner = spawn_learner(&o, o.resume)?;
     let mut addr = wait_for_addr(&o.run_dir, &mut learner)?;
-    info!(%addr, actors = o.preset.service.actors, "service up");
+    let metrics = std::fs::read_to_string(o.run_dir.join(METRICS_ADDR_FILE))
+        .map_or_else(|_| "off".to_string(), |a| format!("http://{}/metrics", a.trim()));
+    info!(%addr, %metrics, actors = o.preset.service.actors, "service up");
     let mut actors: Vec<Supervised> = (0..o.preset.service.actors)
         .map(|id| {
             Ok(Supervised {

@@ -1,0 +1,76 @@
+//! The `/metrics` endpoint every long-running process serves: the Prometheus text exposition
+//! of what the library crates record through the `metrics` facade.
+//!
+//! The recorder is process-global; it is installed once, by the binary, and served over plain
+//! HTTP on its own thread (its own small runtime), so a process needs no async context of its
+//! own to expose metrics.
+
+use std::net::SocketAddr;
+use std::sync::OnceLock;
+
+use anyhow::{Context, Result};
+use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
+
+/// Buckets of `legnav_policy_lag_versions` (weights versions behind the newest).
+const LAG_BUCKETS: [f64; 9] = [0.0, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0, 50.0, 100.0];
+
+static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+
+fn handle() -> Result<&'static PrometheusHandle> {
+    if let Some(h) = HANDLE.get() {
+        return Ok(h);
+    }
+    let recorder = PrometheusBuilder::new()
+        .set_buckets_for_metric(
+            metrics_exporter_prometheus::Matcher::Full("legnav_policy_lag_versions".into()),
+            &LAG_BUCKETS,
+        )
+        .context("histogram buckets")?
+        .install_recorder()
+        .context("installing the metrics recorder")?;
+    Ok(HANDLE.get_or_init(|| recorder))
+}
+
+/// What `--metrics-addr` asks for: an address to bind (port 0: any free port), or `off`.
+pub fn parse_addr(text: &str) -> Result<Option<SocketAddr>> {
+    if text.eq_ignore_ascii_case("off") {
+        return Ok(None);
+    }
+    text.parse().map(Some).with_context(|| format!("--metrics-addr {text:?}: expected IP:PORT or `off`"))
+}
+
+/// Installs the recorder and serves `GET /metrics` on `addr`; returns the bound address.
+pub fn serve(addr: SocketAddr) -> Result<SocketAddr> {
+    let handle = handle()?.clone();
+    let listener =
+        std::net::TcpListener::bind(addr).with_context(|| format!("binding /metrics to {addr}"))?;
+    listener.set_nonblocking(true)?;
+    let bound = listener.local_addr()?;
+    std::thread::Builder::new().name("metrics".into()).spawn(move || {
+        let rt = match tokio::runtime::Builder::new_current_thread().enable_all().build() {
+            Ok(rt) => rt,
+            Err(e) => return tracing::error!(error = %e, "metrics endpoint: no runtime"),
+        };
+        rt.block_on(async move {
+            let listener = match tokio::net::TcpListener::from_std(listener) {
+                Ok(l) => l,
+                Err(e) => return tracing::error!(error = %e, "metrics endpoint: listener"),
+            };
+            let app = axum::Router::new().route(
+                "/metrics",
+                axum::routing::get(move || {
+                    let h = handle.clone();
+                    async move {
+                        h.run_upkeep();
+                        ([(axum::http::header::CONTENT_TYPE, "text/plain; version=0.0.4")], h.render())
+                    }
+                }),
+            );
+            if let Err(e) = axum::serve(listener, app).await {
+                tracing::error!(error = %e, "metrics endpoint stopped");
+            }
+        });
+    })?;
+    tracing::info!(url = %format!("http://{bound}/metrics"), "serving metrics");
+    Ok(bound)
+}

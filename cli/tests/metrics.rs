@@ -1,0 +1,182 @@
+//! The Prometheus `/metrics` endpoints of a running service, scraped directly and by a real
+//! Prometheus server (Debian's `prometheus`, which `.ci/run` installs) on loopback.
+#![allow(clippy::unwrap_used)]
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn legnav() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_legnav"));
+    c.env("RUST_LOG", "info").stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null());
+    c
+}
+
+struct Killed(Vec<Child>);
+impl Drop for Killed {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn wait_file(path: &Path, secs: u64) -> String {
+    let start = Instant::now();
+    loop {
+        if let Ok(a) = std::fs::read_to_string(path) {
+            return a.trim().to_string();
+        }
+        assert!(start.elapsed() < Duration::from_secs(secs), "{} never appeared", path.display());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// `GET path` over HTTP/1.0; the body, or None if the server is not answering yet.
+fn get(addr: &str, path: &str) -> Option<String> {
+    let mut s = TcpStream::connect(addr).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
+    write!(s, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").ok()?;
+    let mut text = String::new();
+    s.read_to_string(&mut text).ok()?;
+    let (head, body) = text.split_once("\r\n\r\n")?;
+    head.lines().next().is_some_and(|l| l.contains(" 200 ")).then(|| body.to_string())
+}
+
+/// The value of the first exposition line that starts with `series`.
+fn value(text: &str, series: &str) -> Option<f64> {
+    text.lines()
+        .find(|l| l.starts_with(series))
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+fn percent_encode(q: &str) -> String {
+    q.bytes()
+        .map(|b| match b {
+            b'a'..=b'z' | b'A'..=b'Z' | b'0'..=b'9' | b'_' | b'-' | b'.' => (b as char).to_string(),
+            _ => format!("%{b:02X}"),
+        })
+        .collect()
+}
+
+#[test]
+fn service_metrics_scraped_directly_and_by_prometheus() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let learner = legnav()
+        .args(["learner", "--preset", "smoke", "--run-dir", run_s, "--listen", "127.0.0.1:0"])
+        .args(["--metrics-addr", "127.0.0.1:0"])
+        .spawn()
+        .unwrap();
+    let mut procs = Killed(vec![learner]);
+    let grpc = format!("http://{}", wait_file(&run.join("learner.addr"), 60));
+    let metrics = wait_file(&run.join("metrics.addr"), 10);
+    let actor_port = free_port();
+    let actor = legnav()
+        .args(["actor", "--learner", &grpc, "--envs", "4", "--chunk-steps", "16", "--id", "0"])
+        .args(["--metrics-addr", &format!("127.0.0.1:{actor_port}")])
+        .spawn()
+        .unwrap();
+    procs.0.push(actor);
+
+    // The learner's endpoint: every family the issue names, with values that move.
+    let start = Instant::now();
+    let text = loop {
+        let text = get(&metrics, "/metrics").unwrap_or_default();
+        let ready = value(&text, "legnav_grad_steps_total").unwrap_or(0.0) > 0.0
+            && value(&text, "legnav_weights_version").unwrap_or(0.0) >= 2.0
+            && text.contains("legnav_episodes_total{");
+        if ready {
+            break text;
+        }
+        assert!(start.elapsed() < Duration::from_secs(120), "metrics never showed training:\n{text}");
+        std::thread::sleep(Duration::from_millis(500));
+    };
+    for family in [
+        "legnav_curriculum_level ",
+        "legnav_curriculum_rolling_success ",
+        "legnav_scenario_unlocked{scenario=\"random\"} 1",
+        "legnav_goal_distance_max_m ",
+        "legnav_ghost_probability ",
+        "legnav_env_steps_total ",
+        "legnav_replay_size ",
+        "legnav_policy_lag_versions_bucket{le=\"0\"}",
+        "legnav_loss{loss=\"critic\"}",
+        "legnav_entropy_coefficient ",
+        "legnav_actor_up{actor=\"0\"} 1",
+    ] {
+        assert!(text.contains(family), "{family} missing from\n{text}");
+    }
+    assert!(value(&text, "legnav_env_steps_total").unwrap() > 0.0);
+    // The actor's own endpoint.
+    let actor_text = get(&format!("127.0.0.1:{actor_port}"), "/metrics").unwrap_or_default();
+    assert!(value(&actor_text, "legnav_actor_env_steps_total").unwrap_or(0.0) > 0.0, "{actor_text}");
+
+    // A real Prometheus scraping the learner, queried through its HTTP API.
+    let Ok(prometheus) = which("prometheus") else {
+        assert!(
+            std::env::var_os("LEGNAV_REQUIRE_PROMETHEUS").is_none(),
+            "LEGNAV_REQUIRE_PROMETHEUS is set but no `prometheus` binary is on PATH"
+        );
+        eprintln!("no `prometheus` on PATH: skipping the Prometheus half (CI installs it)");
+        return;
+    };
+    let port = free_port();
+    let config = dir.path().join("prometheus.yml");
+    std::fs::write(
+        &config,
+        format!(
+            "global:\n  scrape_interval: 1s\nscrape_configs:\n  - job_name: legnav\n    static_configs:\n      - targets: ['{metrics}', '127.0.0.1:{actor_port}']\n"
+        ),
+    )
+    .unwrap();
+    let server = Command::new(prometheus)
+        .arg(format!("--config.file={}", config.display()))
+        .arg(format!("--web.listen-address=127.0.0.1:{port}"))
+        .arg(format!("--storage.tsdb.path={}", dir.path().join("tsdb").display()))
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    procs.0.push(server);
+    let api = format!("127.0.0.1:{port}");
+    let query = |q: &str| -> Option<serde_json::Value> {
+        let body = get(&api, &format!("/api/v1/query?query={}", percent_encode(q)))?;
+        let v: serde_json::Value = serde_json::from_str(&body).ok()?;
+        let result = v["data"]["result"].as_array()?.clone();
+        (!result.is_empty()).then_some(serde_json::Value::Array(result))
+    };
+    let start = Instant::now();
+    loop {
+        let level = query("legnav_curriculum_level");
+        let unlocked = query("legnav_scenario_unlocked{scenario=\"random\"} == 1");
+        let steps = query("sum(legnav_actor_env_steps_total) > 0");
+        if let (Some(level), Some(_), Some(_)) = (&level, &unlocked, &steps) {
+            assert_eq!(level[0]["metric"]["job"], "legnav", "{level}");
+            let v: f64 = level[0]["value"][1].as_str().unwrap().parse().unwrap();
+            assert!(v >= 0.0);
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "Prometheus never returned the curriculum gauges: level {level:?}, unlocked {unlocked:?}, steps {steps:?}"
+        );
+        std::thread::sleep(Duration::from_millis(500));
+    }
+}
+
+fn which(name: &str) -> Result<std::path::PathBuf, ()> {
+    std::env::var_os("PATH")
+        .and_then(|paths| std::env::split_paths(&paths).map(|p| p.join(name)).find(|p| p.is_file()))
+        .ok_or(())
+}
