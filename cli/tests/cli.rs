@@ -1,6 +1,8 @@
 //! The `legnav` binary as a user runs it.
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
 use std::path::Path;
 use std::process::{Command, Output};
 
@@ -342,6 +344,21 @@ fn train_single_process_writes_a_run_and_resumes_it() {
     let last = progress.last().unwrap();
     assert_eq!(last["env_steps"], 640);
     assert_eq!(last["updates"], 140);
+    // TensorBoard's own reader sees the scalars of both sessions, at their env steps.
+    if let Some(series) = common::read_tensorboard(&run.join("tensorboard")) {
+        let steps = |tag: &str| -> Vec<u64> {
+            series[tag]
+                .as_array()
+                .unwrap_or_else(|| panic!("no {tag} in {series}"))
+                .iter()
+                .map(|p| p[0].as_u64().unwrap())
+                .collect()
+        };
+        assert_eq!(steps("loss/critic"), vec![160, 320, 480, 640]);
+        assert_eq!(steps("throughput/env_steps_per_s"), vec![160, 320, 480, 640]);
+        let alpha = series["train/alpha"][3][1].as_f64().unwrap();
+        assert!(alpha > 0.0 && alpha < 1.0, "α {alpha}");
+    }
     // Starting over in the same directory is refused instead of overwriting the run.
     let out = legnav(&["train", "--single-process", "--config", &config, "--run-dir", run_s]);
     assert!(!out.status.success());

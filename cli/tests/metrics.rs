@@ -2,6 +2,8 @@
 //! Prometheus server (Debian's `prometheus`, which `.ci/run` installs) on loopback.
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
 use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::path::Path;
@@ -120,6 +122,18 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
     // The actor's own endpoint.
     let actor_text = get(&format!("127.0.0.1:{actor_port}"), "/metrics").unwrap_or_default();
     assert!(value(&actor_text, "legnav_actor_env_steps_total").unwrap_or(0.0) > 0.0, "{actor_text}");
+
+    // The learner's TensorBoard scalars (written every 5 s).
+    let start = Instant::now();
+    while let Some(series) = common::read_tensorboard(&run.join("tensorboard")) {
+        if series["curriculum/level"].as_array().is_some_and(|a| !a.is_empty())
+            && series["loss/critic"].as_array().is_some_and(|a| !a.is_empty())
+        {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "no curriculum and loss scalars: {series}");
+        std::thread::sleep(Duration::from_millis(500));
+    }
 
     // A real Prometheus scraping the learner, queried through its HTTP API.
     let Ok(prometheus) = which("prometheus") else {

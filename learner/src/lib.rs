@@ -11,6 +11,7 @@
 
 pub mod limiter;
 pub mod service;
+pub mod tensorboard;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -51,6 +52,7 @@ pub struct Shared {
     pub replay_size: u64,
     pub rejected: BTreeMap<String, u64>,
     pub grad_steps_per_s: f64,
+    pub last_losses: legnav_policy::offpolicy::Losses,
     pub stopped: bool,
 }
 
@@ -237,7 +239,9 @@ impl LearnerCore {
                 "learner"
             );
         }
-        locked(&self.shared).limiter = self.state.limiter.clone();
+        let mut s = locked(&self.shared);
+        s.limiter = self.state.limiter.clone();
+        s.last_losses = losses;
     }
 
     /// The learner thread's loop: runs until a shutdown command (or every sender is gone).

@@ -42,6 +42,8 @@ struct ActorEntry {
 struct OutcomeWindow {
     episodes: u64,
     counts: [u64; 6],
+    #[serde(default)]
+    return_sum: f64,
 }
 
 /// Registry, curriculum and counters, behind one lock.
@@ -186,6 +188,7 @@ impl Orchestrator {
             }
             self.recent.episodes += 1;
             self.recent.counts[outcome as usize - 1] += 1;
+            self.recent.return_sum += f64::from(e.episode_return);
             metrics::counter!(
                 "legnav_episodes_total",
                 "outcome" => outcome.as_str_name().trim_start_matches("OUTCOME_").to_ascii_lowercase(),
@@ -242,6 +245,11 @@ impl Orchestrator {
                 active_collision: rate(3),
                 passive_collision: rate(4),
                 timeout: rate(5),
+                mean_return: if self.recent.episodes == 0 {
+                    0.0
+                } else {
+                    self.recent.return_sum / self.recent.episodes as f64
+                },
             }),
             actors: self
                 .actors

@@ -29,6 +29,9 @@ pub struct LearnerOptions {
     pub metrics_addr: Option<std::net::SocketAddr>,
 }
 
+/// Directory of the run's TensorBoard event files (`tensorboard --logdir RUN_DIR/tensorboard`).
+pub const TENSORBOARD_DIR: &str = "tensorboard";
+
 /// File in the run directory holding the learner's `/metrics` address.
 pub const METRICS_ADDR_FILE: &str = "metrics.addr";
 
@@ -177,6 +180,14 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
             let commands = stop_commands;
             let orchestrator = orchestrator.clone();
             let snapshot = snapshot.clone();
+            let tb_shared = shared.clone();
+            let mut tb = match legnav_learner::tensorboard::EventWriter::create(&run_dir.join(TENSORBOARD_DIR)) {
+                Ok(w) => Some(w),
+                Err(e) => {
+                    tracing::warn!(error = %e, "no TensorBoard event file");
+                    None
+                }
+            };
             async move {
                 let mut last = (Instant::now(), 0u64);
                 // Every second: the metrics gauges and the step budget; every fifth: a log line.
@@ -216,6 +227,33 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                                 actors = status.actors.iter().filter(|a| a.alive).count(),
                                 "progress"
                             );
+                            if let Some(w) = tb.as_mut() {
+                                let losses = lock(&tb_shared).last_losses;
+                                let scalars = [
+                                    ("episode/return_mean", r.mean_return),
+                                    ("episode/success_rate", r.goal),
+                                    ("episode/outcome/obstacle", r.obstacle),
+                                    ("episode/outcome/wall", r.wall),
+                                    ("episode/outcome/active_collision", r.active_collision),
+                                    ("episode/outcome/passive_collision", r.passive_collision),
+                                    ("episode/outcome/timeout", r.timeout),
+                                    ("curriculum/level", f64::from(c.level)),
+                                    ("curriculum/rolling_success", c.rolling_success),
+                                    ("curriculum/goal_distance_max_m", f64::from(c.max_goal_distance)),
+                                    ("loss/critic", f64::from(losses.critic)),
+                                    ("loss/actor", f64::from(losses.actor)),
+                                    ("loss/alpha", f64::from(losses.alpha_loss)),
+                                    ("train/alpha", f64::from(losses.alpha)),
+                                    ("train/entropy", f64::from(losses.entropy)),
+                                    ("throughput/env_steps_per_s", rate),
+                                    ("throughput/grad_steps_per_s", l.grad_steps_per_s),
+                                ];
+                                let written = scalars.iter().try_for_each(|(tag, v)| w.scalar(tag, l.inserted, *v));
+                                if let Err(e) = written {
+                                    tracing::warn!(error = %e, "TensorBoard event file: giving up on it");
+                                    tb = None;
+                                }
+                            }
                         }
                     }
                 };
