@@ -240,6 +240,14 @@ enum Command {
         #[arg(long, default_value = "127.0.0.1:0")]
         metrics_addr: String,
     },
+    /// Learning curves of a training run (Fig. 8 of the paper) from its TensorBoard scalars.
+    Report {
+        /// The run directory (`legnav train --run-dir`).
+        run_dir: PathBuf,
+        /// The PNG to write (default: RUN_DIR/learning-curves.png).
+        #[arg(long, value_name = "FILE")]
+        out: Option<PathBuf>,
+    },
     /// A live view of a running training.
     Status {
         #[arg(long, default_value = "http://127.0.0.1:50051")]
@@ -604,6 +612,22 @@ fn run(cli: Cli) -> Result<()> {
                 max_env_steps: max_steps,
             })?;
             tracing::info!(env_steps = steps, "actor done");
+            Ok(())
+        }
+        Command::Report { run_dir, out } => {
+            let dir = run_dir.join(service::TENSORBOARD_DIR);
+            if !dir.is_dir() {
+                anyhow::bail!(
+                    "{} has no tensorboard/ directory: is it a `legnav train` run directory?",
+                    run_dir.display()
+                );
+            }
+            let series = legnav_learner::tensorboard::read_dir(&dir)?;
+            let out = out.unwrap_or_else(|| run_dir.join("learning-curves.png"));
+            let name = service::run_preset(&run_dir).map_or_else(|_| "run".to_string(), |p| p.name);
+            let title = format!("{} ({name})", run_dir.display());
+            legnav_eval::report::curves::write_learning_curves(&series, &title, &out)?;
+            println!("{}", out.display());
             Ok(())
         }
         Command::Status { addr, json } => service::status(&addr, json),

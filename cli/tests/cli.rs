@@ -359,6 +359,13 @@ fn train_single_process_writes_a_run_and_resumes_it() {
         let alpha = series["train/alpha"][3][1].as_f64().unwrap();
         assert!(alpha > 0.0 && alpha < 1.0, "α {alpha}");
     }
+    // The learning curves from the run's TensorBoard scalars.
+    let out = legnav(&["report", run_s]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let png = std::fs::read(run.join("learning-curves.png")).unwrap();
+    assert!(&png[1..4] == b"PNG" && png.len() > 10_000, "{} bytes", png.len());
+    let out = legnav(&["report", dir.path().to_str().unwrap()]);
+    assert!(!out.status.success() && stderr(&out).contains("no tensorboard/ directory"), "{}", stderr(&out));
     // Starting over in the same directory is refused instead of overwriting the run.
     let out = legnav(&["train", "--single-process", "--config", &config, "--run-dir", run_s]);
     assert!(!out.status.success());

@@ -8,6 +8,7 @@ use serde::Serialize;
 use crate::metrics::{EpisodeMetrics, Estimate, Summary, summarise};
 use crate::runner::{ControllerRun, EpisodeRecord};
 
+pub mod curves;
 pub mod dashboard;
 
 /// One row of the table.

@@ -129,6 +129,118 @@ impl EventWriter {
     }
 }
 
+/// Scalar series by tag: (step, value) in file order.
+pub type Series = std::collections::BTreeMap<String, Vec<(u64, f64)>>;
+
+/// Why an event file could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum ReadError {
+    #[error("{0}: {1}")]
+    Io(String, std::io::Error),
+    #[error("{0}: record at byte {1}: {2}")]
+    Corrupt(String, usize, String),
+}
+
+/// One protobuf field: (number, wire type, payload of a length-delimited field or the
+/// integer bits of the others).
+fn fields(mut b: &[u8]) -> Result<Vec<(u32, u8, &[u8], u64)>, String> {
+    fn varint(b: &mut &[u8]) -> Result<u64, String> {
+        let mut v = 0u64;
+        for shift in (0..64).step_by(7) {
+            let (&byte, rest) = b.split_first().ok_or("truncated varint")?;
+            *b = rest;
+            v |= u64::from(byte & 0x7f) << shift;
+            if byte & 0x80 == 0 {
+                return Ok(v);
+            }
+        }
+        Err("varint too long".into())
+    }
+    let mut out = Vec::new();
+    while !b.is_empty() {
+        let key = varint(&mut b)?;
+        let (field, wire) = ((key >> 3) as u32, (key & 7) as u8);
+        let take = |b: &mut &[u8], n: usize| -> Result<u64, String> {
+            if b.len() < n {
+                return Err("truncated field".into());
+            }
+            let mut bytes = [0u8; 8];
+            bytes[..n].copy_from_slice(&b[..n]);
+            *b = &b[n..];
+            Ok(u64::from_le_bytes(bytes))
+        };
+        match wire {
+            0 => out.push((field, wire, &[][..], varint(&mut b)?)),
+            1 => out.push((field, wire, &[][..], take(&mut b, 8)?)),
+            5 => out.push((field, wire, &[][..], take(&mut b, 4)?)),
+            2 => {
+                let n = varint(&mut b)? as usize;
+                if b.len() < n {
+                    return Err("truncated length-delimited field".into());
+                }
+                out.push((field, wire, &b[..n], 0));
+                b = &b[n..];
+            }
+            w => return Err(format!("unsupported wire type {w}")),
+        }
+    }
+    Ok(out)
+}
+
+/// Adds the scalars of one event file to `series`. A record cut short at the end of the file
+/// (a run killed mid-write) ends the file; a record whose checksum fails is an error.
+pub fn read_file(path: &Path, series: &mut Series) -> Result<(), ReadError> {
+    let what = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|e| ReadError::Io(what.clone(), e))?;
+    let mut at = 0;
+    while at + 12 <= bytes.len() {
+        let corrupt = |why: &str| ReadError::Corrupt(what.clone(), at, why.to_string());
+        let len_bytes = &bytes[at..at + 8];
+        let crc = |b: &[u8]| u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+        if crc(&bytes[at + 8..at + 12]) != masked_crc(len_bytes) {
+            return Err(corrupt("length checksum mismatch"));
+        }
+        let len = u64::from_le_bytes(len_bytes.try_into().map_err(|_| corrupt("length"))?) as usize;
+        let Some(end) = (at + 12).checked_add(len).filter(|e| e + 4 <= bytes.len()) else { break };
+        let data = &bytes[at + 12..end];
+        if crc(&bytes[end..end + 4]) != masked_crc(data) {
+            return Err(corrupt("data checksum mismatch"));
+        }
+        let event = fields(data).map_err(|e| corrupt(&e))?;
+        let step = event.iter().find(|f| f.0 == 2 && f.1 == 0).map_or(0, |f| f.3);
+        for summary in event.iter().filter(|f| f.0 == 5 && f.1 == 2) {
+            for value in fields(summary.2).map_err(|e| corrupt(&e))?.iter().filter(|f| f.0 == 1 && f.1 == 2) {
+                let v = fields(value.2).map_err(|e| corrupt(&e))?;
+                let tag = v.iter().find(|f| f.0 == 1 && f.1 == 2).map(|f| String::from_utf8_lossy(f.2));
+                let simple = v.iter().find(|f| f.0 == 2 && f.1 == 5).map(|f| f32::from_bits(f.3 as u32));
+                if let (Some(tag), Some(x)) = (tag, simple) {
+                    series.entry(tag.into_owned()).or_default().push((step, f64::from(x)));
+                }
+            }
+        }
+        at = end + 4;
+    }
+    Ok(())
+}
+
+/// Every event file of `dir` (oldest name first, as a resumed run appends new files).
+pub fn read_dir(dir: &Path) -> Result<Series, ReadError> {
+    let what = dir.display().to_string();
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| ReadError::Io(what.clone(), e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("events.out.tfevents."))
+        })
+        .collect();
+    files.sort();
+    let mut series = Series::new();
+    for f in &files {
+        read_file(f, &mut series)?;
+    }
+    Ok(series)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -172,6 +284,19 @@ mod tests {
             records += 1;
         }
         assert_eq!(records, 2, "the file version and one finite scalar");
+        let series = read_dir(dir.path()).unwrap();
+        assert_eq!(series["loss"], vec![(7, 0.5)]);
+        // A record cut short ends the file; a flipped byte is a named error.
+        let mut cut = bytes.clone();
+        cut.truncate(bytes.len() - 3);
+        std::fs::write(w.path(), &cut).unwrap();
+        assert!(read_dir(dir.path()).unwrap().is_empty());
+        let mut flipped = bytes.clone();
+        let n = flipped.len();
+        flipped[n - 6] ^= 0xff;
+        std::fs::write(w.path(), &flipped).unwrap();
+        let e = read_dir(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("checksum mismatch") && e.contains("events.out.tfevents."), "{e}");
         assert!(w.path().file_name().unwrap().to_str().unwrap().starts_with("events.out.tfevents."));
     }
 }

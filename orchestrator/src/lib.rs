@@ -38,12 +38,28 @@ struct ActorEntry {
     env_steps_per_s: f64,
 }
 
-#[derive(Clone, Copy, Debug, Default, serde::Serialize, serde::Deserialize)]
+/// The last `limit` finished episodes (a sliding window, so rates move smoothly).
+#[derive(Clone, Debug, Default)]
 struct OutcomeWindow {
     episodes: u64,
     counts: [u64; 6],
-    #[serde(default)]
     return_sum: f64,
+    window: std::collections::VecDeque<(usize, f32)>,
+}
+
+impl OutcomeWindow {
+    fn push(&mut self, outcome: usize, episode_return: f32, limit: u64) {
+        while self.window.len() as u64 >= limit.max(1) {
+            if let Some((o, r)) = self.window.pop_front() {
+                self.counts[o] -= 1;
+                self.return_sum -= f64::from(r);
+            }
+        }
+        self.window.push_back((outcome, episode_return));
+        self.counts[outcome] += 1;
+        self.return_sum += f64::from(episode_return);
+        self.episodes = self.window.len() as u64;
+    }
 }
 
 /// Registry, curriculum and counters, behind one lock.
@@ -183,12 +199,7 @@ impl Orchestrator {
                 self.reject("bad_episode");
                 continue;
             }
-            if self.recent.episodes >= self.recent_limit {
-                self.recent = OutcomeWindow::default();
-            }
-            self.recent.episodes += 1;
-            self.recent.counts[outcome as usize - 1] += 1;
-            self.recent.return_sum += f64::from(e.episode_return);
+            self.recent.push(outcome as usize - 1, e.episode_return, self.recent_limit);
             metrics::counter!(
                 "legnav_episodes_total",
                 "outcome" => outcome.as_str_name().trim_start_matches("OUTCOME_").to_ascii_lowercase(),
@@ -374,6 +385,22 @@ mod tests {
         let r = s.recent_outcomes.unwrap();
         assert_eq!(r.episodes, 10);
         assert!((r.goal - 0.7).abs() < 1e-12 && (r.timeout - 0.3).abs() < 1e-12);
+        assert!((r.mean_return - 1.0).abs() < 1e-12);
         assert_eq!(s.actors[0].policy_lag, 5);
+        // The window slides: with room for 10, five timeouts of return −1 push out the five
+        // oldest goals: 2 goals + 8 timeouts, mean return (2·1 + 3·1 + 5·(−1))/10 = 0.
+        o.recent_limit = 10;
+        let timeouts = (0..5)
+            .map(|_| pb::EpisodeReport {
+                outcome: pb::Outcome::Timeout as i32,
+                episode_return: -1.0,
+                ..Default::default()
+            })
+            .collect();
+        o.report(&pb::EpisodeBatch { protocol_version: 1, actor_id: 0, episodes: timeouts }).unwrap();
+        let r = o.status(&LearnerSnapshot::default()).recent_outcomes.unwrap();
+        assert_eq!(r.episodes, 10);
+        assert!((r.goal - 0.2).abs() < 1e-12 && (r.timeout - 0.8).abs() < 1e-12, "{r:?}");
+        assert!(r.mean_return.abs() < 1e-12, "{}", r.mean_return);
     }
 }

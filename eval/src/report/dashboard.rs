@@ -27,11 +27,11 @@ const COLOURS: [RGBColor; 8] = [
     RGBColor(127, 127, 127),
 ];
 
-fn colour(i: usize) -> RGBColor {
+pub(crate) fn colour(i: usize) -> RGBColor {
     COLOURS[i % COLOURS.len()]
 }
 
-fn register_font() {
+pub(crate) fn register_font() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
         // The bundled font is valid TrueType; a failure here would show as missing text only.
@@ -39,7 +39,7 @@ fn register_font() {
     });
 }
 
-fn plot_err(path: &Path) -> impl Fn(String) -> EvalError + '_ {
+pub(crate) fn plot_err(path: &Path) -> impl Fn(String) -> EvalError + '_ {
     move |e| EvalError::Plot(path.display().to_string(), e)
 }
 
@@ -143,9 +143,10 @@ fn line_vs_vmax(
     draw_legend(&mut chart)
 }
 
-type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+pub(crate) type Chart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
-fn draw_legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>) -> Result<(), String> {
+pub(crate) fn draw_legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>) -> Result<(), String> {
     chart
         .configure_series_labels()
         .background_style(WHITE.mix(0.8))
