@@ -143,7 +143,9 @@ pub enum ReadError {
 
 /// One protobuf field: (number, wire type, payload of a length-delimited field or the
 /// integer bits of the others).
-fn fields(mut b: &[u8]) -> Result<Vec<(u32, u8, &[u8], u64)>, String> {
+type Field<'a> = (u32, u8, &'a [u8], u64);
+
+fn fields(mut b: &[u8]) -> Result<Vec<Field<'_>>, String> {
     fn varint(b: &mut &[u8]) -> Result<u64, String> {
         let mut v = 0u64;
         for shift in (0..64).step_by(7) {
