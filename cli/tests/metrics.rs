@@ -123,6 +123,35 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
     let actor_text = get(&format!("127.0.0.1:{actor_port}"), "/metrics").unwrap_or_default();
     assert!(value(&actor_text, "legnav_actor_env_steps_total").unwrap_or(0.0) > 0.0, "{actor_text}");
 
+    // Every metric the Grafana dashboard in deploy/ queries is one the processes export.
+    let dashboard: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../deploy/grafana/legnav-training.json"
+        ))
+        .unwrap(),
+    )
+    .unwrap();
+    let exprs: Vec<String> = dashboard["panels"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|p| {
+            p["targets"].as_array().unwrap().iter().map(|t| t["expr"].as_str().unwrap().to_string())
+        })
+        .collect();
+    assert!(exprs.len() >= 16, "{} queries", exprs.len());
+    for expr in &exprs {
+        for name in metric_names(expr) {
+            let exported =
+                |t: &str| t.lines().any(|l| l.starts_with(&name) && l[name.len()..].starts_with(['{', ' ']));
+            assert!(
+                exported(&text) || exported(&actor_text),
+                "the dashboard queries {name}, which nothing exports"
+            );
+        }
+    }
+
     // The learner's TensorBoard scalars (written every 5 s).
     let start = Instant::now();
     while let Some(series) = common::read_tensorboard(&run.join("tensorboard")) {
@@ -187,6 +216,37 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
         );
         std::thread::sleep(Duration::from_millis(500));
     }
+    // Every dashboard query is valid PromQL for this Prometheus.
+    for expr in &exprs {
+        let body = get(&api, &format!("/api/v1/query?query={}", percent_encode(expr)))
+            .unwrap_or_else(|| panic!("Prometheus refused the dashboard query {expr}"));
+        let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+        assert_eq!(v["status"], "success", "{expr}: {v}");
+    }
+    // And the scrape configuration shipped in deploy/ is one it accepts.
+    let promtool = which("promtool").expect("Debian's prometheus package ships promtool");
+    let checked = Command::new(promtool)
+        .args([
+            "check",
+            "config",
+            concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/prometheus/prometheus.yml"),
+        ])
+        .output()
+        .unwrap();
+    assert!(checked.status.success(), "{}", String::from_utf8_lossy(&checked.stdout));
+}
+
+/// The `legnav_…` metric names in a PromQL expression (histogram series by their family).
+fn metric_names(expr: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut rest = expr;
+    while let Some(i) = rest.find("legnav_") {
+        let tail = &rest[i..];
+        let end = tail.find(|c: char| !(c.is_ascii_alphanumeric() || c == '_')).unwrap_or(tail.len());
+        out.push(tail[..end].to_string());
+        rest = &tail[end..];
+    }
+    out
 }
 
 fn which(name: &str) -> Result<std::path::PathBuf, ()> {

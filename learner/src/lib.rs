@@ -288,6 +288,41 @@ impl LearnerCore {
     }
 }
 
+/// Every reason the learner rejects a message for (the `reason` label of
+/// `legnav_rejected_messages_total`).
+pub const REJECTION_REASONS: [&str; 10] = [
+    "version",
+    "shape",
+    "non_finite",
+    "flag",
+    "oversize",
+    "inconsistent",
+    "malformed",
+    "stale",
+    "unknown_actor",
+    "auth",
+];
+
+/// Describes the learner's metrics and sets its rejection counters to zero, so that a healthy
+/// run still exports them (Prometheus cannot rate a series that does not exist).
+pub fn describe_metrics() {
+    metrics::describe_counter!("legnav_env_steps_total", "transitions inserted into replay");
+    metrics::describe_counter!("legnav_grad_steps_total", "gradient steps taken by the learner");
+    metrics::describe_gauge!("legnav_weights_version", "version of the newest published weights");
+    metrics::describe_gauge!("legnav_replay_size", "transitions held by the replay buffer");
+    metrics::describe_gauge!("legnav_loss", "losses of the latest gradient step");
+    metrics::describe_gauge!("legnav_entropy_coefficient", "SAC/TQC entropy coefficient alpha");
+    metrics::describe_histogram!(
+        "legnav_policy_lag_versions",
+        "weights versions between a chunk's policy and the newest, per chunk"
+    );
+    metrics::describe_counter!("legnav_rejected_messages_total", "messages refused, by reason and process");
+    for reason in REJECTION_REASONS {
+        metrics::counter!("legnav_rejected_messages_total", "reason" => reason, "process" => "learner")
+            .absolute(0);
+    }
+}
+
 /// One gradient step's numbers, for the `/metrics` endpoint.
 fn record_losses(l: &legnav_policy::offpolicy::Losses) {
     metrics::counter!("legnav_grad_steps_total").increment(1);

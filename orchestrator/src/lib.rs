@@ -17,6 +17,25 @@ pub use curriculum::{Curriculum, CurriculumConfig};
 /// How long an actor may stay silent before it counts as dead.
 pub const LIVENESS_TIMEOUT: Duration = Duration::from_secs(10);
 
+/// Every reason the orchestrator rejects a message for.
+pub const REJECTION_REASONS: [&str; 4] = ["auth", "version", "unknown_actor", "bad_episode"];
+
+/// Describes the orchestrator's metrics and sets its rejection counters to zero.
+pub fn describe_metrics() {
+    metrics::describe_gauge!("legnav_curriculum_level", "highest unlocked training scenario (0-6)");
+    metrics::describe_gauge!("legnav_curriculum_version", "curriculum changes so far + 1");
+    metrics::describe_gauge!("legnav_curriculum_rolling_success", "the curriculum's smoothed success rate");
+    metrics::describe_gauge!("legnav_scenario_unlocked", "1 when resets may draw the scenario");
+    metrics::describe_gauge!("legnav_goal_distance_max_m", "upper end of the goal distance");
+    metrics::describe_gauge!("legnav_ghost_probability", "share of episodes with humans ignoring the robot");
+    metrics::describe_counter!("legnav_episodes_total", "finished episodes by outcome and scenario");
+    metrics::describe_gauge!("legnav_actor_up", "1 while the actor's heartbeats arrive");
+    for reason in REJECTION_REASONS {
+        metrics::counter!("legnav_rejected_messages_total", "reason" => reason, "process" => "orchestrator")
+            .absolute(0);
+    }
+}
+
 /// What the learner contributes to the run status.
 #[derive(Clone, Debug, Default)]
 pub struct LearnerSnapshot {

@@ -89,6 +89,8 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     let _ = std::fs::remove_file(opts.run_dir.join(METRICS_ADDR_FILE));
     if let Some(addr) = opts.metrics_addr {
         let bound = crate::telemetry::serve(addr)?;
+        legnav_learner::describe_metrics();
+        legnav_orchestrator::describe_metrics();
         legnav_policy::checkpoint::write_atomically(
             &opts.run_dir.join(METRICS_ADDR_FILE),
             bound.to_string().as_bytes(),
