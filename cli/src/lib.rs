@@ -2,5 +2,6 @@
 //! integration tests can drive the same code the binary runs.
 
 pub mod commands;
+pub mod dashboard;
 pub mod profile;
 pub mod telemetry;

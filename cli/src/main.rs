@@ -597,7 +597,7 @@ fn run(cli: Cli) -> Result<()> {
                 anyhow::bail!("--envs and --chunk-steps must be at least 1");
             }
             if let Some(addr) = legnav::telemetry::parse_addr(&metrics_addr)? {
-                legnav::telemetry::serve(addr)?;
+                legnav::telemetry::serve(addr, None)?;
             }
             let steps = legnav_actor::run(&legnav_actor::ActorConfig {
                 learner,

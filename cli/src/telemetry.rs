@@ -39,8 +39,9 @@ pub fn parse_addr(text: &str) -> Result<Option<SocketAddr>> {
     text.parse().map(Some).with_context(|| format!("--metrics-addr {text:?}: expected IP:PORT or `off`"))
 }
 
-/// Installs the recorder and serves `GET /metrics` on `addr`; returns the bound address.
-pub fn serve(addr: SocketAddr) -> Result<SocketAddr> {
+/// Installs the recorder and serves `GET /metrics` on `addr`, with the routes of `extra`
+/// (the learner's dashboard) beside it; returns the bound address.
+pub fn serve(addr: SocketAddr, extra: Option<axum::Router>) -> Result<SocketAddr> {
     let handle = handle()?.clone();
     let listener =
         std::net::TcpListener::bind(addr).with_context(|| format!("binding /metrics to {addr}"))?;
@@ -66,6 +67,10 @@ pub fn serve(addr: SocketAddr) -> Result<SocketAddr> {
                     }
                 }),
             );
+            let app = match extra {
+                Some(routes) => app.merge(routes),
+                None => app,
+            };
             if let Err(e) = axum::serve(listener, app).await {
                 tracing::error!(error = %e, "metrics endpoint stopped");
             }

@@ -42,8 +42,10 @@ fn get(addr: &str, path: &str) -> Option<String> {
     let mut s = TcpStream::connect(addr).ok()?;
     s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
     write!(s, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").ok()?;
-    let mut text = String::new();
-    s.read_to_string(&mut text).ok()?;
+    let mut bytes = Vec::new();
+    s.read_to_end(&mut bytes).ok()?;
+    // Bodies that are not text (the PNG frame) come back lossily; only the status matters then.
+    let text = String::from_utf8_lossy(&bytes);
     let (head, body) = text.split_once("\r\n\r\n")?;
     head.lines().next().is_some_and(|l| l.contains(" 200 ")).then(|| body.to_string())
 }
@@ -149,6 +151,66 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
                 exported(&text) || exported(&actor_text),
                 "the dashboard queries {name}, which nothing exports"
             );
+        }
+    }
+
+    // The live dashboard beside /metrics: its JSON, the newest frame, and the page itself in
+    // headless Chromium (its script draws the charts from the JSON and keeps refreshing).
+    let start = Instant::now();
+    loop {
+        let history: serde_json::Value = serde_json::from_str(&get(&metrics, "/api/history").unwrap()).unwrap();
+        let samples = history["samples"].as_array().unwrap();
+        if samples.len() >= 3 && samples.last().unwrap()["env_steps"].as_u64().unwrap() > 0 {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(20), "the history holds no training: {history}");
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    let start = Instant::now();
+    while get(&metrics, "/frame.png").is_none() {
+        assert!(start.elapsed() < Duration::from_secs(30), "the dashboard never rendered a frame");
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    match which("chromium") {
+        Ok(chromium) => {
+            let dom = || {
+                let out = Command::new(&chromium)
+                    .args(["--headless=new", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=4000"])
+                    .arg("--dump-dom")
+                    .arg(format!("http://{metrics}/"))
+                    .stderr(Stdio::null())
+                    .output()
+                    .unwrap();
+                String::from_utf8_lossy(&out.stdout).into_owned()
+            };
+            let counter = |dom: &str| -> u64 {
+                let at = dom.find("id=\"env-steps\">").expect("the env-steps counter") + 15;
+                dom[at..].split('<').next().unwrap().trim().parse().unwrap()
+            };
+            let first = dom();
+            for series in ["success", "rolling success", "goal", "timeout", "level", "env steps/s", "critic"]
+            {
+                let tag = format!("data-series=\"{series}\"");
+                let at = first.find(&tag).unwrap_or_else(|| panic!("no {series} line in the page:\n{first}"));
+                let element = &first[first[..at].rfind('<').unwrap()..at];
+                assert!(
+                    element.contains("points=\"") && !element.contains("points=\"\""),
+                    "empty {series} line"
+                );
+            }
+            assert!(first.contains("<td>0 actor</td>"), "no actor row:\n{first}");
+            assert!(first.contains("src=\"frame.png?t="), "no frame image");
+            let steps = counter(&first);
+            std::thread::sleep(Duration::from_secs(4));
+            let later = counter(&dom());
+            assert!(steps > 0 && later > steps, "the page's env-step counter went {steps} → {later}");
+        }
+        Err(()) => {
+            assert!(
+                std::env::var_os("LEGNAV_REQUIRE_CHROMIUM").is_none(),
+                "LEGNAV_REQUIRE_CHROMIUM is set but no `chromium` binary is on PATH"
+            );
+            eprintln!("no `chromium` on PATH: skipping the browser check of the dashboard (CI installs it)");
         }
     }
 

@@ -343,8 +343,8 @@ impl Controller for Learned {
         let a = self.policy.act_cached(&mut self.cache, &batch, &starts, ActMode::Deterministic, &mut unused);
         for (k, &i) in now.iter().enumerate() {
             let v_max = obs[i * len + self.vmax_index] * self.vmax_span + self.vmax_offset;
-            let (a0, a1) = (a[2 * k], a[2 * k + 1]);
-            out[i] = [0.5 * (a0 + 1.0) * v_max, a1 * self.omega_max];
+            out[i] =
+                legnav_sim::robot::command_from_normalised([a[2 * k], a[2 * k + 1]], v_max, self.omega_max);
         }
         self.rows = now;
     }

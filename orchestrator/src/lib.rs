@@ -3,6 +3,7 @@
 //! is the same either way.
 
 pub mod curriculum;
+pub mod history;
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};

@@ -23,6 +23,21 @@ pub struct RewardParts {
 }
 
 impl RewardParts {
+    /// Adds `other` term by term (episode totals).
+    pub fn accumulate(&mut self, other: &RewardParts) {
+        self.progress += other.progress;
+        self.step += other.step;
+        self.smooth += other.smooth;
+        self.speed += other.speed;
+        self.heading += other.heading;
+        self.comfort += other.comfort;
+        self.yield_ += other.yield_;
+        self.rotation += other.rotation;
+        self.spin += other.spin;
+        self.terminal += other.terminal;
+        self.total += other.total;
+    }
+
     pub fn dense_sum(&self) -> f32 {
         self.progress
             + self.step

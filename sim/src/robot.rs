@@ -21,11 +21,25 @@ pub fn clip_action(v: f32, omega: f32, v_max: f32, omega_max: f32) -> (f32, f32)
     (v, omega)
 }
 
+/// A policy's action in [−1, 1]² as a command: v = (a₀ + 1)/2·v_max, ω = a₁·ω_max (clipped
+/// first; NaN becomes 0).
+pub fn command_from_normalised(a: [f32; 2], v_max: f32, omega_max: f32) -> [f32; 2] {
+    let clip = |x: f32| if x.is_nan() { 0.0 } else { x.clamp(-1.0, 1.0) };
+    [0.5 * (clip(a[0]) + 1.0) * v_max, clip(a[1]) * omega_max]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use proptest::prelude::*;
     use std::f32::consts::PI;
+
+    #[test]
+    fn normalised_actions_by_hand() {
+        assert_eq!(command_from_normalised([0.0, 0.5], 1.2, 2.0), [0.6, 1.0]);
+        assert_eq!(command_from_normalised([-3.0, f32::NAN], 1.2, 2.0), [0.0, 0.0]);
+        assert_eq!(command_from_normalised([1.0, -1.0], 1.2, 2.0), [1.2, -2.0]);
+    }
 
     #[test]
     fn quarter_circle_by_hand() {

@@ -177,9 +177,11 @@ impl BatchEnv for VecEnv {
         let omega_max = self.model.cfg.robot.omega_max;
         let mut scaled = std::mem::take(&mut self.scaled);
         for ((out, a), env) in scaled.chunks_mut(2).zip(actions.chunks(2)).zip(&self.envs) {
-            let clip = |x: f32| if x.is_nan() { 0.0 } else { x.clamp(-1.0, 1.0) };
-            out[0] = 0.5 * (clip(a[0]) + 1.0) * env.robot().v_max;
-            out[1] = clip(a[1]) * omega_max;
+            out.copy_from_slice(&crate::robot::command_from_normalised(
+                [a[0], a[1]],
+                env.robot().v_max,
+                omega_max,
+            ));
         }
         let result = self.step(&scaled);
         self.scaled = scaled;

@@ -137,7 +137,7 @@ fn live(opts: &RenderOptions, renderer: &mut Renderer, out: &mut Output, delay: 
     for _ in 0..opts.steps {
         let a = policy.sample(env.robot().v_max, model.cfg.robot.omega_max);
         let info = *env.step(a, &mut obs);
-        accumulate(&mut totals, &info.reward);
+        totals.accumulate(&info.reward);
         draw(&env, &totals, renderer, out)?;
         if info.outcome.is_some() {
             env.reset(&settings, &mut obs)?;
@@ -186,7 +186,7 @@ fn evaluated(
             return;
         }
         if !first {
-            accumulate(&mut totals, &env.info().reward);
+            totals.accumulate(&env.info().reward);
         }
         first = false;
         let mut snap = Snapshot::from_env(env, &totals);
@@ -220,20 +220,6 @@ fn evaluated(
         }
     }
     Ok(())
-}
-
-fn accumulate(t: &mut RewardParts, r: &RewardParts) {
-    t.progress += r.progress;
-    t.step += r.step;
-    t.smooth += r.smooth;
-    t.speed += r.speed;
-    t.heading += r.heading;
-    t.comfort += r.comfort;
-    t.yield_ += r.yield_;
-    t.rotation += r.rotation;
-    t.spin += r.spin;
-    t.terminal += r.terminal;
-    t.total += r.total;
 }
 
 /// The fields of a trace record the renderer needs, read without trusting the file.

@@ -87,8 +87,9 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         Curriculum::new(curriculum_config(&preset)),
     )));
     let _ = std::fs::remove_file(opts.run_dir.join(METRICS_ADDR_FILE));
+    let dashboard = crate::dashboard::DashboardState::new();
     if let Some(addr) = opts.metrics_addr {
-        let bound = crate::telemetry::serve(addr)?;
+        let bound = crate::telemetry::serve(addr, Some(crate::dashboard::router(dashboard.clone())))?;
         legnav_learner::describe_metrics();
         legnav_orchestrator::describe_metrics();
         legnav_policy::checkpoint::write_atomically(
@@ -137,6 +138,17 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         action_len: 2,
         max_transitions: 1 << 16,
     };
+    if opts.metrics_addr.is_some() {
+        let (w, o) = (shared.clone(), orchestrator.clone());
+        let sources = crate::dashboard::ViewerSources {
+            weights: Arc::new(move || lock(&w).weights.as_ref().map(|w| (w.version, w.policy.to_vec()))),
+            curriculum: Arc::new(move || {
+                let o = lock(&o);
+                (o.curriculum.unlocked(), o.curriculum.goal_distance as f32)
+            }),
+        };
+        crate::dashboard::spawn_viewer(dashboard.clone(), sim.clone(), sources)?;
+    }
     let (commands, learner_thread) = legnav_learner::spawn(core)?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let stopped = Arc::new(tokio::sync::Notify::new());
@@ -183,6 +195,8 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
             let orchestrator = orchestrator.clone();
             let snapshot = snapshot.clone();
             let tb_shared = shared.clone();
+            let dashboard = dashboard.clone();
+            let started = Instant::now();
             let mut tb = match legnav_learner::tensorboard::EventWriter::create(&run_dir.join(TENSORBOARD_DIR)) {
                 Ok(w) => Some(w),
                 Err(e) => {
@@ -204,6 +218,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                         _ = tick.tick() => {
                             let l = snapshot();
                             lock(&orchestrator).export_metrics();
+                            record_history(&dashboard, &lock(&orchestrator), &l, &lock(&tb_shared).last_losses, started);
                             ticks += 1;
                             if budget > 0 && l.inserted >= budget {
                                 break Some("budget spent");
@@ -363,9 +378,11 @@ fn status_json(s: &pb::RunStatus) -> serde_json::Value {
             "max_goal_distance": c.max_goal_distance, "ghost_probability": c.ghost_probability,
             "rolling_success": c.rolling_success, "highest_success": c.highest_success},
         "recent_outcomes": {"episodes": r.episodes, "goal": r.goal, "obstacle": r.obstacle, "wall": r.wall,
-            "active_collision": r.active_collision, "passive_collision": r.passive_collision, "timeout": r.timeout},
+            "active_collision": r.active_collision, "passive_collision": r.passive_collision, "timeout": r.timeout,
+            "mean_return": r.mean_return},
         "actors": s.actors.iter().map(|a| serde_json::json!({"actor_id": a.actor_id, "name": a.name, "alive": a.alive,
-            "env_steps": a.env_steps, "weights_version": a.weights_version, "policy_lag": a.policy_lag})).collect::<Vec<_>>(),
+            "env_steps": a.env_steps, "env_steps_per_s": a.env_steps_per_s, "weights_version": a.weights_version,
+            "policy_lag": a.policy_lag})).collect::<Vec<_>>(),
         "rejected_messages": s.rejected_messages,
         "rejected_by_reason": s.rejected_by_reason,
     })
@@ -377,6 +394,47 @@ pub struct TrainServiceOptions {
     pub resume: bool,
     pub token: Option<String>,
     pub metrics_addr: Option<std::net::SocketAddr>,
+}
+
+/// One second of the run for the dashboard: a history sample and the status it shows.
+fn record_history(
+    dashboard: &crate::dashboard::DashboardState,
+    orchestrator: &Orchestrator,
+    l: &LearnerSnapshot,
+    losses: &legnav_policy::offpolicy::Losses,
+    started: Instant,
+) {
+    let status = orchestrator.status(l);
+    let c = status.curriculum.clone().unwrap_or_default();
+    let r = status.recent_outcomes.unwrap_or_default();
+    let t = started.elapsed().as_secs_f64();
+    let mut history = dashboard.history.lock().unwrap_or_else(|p| p.into_inner());
+    let rate = match history.samples.last() {
+        Some(prev) if t > prev.t => l.inserted.saturating_sub(prev.env_steps) as f64 / (t - prev.t),
+        _ => 0.0,
+    };
+    history.push(
+        legnav_orchestrator::history::Sample {
+            t,
+            env_steps: l.inserted,
+            updates: l.updates,
+            env_steps_per_s: rate,
+            grad_steps_per_s: l.grad_steps_per_s,
+            episodes: r.episodes,
+            outcomes: [r.goal, r.obstacle, r.wall, r.active_collision, r.passive_collision, r.timeout],
+            mean_return: r.mean_return,
+            rolling_success: c.rolling_success,
+            level: c.level,
+            goal_distance: f64::from(c.max_goal_distance),
+            critic_loss: f64::from(losses.critic),
+            actor_loss: f64::from(losses.actor),
+            alpha: f64::from(losses.alpha),
+            weights_version: l.weights_version,
+        },
+        &c.unlocked_scenarios,
+    );
+    drop(history);
+    *dashboard.status.lock().unwrap_or_else(|p| p.into_inner()) = status_json(&status);
 }
 
 fn exe() -> Result<PathBuf> {
@@ -480,9 +538,11 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
     }
     let mut learner = spawn_learner(&o, o.resume)?;
     let mut addr = wait_for_addr(&o.run_dir, &mut learner)?;
-    let metrics = std::fs::read_to_string(o.run_dir.join(METRICS_ADDR_FILE))
-        .map_or_else(|_| "off".to_string(), |a| format!("http://{}/metrics", a.trim()));
-    info!(%addr, %metrics, actors = o.preset.service.actors, "service up");
+    let served = std::fs::read_to_string(o.run_dir.join(METRICS_ADDR_FILE)).ok();
+    let metrics =
+        served.as_ref().map_or_else(|| "off".to_string(), |a| format!("http://{}/metrics", a.trim()));
+    let dashboard = served.as_ref().map_or_else(|| "off".to_string(), |a| format!("http://{}/", a.trim()));
+    info!(%addr, %dashboard, %metrics, actors = o.preset.service.actors, "service up");
     let mut actors: Vec<Supervised> = (0..o.preset.service.actors)
         .map(|id| {
             Ok(Supervised {
