@@ -4,4 +4,5 @@
 pub mod commands;
 pub mod dashboard;
 pub mod profile;
+pub mod progress;
 pub mod telemetry;

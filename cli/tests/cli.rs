@@ -375,3 +375,26 @@ fn train_single_process_writes_a_run_and_resumes_it() {
     assert!(!out.status.success());
     assert!(stderr(&out).contains("bad.toml") && stderr(&out).contains("batch_sise"), "{}", stderr(&out));
 }
+
+/// `--log-format json` makes every log line a JSON object with its level and fields.
+#[test]
+fn json_logs_are_one_object_per_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("x.png");
+    let out = legnav(&[
+        "--log-format",
+        "json",
+        "render",
+        "--scenario",
+        "random",
+        "--steps",
+        "3",
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let lines: Vec<Value> = stderr(&out).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let rendered = lines.iter().find(|l| l["fields"]["message"] == "rendered").unwrap();
+    assert_eq!(rendered["level"], "INFO");
+    assert_eq!(rendered["fields"]["frames"], 4);
+}

@@ -158,7 +158,8 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
     // headless Chromium (its script draws the charts from the JSON and keeps refreshing).
     let start = Instant::now();
     loop {
-        let history: serde_json::Value = serde_json::from_str(&get(&metrics, "/api/history").unwrap()).unwrap();
+        let history: serde_json::Value =
+            serde_json::from_str(&get(&metrics, "/api/history").unwrap()).unwrap();
         let samples = history["samples"].as_array().unwrap();
         if samples.len() >= 3 && samples.last().unwrap()["env_steps"].as_u64().unwrap() > 0 {
             break;

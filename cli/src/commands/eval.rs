@@ -1,7 +1,7 @@
 //! `legnav eval`: policies and planners over an evaluation suite, into the paper's table and
 //! dashboard.
 
-use std::io::{BufWriter, IsTerminal, Write};
+use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
@@ -52,7 +52,7 @@ pub fn run(opts: &EvalOptions) -> Result<EvalOutput> {
     write_resolved(&opts.out, &suite, &opts.cfg, &specs)?;
 
     let total = suite.total_episodes() * specs.len();
-    let bar = progress_bar(total as u64);
+    let bar = crate::progress::bar(total as u64, "episodes");
     let mut runs = Vec::new();
     for (k, spec) in specs.iter().enumerate() {
         bar.set_message(spec.label.clone());
@@ -72,19 +72,6 @@ pub fn run(opts: &EvalOptions) -> Result<EvalOutput> {
     bar.finish_and_clear();
     let files = write_outputs(&opts.out, &suite, &runs)?;
     Ok(EvalOutput { runs, files })
-}
-
-fn progress_bar(total: u64) -> indicatif::ProgressBar {
-    if !std::io::stderr().is_terminal() {
-        return indicatif::ProgressBar::hidden();
-    }
-    let bar = indicatif::ProgressBar::new(total);
-    if let Ok(style) = indicatif::ProgressStyle::with_template(
-        "{msg:>12} [{bar:40}] {pos}/{len} episodes, {per_sec}, eta {eta}",
-    ) {
-        bar.set_style(style.progress_chars("=> "));
-    }
-    bar
 }
 
 /// The suite, the simulator configuration and every controller's parameters.

@@ -163,8 +163,12 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
     let mut window_start = (Instant::now(), trainer.progress().env_steps, trainer.progress().updates);
     let mut next_log = trainer.progress().env_steps + preset.run.log_every_env_steps;
     let mut next_checkpoint = trainer.progress().env_steps + preset.run.checkpoint_every_env_steps;
+    let bar = crate::progress::bar(preset.run.total_env_steps as u64, "env steps");
+    bar.set_message(preset.name.clone());
+    bar.set_position(trainer.progress().env_steps as u64);
     while trainer.progress().env_steps < preset.run.total_env_steps {
         trainer.step(&mut venv)?;
+        bar.set_position(trainer.progress().env_steps as u64);
         for info in venv.infos() {
             if let Some(outcome) = info.outcome {
                 window.add(outcome);
@@ -235,6 +239,7 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
             next_checkpoint = p.env_steps + preset.run.checkpoint_every_env_steps;
         }
     }
+    bar.finish_and_clear();
     info!(run_dir = %run_dir.display(), "done");
     Ok(())
 }
