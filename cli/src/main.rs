@@ -209,6 +209,10 @@ enum Command {
         /// Prometheus `/metrics` (port 0: any free port, written to DIR/metrics.addr; `off`).
         #[arg(long, default_value = "127.0.0.1:0")]
         metrics_addr: String,
+        /// Set by `legnav train`: stop (with a final checkpoint) when this process is no
+        /// longer the parent.
+        #[arg(long, hide = true)]
+        supervisor_pid: Option<u32>,
     },
     /// The actor role: steps B environments and streams trajectories to the learner.
     Actor {
@@ -239,6 +243,9 @@ enum Command {
         /// Prometheus `/metrics` (port 0: any free port, logged; `off`).
         #[arg(long, default_value = "127.0.0.1:0")]
         metrics_addr: String,
+        /// Set by `legnav train`: stop when this process is no longer the parent.
+        #[arg(long, hide = true)]
+        supervisor_pid: Option<u32>,
     },
     /// Learning curves of a training run (Fig. 8 of the paper) from its TensorBoard scalars.
     Report {
@@ -561,7 +568,7 @@ fn run(cli: Cli) -> Result<()> {
                 metrics_addr,
             })
         }
-        Command::Learner { preset, config, run_dir, listen, resume, token, metrics_addr } => {
+        Command::Learner { preset, config, run_dir, listen, resume, token, metrics_addr, supervisor_pid } => {
             let preset = if resume && config.is_none() && preset.is_none() {
                 let path = run_dir.join("config.toml");
                 let text =
@@ -578,6 +585,7 @@ fn run(cli: Cli) -> Result<()> {
                 resume,
                 token,
                 metrics_addr,
+                supervisor_pid,
             })
         }
         Command::Actor {
@@ -592,12 +600,24 @@ fn run(cli: Cli) -> Result<()> {
             max_steps,
             connect_timeout,
             metrics_addr,
+            supervisor_pid,
         } => {
             if envs == 0 || chunk_steps == 0 {
                 anyhow::bail!("--envs and --chunk-steps must be at least 1");
             }
             if let Some(addr) = legnav::telemetry::parse_addr(&metrics_addr)? {
                 legnav::telemetry::serve(addr, None)?;
+            }
+            if let Some(pid) = supervisor_pid {
+                // An actor holds nothing the run needs (the learner has it all), so it simply
+                // exits once its supervisor is gone, wherever its loop happens to be waiting.
+                std::thread::Builder::new().name("supervisor-watch".into()).spawn(move || {
+                    while std::os::unix::process::parent_id() == pid {
+                        std::thread::sleep(std::time::Duration::from_millis(500));
+                    }
+                    tracing::warn!(supervisor = pid, "the supervisor is gone; the actor stops");
+                    std::process::exit(0);
+                })?;
             }
             let steps = legnav_actor::run(&legnav_actor::ActorConfig {
                 learner,

@@ -4,38 +4,12 @@
 
 mod common;
 
+use common::{Killed, quiet_legnav as legnav, wait_file};
+
 use std::io::{Read, Write};
 use std::net::TcpStream;
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn legnav() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_legnav"));
-    c.env("RUST_LOG", "info").stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null());
-    c
-}
-
-struct Killed(Vec<Child>);
-impl Drop for Killed {
-    fn drop(&mut self) {
-        for c in &mut self.0 {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-fn wait_file(path: &Path, secs: u64) -> String {
-    let start = Instant::now();
-    loop {
-        if let Ok(a) = std::fs::read_to_string(path) {
-            return a.trim().to_string();
-        }
-        assert!(start.elapsed() < Duration::from_secs(secs), "{} never appeared", path.display());
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
 
 /// `GET path` over HTTP/1.0; the body, or None if the server is not answering yet.
 fn get(addr: &str, path: &str) -> Option<String> {

@@ -1,39 +1,20 @@
 //! The distributed service with real processes over real gRPC on 127.0.0.1.
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
+use common::{Killed, quiet_legnav as legnav, wait_file};
+
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 use legnav_proto::chunk::{ChunkBuilder, Layout};
 use legnav_proto::v1 as pb;
 use serde_json::Value;
 
-fn legnav() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_legnav"));
-    c.env("RUST_LOG", "info").stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null());
-    c
-}
-
-struct Killed(Vec<Child>);
-impl Drop for Killed {
-    fn drop(&mut self) {
-        for c in &mut self.0 {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
 fn wait_addr(dir: &Path) -> String {
-    let start = Instant::now();
-    loop {
-        if let Ok(a) = std::fs::read_to_string(dir.join("learner.addr")) {
-            return format!("http://{}", a.trim());
-        }
-        assert!(start.elapsed() < Duration::from_secs(60), "the learner never started listening");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    format!("http://{}", wait_file(&dir.join("learner.addr"), 60))
 }
 
 fn status(addr: &str) -> Option<Value> {
@@ -245,4 +226,67 @@ fn supervisor_restarts_a_killed_actor() {
     assert!(lag <= 20, "the rejoined actor runs old weights (lag {lag})");
     terminate(&mut procs.0[0]);
     assert!(run.join("checkpoint/state.postcard").exists(), "final checkpoint on SIGTERM");
+}
+
+/// `legnav train` restarts a SIGKILLed learner from its checkpoint (counters monotone, actors
+/// restarted against its new port, training goes on); and when the supervisor itself is
+/// SIGKILLed, its children notice and stop, the learner with a final checkpoint.
+#[test]
+fn supervisor_restarts_a_killed_learner_and_no_child_outlives_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let train =
+        legnav().args(["train", "--preset", "smoke", "--run-dir", run.to_str().unwrap()]).spawn().unwrap();
+    let mut procs = Killed(vec![train]);
+    let addr = wait_addr(&run);
+    // Past the first checkpoint (every 100 updates in the smoke preset).
+    wait_status(&addr, 120, "a checkpoint", |s| u(s, "learner_updates") > 110);
+    assert!(run.join("checkpoint/state.postcard").exists());
+    let supervisor = procs.0[0].id();
+    let learners = children(supervisor, " learner ");
+    assert_eq!(learners.len(), 1);
+    signal(learners[0], nix::sys::signal::Signal::SIGKILL);
+    let start = Instant::now();
+    let new_addr = loop {
+        let now = children(supervisor, " learner ");
+        if let (Some(&pid), Ok(a)) = (now.first(), std::fs::read_to_string(run.join("learner.addr")))
+            && pid != learners[0]
+            && format!("http://{}", a.trim()) != addr
+        {
+            break format!("http://{}", a.trim());
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "the learner was not restarted");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let resumed = wait_status(&new_addr, 60, "the restarted learner", |s| u(s, "learner_updates") >= 100);
+    let at = u(&resumed, "learner_updates");
+    wait_status(&new_addr, 90, "training going on after the restart", |s| {
+        u(s, "learner_updates") > at + 20
+            && s["actors"].as_array().is_some_and(|a| a.iter().any(|x| x["alive"] == true))
+    });
+
+    let family: Vec<u32> =
+        children(supervisor, " learner ").into_iter().chain(children(supervisor, " actor ")).collect();
+    assert_eq!(family.len(), 2, "a learner and an actor");
+    let updates = u(&status(&new_addr).unwrap(), "learner_updates");
+    signal(supervisor, nix::sys::signal::Signal::SIGKILL);
+    let _ = procs.0[0].wait();
+    let start = Instant::now();
+    let alive = |pid: u32| {
+        std::fs::read_to_string(format!("/proc/{pid}/stat"))
+            .is_ok_and(|s| s.rsplit(')').next().is_some_and(|rest| !rest.trim_start().starts_with('Z')))
+    };
+    while family.iter().any(|&p| alive(p)) {
+        assert!(start.elapsed() < Duration::from_secs(30), "children outlived their supervisor: {family:?}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    // Its final checkpoint holds the weights of (nearly) its last update: they are published
+    // every 4 updates, while the periodic checkpoints come every 100.
+    let policy = std::fs::read(run.join("policy.safetensors")).unwrap();
+    let header = legnav_policy::checkpoint::read_policy_header(&policy, "policy").unwrap();
+    assert!(
+        header.updates + 4 >= updates,
+        "last checkpoint at {} updates, the learner had {updates}",
+        header.updates
+    );
 }

@@ -27,6 +27,8 @@ pub struct LearnerOptions {
     pub resume: bool,
     pub token: Option<String>,
     pub metrics_addr: Option<std::net::SocketAddr>,
+    /// Stop with a final checkpoint when this process is no longer the parent.
+    pub supervisor_pid: Option<u32>,
 }
 
 /// Directory of the run's TensorBoard event files (`tensorboard --logdir RUN_DIR/tensorboard`).
@@ -180,6 +182,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     let orchestrator_service = OrchestratorService { state: orchestrator.clone(), learner: snapshot.clone() };
     let run_dir = opts.run_dir.clone();
     let budget = preset.service.total_env_steps;
+    let supervisor = opts.supervisor_pid;
     let stop_commands = commands.clone();
     let result: Result<()> = rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind(&opts.listen)
@@ -222,6 +225,9 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                             ticks += 1;
                             if budget > 0 && l.inserted >= budget {
                                 break Some("budget spent");
+                            }
+                            if supervisor.is_some_and(|p| std::os::unix::process::parent_id() != p) {
+                                break Some("the supervisor is gone");
                             }
                             if !ticks.is_multiple_of(5) {
                                 continue;
@@ -452,7 +458,9 @@ fn spawn_learner(o: &TrainServiceOptions, resume: bool) -> Result<Child> {
         .arg("--listen")
         .arg("127.0.0.1:0")
         .arg("--metrics-addr")
-        .arg(o.metrics_addr.map_or_else(|| "off".to_string(), |a| a.to_string()));
+        .arg(o.metrics_addr.map_or_else(|| "off".to_string(), |a| a.to_string()))
+        .arg("--supervisor-pid")
+        .arg(std::process::id().to_string());
     if resume {
         cmd.arg("--resume");
     }
@@ -484,7 +492,8 @@ fn spawn_actor(o: &TrainServiceOptions, addr: &str, id: usize) -> Result<Child> 
     cmd.args(["actor", "--learner", addr, "--id", &id.to_string(), "--name", &format!("actor-{id}")])
         .args(["--envs", &s.envs_per_actor.to_string(), "--chunk-steps", &s.chunk_steps.to_string()])
         .args(["--profile", &o.preset.sim.profile])
-        .args(["--metrics-addr", &actor_metrics_addr(o.metrics_addr, id)]);
+        .args(["--metrics-addr", &actor_metrics_addr(o.metrics_addr, id)])
+        .args(["--supervisor-pid", &std::process::id().to_string()]);
     if let Some(t) = &o.token {
         cmd.arg("--token").arg(t);
     }

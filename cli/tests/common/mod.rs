@@ -2,7 +2,8 @@
 #![allow(dead_code, clippy::unwrap_used)]
 
 use std::path::Path;
-use std::process::Command;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
@@ -23,5 +24,36 @@ pub fn read_tensorboard(dir: &Path) -> Option<Value> {
             eprintln!("no usable `tensorboard` Python package: skipping the event-file check");
             None
         }
+    }
+}
+
+/// The `legnav` binary with quiet standard streams, for long-running service processes.
+pub fn quiet_legnav() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_legnav"));
+    c.env("RUST_LOG", "info").stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null());
+    c
+}
+
+/// Child processes killed when the test ends, however it ends.
+pub struct Killed(pub Vec<Child>);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// The trimmed contents of `path` once it exists (a process writes its address there).
+pub fn wait_file(path: &Path, secs: u64) -> String {
+    let start = Instant::now();
+    loop {
+        if let Ok(a) = std::fs::read_to_string(path) {
+            return a.trim().to_string();
+        }
+        assert!(start.elapsed() < Duration::from_secs(secs), "{} never appeared", path.display());
+        std::thread::sleep(Duration::from_millis(50));
     }
 }
