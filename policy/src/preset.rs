@@ -94,7 +94,9 @@ pub struct RunSection {
     pub log_every_env_steps: usize,
 }
 
-const BUILTIN: [(&str, &str); 4] = [
+const BUILTIN: [(&str, &str); 6] = [
+    ("sac", include_str!("../presets/sac.toml")),
+    ("tqc", include_str!("../presets/tqc.toml")),
     ("sac-quick", include_str!("../presets/sac-quick.toml")),
     ("tagd-sac-quick", include_str!("../presets/tagd-sac-quick.toml")),
     ("tqc-quick", include_str!("../presets/tqc-quick.toml")),
@@ -197,6 +199,18 @@ mod tests {
             let again = TrainPreset::from_toml(&p.to_toml(), "round trip").unwrap();
             assert_eq!(p, again);
         }
+        // The full presets carry the public code's learner settings exactly.
+        let calf = crate::calf::CalfConfig::paper(216, 3, 14);
+        assert_eq!(
+            TrainPreset::builtin("sac").unwrap().learner,
+            crate::offpolicy::OffPolicyConfig::calf_sac(calf.clone())
+        );
+        assert_eq!(
+            TrainPreset::builtin("tqc").unwrap().learner,
+            crate::offpolicy::OffPolicyConfig::calf_tqc(calf)
+        );
+        let sac = TrainPreset::builtin("sac").unwrap();
+        assert_eq!(sac.service.actors * sac.service.envs_per_actor, 2048, "the public code's 2048 envs");
         let tqc = TrainPreset::builtin("tqc-quick").unwrap();
         assert_eq!(
             tqc.learner.critic,
