@@ -337,6 +337,20 @@ enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// End-to-end env-steps/s of `legnav train` (learner + N actor processes) against the
+    /// single-process loop with the same preset, env count and samples-per-insert ratio.
+    Train {
+        #[arg(long, default_value = "smoke")]
+        preset: String,
+        /// Comma-separated actor counts (each compared with a single process of as many envs).
+        #[arg(long, value_delimiter = ',', default_value = "1,2")]
+        actors: Vec<usize>,
+        /// Seconds timed per run, after its warm-up.
+        #[arg(long, default_value_t = 30.0)]
+        seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
     /// Env-steps/s of the batched simulator with random actions.
     Sim {
         #[command(flatten)]
@@ -685,6 +699,27 @@ fn run(cli: Cli) -> Result<()> {
                             token_cache
                         ),
                     }
+                }
+            }
+            Ok(())
+        }
+        Command::Bench { what: BenchCommand::Train { preset, actors, seconds, json } } => {
+            let preset = service::load_preset(Some(&preset), None)?;
+            let r = legnav::commands::bench_train::run(preset, &actors, seconds)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("preset {} threads {}", r.preset, r.threads);
+                for x in &r.results {
+                    println!(
+                        "{:>14} actors {} envs {:>3}: {:>7.0} env-steps/s {:>6.2} gradient steps/s{}",
+                        x.mode,
+                        x.actors,
+                        x.envs,
+                        x.env_steps_per_s,
+                        x.grad_steps_per_s,
+                        x.overhead.map_or(String::new(), |o| format!("  overhead {:+.1} %", 100.0 * o))
+                    );
                 }
             }
             Ok(())

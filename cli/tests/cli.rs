@@ -398,3 +398,24 @@ fn json_logs_are_one_object_per_line() {
     assert_eq!(rendered["level"], "INFO");
     assert_eq!(rendered["fields"]["frames"], 4);
 }
+
+/// `legnav bench train` times the single-process loop and the service on the same preset and
+/// prints the documented JSON; the service keeps the preset's samples-per-insert ratio.
+#[test]
+fn bench_train_compares_the_service_with_one_process() {
+    let out = legnav(&["bench", "train", "--preset", "smoke", "--actors", "1", "--seconds", "3", "--json"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["bench"], "train");
+    let r = v["results"].as_array().unwrap();
+    assert_eq!((r[0]["mode"].as_str(), r[1]["mode"].as_str()), (Some("single-process"), Some("service")));
+    assert_eq!(r[0]["envs"], r[1]["envs"]);
+    for x in r {
+        let (steps, updates) =
+            (x["env_steps_per_s"].as_f64().unwrap(), x["grad_steps_per_s"].as_f64().unwrap());
+        assert!(steps > 0.0 && updates > 0.0, "{x}");
+        // smoke: 0.125 gradient steps per transition, held by the limiter in the service.
+        assert!((updates / steps - 0.125).abs() < 0.03, "ratio {} in {x}", updates / steps);
+    }
+    assert!(r[1]["overhead"].as_f64().is_some());
+}

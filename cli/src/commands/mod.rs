@@ -1,4 +1,5 @@
 pub mod bench;
+pub mod bench_train;
 pub mod eval;
 pub mod learner;
 pub mod render;

@@ -313,14 +313,19 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     result
 }
 
-pub fn status(addr: &str, json: bool) -> Result<()> {
+/// The run status from the orchestrator at `addr`.
+pub fn fetch_status(addr: &str) -> Result<pb::RunStatus> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-    let s = rt.block_on(async {
+    rt.block_on(async {
         let mut c = pb::orchestrator_client::OrchestratorClient::connect(addr.to_string())
             .await
             .with_context(|| format!("connecting to {addr}"))?;
         anyhow::Ok(c.get_status(pb::StatusRequest {}).await?.into_inner())
-    })?;
+    })
+}
+
+pub fn status(addr: &str, json: bool) -> Result<()> {
+    let s = fetch_status(addr)?;
     if json {
         println!("{}", serde_json::to_string(&status_json(&s))?);
         return Ok(());

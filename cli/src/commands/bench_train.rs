@@ -1,0 +1,163 @@
+//! `legnav bench train`: end-to-end env-steps/s of the service (`legnav train`: learner +
+//! orchestrator + N actor processes over gRPC) against the single-process loop with the same
+//! preset, the same number of environments and the same samples-per-insert ratio.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use legnav_policy::offpolicy::OffPolicy;
+use legnav_policy::preset::TrainPreset;
+use legnav_policy::train::OffPolicyTrainer;
+use legnav_sim::{SimConfig, SimModel, VecEnv};
+use serde::Serialize;
+
+#[derive(Debug, Serialize)]
+pub struct TrainBenchResult {
+    /// `single-process` or `service`.
+    pub mode: &'static str,
+    pub actors: usize,
+    pub envs: usize,
+    pub env_steps_per_s: f64,
+    pub grad_steps_per_s: f64,
+    pub seconds: f64,
+    /// Service only: 1 − service / single-process env-steps/s at the same env count.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub overhead: Option<f64>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct TrainBench {
+    pub bench: &'static str,
+    pub preset: String,
+    pub threads: usize,
+    pub results: Vec<TrainBenchResult>,
+}
+
+/// The single-process loop with `envs` environments, timed for `seconds` after its warm-up.
+fn single_process(preset: &TrainPreset, envs: usize, seconds: f64) -> Result<(f64, f64)> {
+    let sim = SimConfig::profile(&preset.sim.profile)?;
+    let learner = OffPolicy::new(preset.learner.clone(), sim.observation_len(), 2, preset.seed)
+        .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
+    let mut trainer = OffPolicyTrainer::new(learner, preset.seed, preset.run.replay_capacity);
+    let model = SimModel::new(sim)?;
+    let names: Vec<&str> = preset.sim.scenarios.iter().map(String::as_str).collect();
+    let mut settings = model.settings_for(&names, preset.sim.max_goal_distance)?;
+    settings.ghost_probability = preset.sim.ghost_probability;
+    let mut venv = VecEnv::with_model(model, envs, preset.seed, settings)?;
+    trainer.begin(&mut venv)?;
+    while trainer.progress().env_steps <= preset.learner.learning_starts {
+        trainer.step(&mut venv)?;
+    }
+    let (start, steps0, updates0) =
+        (Instant::now(), trainer.progress().env_steps, trainer.progress().updates);
+    while start.elapsed().as_secs_f64() < seconds {
+        trainer.step(&mut venv)?;
+    }
+    let dt = start.elapsed().as_secs_f64();
+    let p = trainer.progress();
+    Ok(((p.env_steps - steps0) as f64 / dt, (p.updates - updates0) as f64 / dt))
+}
+
+/// `legnav train` with `actors` actors, timed for `seconds` once the warm-up is over.
+fn service(preset: &TrainPreset, actors: usize, seconds: f64, dir: &Path) -> Result<(f64, f64)> {
+    let run = dir.join(format!("service-{actors}"));
+    std::fs::create_dir_all(dir)?;
+    let config = dir.join(format!("preset-{actors}.toml"));
+    std::fs::write(&config, preset.to_toml())?;
+    let exe = std::env::current_exe().context("locating the legnav binary")?;
+    let mut child = Command::new(exe)
+        .args(["train", "--config"])
+        .arg(&config)
+        .arg("--run-dir")
+        .arg(&run)
+        .args(["--actors", &actors.to_string(), "--metrics-addr", "off"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .context("starting `legnav train`")?;
+    let measured = (|| -> Result<(f64, f64)> {
+        let started = Instant::now();
+        let addr = loop {
+            if let Ok(a) = std::fs::read_to_string(run.join(super::service::ADDR_FILE)) {
+                break format!("http://{}", a.trim());
+            }
+            if child.try_wait()?.is_some() {
+                bail!("`legnav train` exited during start-up");
+            }
+            if started.elapsed() > Duration::from_secs(120) {
+                bail!("the service did not start within 120 s");
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        let warm = loop {
+            if let Ok(s) = super::service::fetch_status(&addr)
+                && s.transitions_inserted > preset.learner.learning_starts as u64
+                && s.actors.iter().filter(|a| a.alive).count() == actors
+            {
+                break s;
+            }
+            if started.elapsed() > Duration::from_secs(300) {
+                bail!("the service never got past its warm-up");
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        };
+        let t0 = Instant::now();
+        std::thread::sleep(Duration::from_secs_f64(seconds));
+        let s = super::service::fetch_status(&addr)?;
+        let dt = t0.elapsed().as_secs_f64();
+        Ok((
+            (s.transitions_inserted - warm.transitions_inserted) as f64 / dt,
+            (s.learner_updates - warm.learner_updates) as f64 / dt,
+        ))
+    })();
+    // SIGTERM: the supervisor asks the learner for its final checkpoint and stops the actors.
+    let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::SIGTERM);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while child.try_wait()?.is_none() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    measured
+}
+
+pub fn run(mut preset: TrainPreset, actor_counts: &[usize], seconds: f64) -> Result<TrainBench> {
+    if actor_counts.is_empty() || actor_counts.contains(&0) {
+        bail!("--actors needs one or more positive actor counts");
+    }
+    preset.service.total_env_steps = 0;
+    let dir = tempfile::tempdir().context("a scratch directory for the service runs")?;
+    let mut results = Vec::new();
+    for &actors in actor_counts {
+        let envs = actors * preset.service.envs_per_actor;
+        let (single_steps, single_updates) = single_process(&preset, envs, seconds)?;
+        results.push(TrainBenchResult {
+            mode: "single-process",
+            actors: 0,
+            envs,
+            env_steps_per_s: single_steps,
+            grad_steps_per_s: single_updates,
+            seconds,
+            overhead: None,
+        });
+        let (steps, updates) = service(&preset, actors, seconds, dir.path())?;
+        results.push(TrainBenchResult {
+            mode: "service",
+            actors,
+            envs,
+            env_steps_per_s: steps,
+            grad_steps_per_s: updates,
+            seconds,
+            overhead: Some(1.0 - steps / single_steps.max(1e-9)),
+        });
+    }
+    Ok(TrainBench {
+        bench: "train",
+        preset: preset.name.clone(),
+        threads: rayon::current_num_threads(),
+        results,
+    })
+}
