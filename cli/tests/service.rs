@@ -190,16 +190,23 @@ fn bad_messages_are_rejected_and_counted() {
     });
 }
 
+/// `legnav train --preset smoke` in `dir/run`: the supervisor process, the run directory and
+/// the learner's address.
+fn supervised_smoke(dir: &Path) -> (Killed, std::path::PathBuf, String) {
+    let run = dir.join("run");
+    let train =
+        legnav().args(["train", "--preset", "smoke", "--run-dir", run.to_str().unwrap()]).spawn().unwrap();
+    let procs = Killed(vec![train]);
+    let addr = wait_addr(&run);
+    (procs, run, addr)
+}
+
 /// `legnav train`: an actor killed with SIGKILL is restarted by the supervisor, rejoins under
 /// its id with recent weights, and the learner keeps training throughout.
 #[test]
 fn supervisor_restarts_a_killed_actor() {
     let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    let train =
-        legnav().args(["train", "--preset", "smoke", "--run-dir", run.to_str().unwrap()]).spawn().unwrap();
-    let mut procs = Killed(vec![train]);
-    let addr = wait_addr(&run);
+    let (mut procs, run, addr) = supervised_smoke(dir.path());
     let s = wait_status(&addr, 80, "training under way", |s| {
         u(s, "learner_updates") > 0 && u(s, "weights_version") >= 2
     });
@@ -234,11 +241,7 @@ fn supervisor_restarts_a_killed_actor() {
 #[test]
 fn supervisor_restarts_a_killed_learner_and_no_child_outlives_it() {
     let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    let train =
-        legnav().args(["train", "--preset", "smoke", "--run-dir", run.to_str().unwrap()]).spawn().unwrap();
-    let mut procs = Killed(vec![train]);
-    let addr = wait_addr(&run);
+    let (mut procs, run, addr) = supervised_smoke(dir.path());
     // Past the first checkpoint (every 100 updates in the smoke preset).
     wait_status(&addr, 120, "a checkpoint", |s| u(s, "learner_updates") > 110);
     assert!(run.join("checkpoint/state.postcard").exists());
