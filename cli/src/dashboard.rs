@@ -3,7 +3,7 @@
 //! JSON, the run status, and the newest frame of an episode driven by the current policy.
 
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use axum::Router;
 use axum::http::{StatusCode, header};
@@ -16,6 +16,9 @@ use legnav_sim::{Env, SimConfig, SimModel};
 use rand::SeedableRng;
 
 const PAGE: &str = include_str!("dashboard.html");
+
+/// How often the episode view looks for newer weights.
+const RELOAD_EVERY: Duration = Duration::from_secs(5);
 
 /// What the page shows, filled by the learner process.
 pub struct DashboardState {
@@ -103,6 +106,7 @@ fn view(state: &DashboardState, sim: SimConfig, sources: &ViewerSources) -> anyh
     let mut version = 0;
     let mut cache = TokenCache::default();
     let period = Duration::from_secs_f32(model.cfg.dt.max(0.02));
+    let mut last_load = Instant::now() - RELOAD_EVERY;
     for episode in 0u64.. {
         let (scenarios, distance) = (sources.curriculum)();
         let names: Vec<&str> = scenarios.iter().map(String::as_str).collect();
@@ -113,13 +117,18 @@ fn view(state: &DashboardState, sim: SimConfig, sources: &ViewerSources) -> anyh
         let mut totals = RewardParts::default();
         let mut start = true;
         for step in 0u32.. {
-            if let Some((v, bytes)) = (sources.weights)()
-                && v != version
-                && let Ok((_, p)) = legnav_policy::checkpoint::load_policy(&bytes, "dashboard weights")
-            {
-                policy = Some(p);
-                version = v;
-                start = true;
+            // New weights every few seconds at most: loading a policy costs the learner's
+            // process real time, and the picture does not need every version.
+            if last_load.elapsed() >= RELOAD_EVERY {
+                last_load = Instant::now();
+                if let Some((v, bytes)) = (sources.weights)()
+                    && v != version
+                    && let Ok((_, p)) = legnav_policy::checkpoint::load_policy(&bytes, "dashboard weights")
+                {
+                    policy = Some(p);
+                    version = v;
+                    start = true;
+                }
             }
             let action = match &policy {
                 Some(p) => {
