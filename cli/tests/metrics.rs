@@ -4,25 +4,10 @@
 
 mod common;
 
-use common::{Killed, quiet_legnav as legnav, wait_file};
+use common::{Killed, http_get as get, quiet_legnav as legnav, wait_file};
 
-use std::io::{Read, Write};
-use std::net::TcpStream;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-/// `GET path` over HTTP/1.0; the body, or None if the server is not answering yet.
-fn get(addr: &str, path: &str) -> Option<String> {
-    let mut s = TcpStream::connect(addr).ok()?;
-    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
-    write!(s, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").ok()?;
-    let mut bytes = Vec::new();
-    s.read_to_end(&mut bytes).ok()?;
-    // Bodies that are not text (the PNG frame) come back lossily; only the status matters then.
-    let text = String::from_utf8_lossy(&bytes);
-    let (head, body) = text.split_once("\r\n\r\n")?;
-    head.lines().next().is_some_and(|l| l.contains(" 200 ")).then(|| body.to_string())
-}
 
 /// The value of the first exposition line that starts with `series`.
 fn value(text: &str, series: &str) -> Option<f64> {

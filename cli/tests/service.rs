@@ -231,6 +231,11 @@ fn supervisor_restarts_a_killed_actor() {
     });
     let lag = u(&s["actors"][0], "policy_lag");
     assert!(lag <= 20, "the rejoined actor runs old weights (lag {lag})");
+    // The supervisor's own /metrics counted the restart.
+    let supervisor_metrics = wait_file(&run.join("supervisor-metrics.addr"), 10);
+    let text = common::http_get(&supervisor_metrics, "/metrics").unwrap();
+    assert!(text.contains("legnav_supervisor_restarts_total{process=\"actor\"} 1"), "{text}");
+    assert!(text.contains("legnav_supervised_up{process=\"actor-0\"} 1"), "{text}");
     terminate(&mut procs.0[0]);
     assert!(run.join("checkpoint/state.postcard").exists(), "final checkpoint on SIGTERM");
 }

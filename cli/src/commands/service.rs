@@ -34,6 +34,9 @@ pub struct LearnerOptions {
 /// Directory of the run's TensorBoard event files (`tensorboard --logdir RUN_DIR/tensorboard`).
 pub const TENSORBOARD_DIR: &str = "tensorboard";
 
+/// File in the run directory holding the `legnav train` supervisor's `/metrics` address.
+pub const SUPERVISOR_METRICS_ADDR_FILE: &str = "supervisor-metrics.addr";
+
 /// File in the run directory holding the learner's `/metrics` address.
 pub const METRICS_ADDR_FILE: &str = "metrics.addr";
 
@@ -550,6 +553,21 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
             stop.store(true, std::sync::atomic::Ordering::SeqCst);
         });
     }
+    // The supervisor's own /metrics (restarts, liveness of its children), on a free port.
+    let _ = std::fs::remove_file(o.run_dir.join(SUPERVISOR_METRICS_ADDR_FILE));
+    if let Some(mut a) = o.metrics_addr {
+        a.set_port(0);
+        let bound = crate::telemetry::serve(a, None)?;
+        legnav_policy::checkpoint::write_atomically(
+            &o.run_dir.join(SUPERVISOR_METRICS_ADDR_FILE),
+            bound.to_string().as_bytes(),
+        )?;
+        metrics::describe_counter!("legnav_supervisor_restarts_total", "child processes restarted, by role");
+        metrics::describe_gauge!("legnav_supervised_up", "1 while the child process runs");
+        for role in ["learner", "actor"] {
+            metrics::counter!("legnav_supervisor_restarts_total", "process" => role).absolute(0);
+        }
+    }
     let mut learner = spawn_learner(&o, o.resume)?;
     let mut addr = wait_for_addr(&o.run_dir, &mut learner)?;
     let served = std::fs::read_to_string(o.run_dir.join(METRICS_ADDR_FILE)).ok();
@@ -590,6 +608,7 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
                 break Ok(());
             }
             tracing::warn!(%status, "the learner died; restarting it from its checkpoint");
+            metrics::counter!("legnav_supervisor_restarts_total", "process" => "learner").increment(1);
             learner = spawn_learner(&o, true)?;
             addr = wait_for_addr(&o.run_dir, &mut learner)?;
             // Actors reconnect on their own, but to the new port: restart them against it.
@@ -601,13 +620,17 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
                 a.next_start = Instant::now();
             }
         }
+        metrics::gauge!("legnav_supervised_up", "process" => "learner").set(1.0);
         for (id, a) in actors.iter_mut().enumerate() {
+            let up = if a.child.is_some() { 1.0 } else { 0.0 };
+            metrics::gauge!("legnav_supervised_up", "process" => format!("actor-{id}")).set(up);
             if let Some(c) = &mut a.child
                 && let Some(status) = c.try_wait()?
             {
                 a.restarts += 1;
                 let backoff = Duration::from_millis(500) * 2u32.saturating_pow(a.restarts.min(5));
                 tracing::warn!(actor = id, %status, restarts = a.restarts, ?backoff, "actor exited; restarting");
+                metrics::counter!("legnav_supervisor_restarts_total", "process" => "actor").increment(1);
                 a.child = None;
                 a.next_start = Instant::now() + backoff;
             }

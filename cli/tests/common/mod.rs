@@ -1,6 +1,7 @@
 //! Helpers shared by the CLI's integration tests.
 #![allow(dead_code, clippy::unwrap_used)]
 
+use std::io::{Read, Write};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -56,4 +57,17 @@ pub fn wait_file(path: &Path, secs: u64) -> String {
         assert!(start.elapsed() < Duration::from_secs(secs), "{} never appeared", path.display());
         std::thread::sleep(Duration::from_millis(50));
     }
+}
+
+/// `GET path` over HTTP/1.0; the body, or None if the server is not answering yet.
+pub fn http_get(addr: &str, path: &str) -> Option<String> {
+    let mut s = std::net::TcpStream::connect(addr).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
+    write!(s, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").ok()?;
+    let mut bytes = Vec::new();
+    s.read_to_end(&mut bytes).ok()?;
+    // Bodies that are not text (the PNG frame) come back lossily; only the status matters then.
+    let text = String::from_utf8_lossy(&bytes);
+    let (head, body) = text.split_once("\r\n\r\n")?;
+    head.lines().next().is_some_and(|l| l.contains(" 200 ")).then(|| body.to_string())
 }
