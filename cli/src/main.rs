@@ -289,7 +289,7 @@ enum ModelCommand {
         #[arg(long, value_enum, default_value = "calf")]
         model: learner::ModelKind,
         #[arg(long, value_enum, default_value = "sac")]
-        algo: bench::RlAlgo,
+        algo: bench::RlBenchAlgo,
         #[command(flatten)]
         config: ConfigArgs,
         #[arg(long)]
@@ -673,8 +673,12 @@ fn run(cli: Cli) -> Result<()> {
                 println!("{} + {} heads, observation {} values", s.model, s.algo, s.observation_len);
                 println!("{:<24} {:>10}", "encoder", s.encoder);
                 println!("{:<24} {:>10}", "actor head", s.actor_head);
-                println!("{:<24} {:>10}", format!("critics ({} ×)", s.critics), s.per_critic);
-                println!("{:<24} {:>10}", "log α", 1);
+                if s.algo == "ppo" {
+                    println!("{:<24} {:>10}", "value head", s.per_critic);
+                } else {
+                    println!("{:<24} {:>10}", format!("critics ({} ×)", s.critics), s.per_critic);
+                    println!("{:<24} {:>10}", "log α", 1);
+                }
                 println!("{:<24} {:>10}", "total (without targets)", s.total);
             }
             Ok(())

@@ -278,6 +278,16 @@ fn model_summary_counts_match_the_public_code() {
     assert_eq!(v["per_critic"], 69_657);
     assert_eq!(v["critics"], 5);
     assert_eq!(v["observation_len"], 662);
+    // PPO's heads: the public code's state-independent-σ actor (128·2 + 2 + 2 log σ = 260) and
+    // a value MLP 128 → 64 → 1 (8 256 + 65 = 8 321).
+    let out = legnav(&["model", "summary", "--model", "calf", "--algo", "ppo", "--json"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        (v["encoder"].as_u64(), v["actor_head"].as_u64(), v["per_critic"].as_u64()),
+        (Some(236_096), Some(260), Some(8_321))
+    );
+    assert_eq!(v["total"], 236_096 + 260 + 8_321);
 }
 
 #[test]

@@ -267,6 +267,12 @@ impl Ppo {
         self.grad_steps
     }
 
+    /// Parameters of (the encoder, the policy head with its log σ, the value head).
+    pub fn parameter_counts(&self) -> (usize, usize, usize) {
+        let m = &self.model;
+        (m.encoder.num_params(), m.actor.num_params(), m.value_trunk.num_params() + m.value.num_params())
+    }
+
     /// The current policy as an inference copy.
     pub fn policy(&self) -> Policy {
         let m = self.model.valid();

@@ -8,6 +8,7 @@ use legnav_policy::acting::{ActMode, TokenCache};
 use legnav_policy::calf::{CalfConfig, ScanPadding};
 use legnav_policy::encoder::EncoderSpec;
 use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
+use legnav_policy::ppo::{Ppo, PpoConfig};
 use legnav_policy::replay::{Batch, ReplayBuffer};
 use legnav_policy::tagd::TagdConfig;
 use legnav_policy::train::OffPolicyTrainer;
@@ -89,9 +90,52 @@ pub struct ModelSummary {
     pub total: usize,
 }
 
-pub fn summary(model: ModelKind, algo: RlAlgo, sim: &SimConfig) -> Result<ModelSummary> {
-    let cfg = learner_config(model, algo, sim, ScanPadding::Zero);
+/// PPO with the paper's heads on `model`: CALF's public settings, the VanillaE2E trunk or TAGD.
+fn ppo_config(model: ModelKind, sim: &SimConfig) -> PpoConfig {
+    let base = PpoConfig::calf(CalfConfig::paper(
+        sim.lidar.rays,
+        sim.observation.frames,
+        3 * sim.observation.frames + 5,
+    ));
+    match model {
+        ModelKind::Calf => base,
+        ModelKind::Mlp => PpoConfig {
+            encoder: EncoderSpec::Flat,
+            policy_hidden: vec![128, 128],
+            value_hidden: vec![128, 128],
+            ..base
+        },
+        ModelKind::Tagd => PpoConfig {
+            encoder: EncoderSpec::Tagd(TagdConfig::public_code(ObservationScale::of(sim))),
+            policy_hidden: vec![128, 64, 64],
+            value_hidden: vec![128, 64, 64],
+            ..base
+        },
+    }
+}
+
+pub fn summary(model: ModelKind, algo: super::bench::RlBenchAlgo, sim: &SimConfig) -> Result<ModelSummary> {
+    use super::bench::RlBenchAlgo;
     let obs = sim.observation_len();
+    let algo = match algo {
+        RlBenchAlgo::Sac => RlAlgo::Sac,
+        RlBenchAlgo::Tqc => RlAlgo::Tqc,
+        RlBenchAlgo::Ppo => {
+            let ppo = Ppo::new(ppo_config(model, sim), obs, 2, 0).map_err(anyhow::Error::msg)?;
+            let (encoder, actor, value) = ppo.parameter_counts();
+            return Ok(ModelSummary {
+                model: model.name(),
+                algo: "ppo",
+                observation_len: obs,
+                encoder,
+                actor_head: actor,
+                critics: 1,
+                per_critic: value,
+                total: encoder + actor + value,
+            });
+        }
+    };
+    let cfg = learner_config(model, algo, sim, ScanPadding::Zero);
     let learner = OffPolicy::new(cfg, obs, 2, 0).map_err(anyhow::Error::msg)?;
     let (encoder, actor, per_critic) = learner.parameter_counts();
     let critics = learner.critic_count();
