@@ -177,12 +177,20 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
     // The learner's TensorBoard scalars (written every 5 s).
     let start = Instant::now();
     while let Some(series) = common::read_tensorboard(&run.join("tensorboard")) {
-        if series["curriculum/level"].as_array().is_some_and(|a| !a.is_empty())
-            && series["loss/critic"].as_array().is_some_and(|a| !a.is_empty())
-        {
+        let tags = [
+            "episode/return_mean",
+            "episode/success_rate",
+            "episode/outcome/timeout",
+            "curriculum/level",
+            "loss/critic",
+            "train/alpha",
+            "throughput/env_steps_per_s",
+            "throughput/grad_steps_per_s",
+        ];
+        if tags.iter().all(|t| series[*t].as_array().is_some_and(|a| !a.is_empty())) {
             break;
         }
-        assert!(start.elapsed() < Duration::from_secs(30), "no curriculum and loss scalars: {series}");
+        assert!(start.elapsed() < Duration::from_secs(30), "missing some of {tags:?} in {series}");
         std::thread::sleep(Duration::from_millis(500));
     }
 
