@@ -79,3 +79,27 @@ pub fn serve(addr: SocketAddr, extra: Option<axum::Router>) -> Result<SocketAddr
     tracing::info!(url = %format!("http://{bound}/metrics"), "serving metrics");
     Ok(bound)
 }
+
+/// The run's TensorBoard event file in `RUN_DIR/tensorboard`, or None (with a warning) when it
+/// cannot be created: training goes on without it.
+pub fn open_tensorboard(run_dir: &std::path::Path) -> Option<legnav_learner::tensorboard::EventWriter> {
+    let dir = run_dir.join(crate::commands::service::TENSORBOARD_DIR);
+    legnav_learner::tensorboard::EventWriter::create(&dir)
+        .map_err(|e| tracing::warn!(error = %e, dir = %dir.display(), "no TensorBoard event file"))
+        .ok()
+}
+
+/// Writes `scalars` at `step`; after a write error the file is dropped (with a warning) rather
+/// than retried on every interval.
+pub fn write_scalars(
+    tb: &mut Option<legnav_learner::tensorboard::EventWriter>,
+    step: u64,
+    scalars: &[(&str, f64)],
+) {
+    if let Some(w) = tb.as_mut()
+        && let Err(e) = scalars.iter().try_for_each(|(tag, v)| w.scalar(tag, step, *v))
+    {
+        tracing::warn!(error = %e, "TensorBoard event file: giving up on it");
+        *tb = None;
+    }
+}

@@ -61,7 +61,6 @@ struct ActorEntry {
 /// The last `limit` finished episodes (a sliding window, so rates move smoothly).
 #[derive(Clone, Debug, Default)]
 struct OutcomeWindow {
-    episodes: u64,
     counts: [u64; 6],
     return_sum: f64,
     window: std::collections::VecDeque<(usize, f32)>,
@@ -78,7 +77,10 @@ impl OutcomeWindow {
         self.window.push_back((outcome, episode_return));
         self.counts[outcome] += 1;
         self.return_sum += f64::from(episode_return);
-        self.episodes = self.window.len() as u64;
+    }
+
+    fn episodes(&self) -> u64 {
+        self.window.len() as u64
     }
 }
 
@@ -244,10 +246,10 @@ impl Orchestrator {
     pub fn status(&self, learner: &LearnerSnapshot) -> pb::RunStatus {
         let now = Instant::now();
         let rate = |k: usize| {
-            if self.recent.episodes == 0 {
+            if self.recent.episodes() == 0 {
                 0.0
             } else {
-                self.recent.counts[k] as f64 / self.recent.episodes as f64
+                self.recent.counts[k] as f64 / self.recent.episodes() as f64
             }
         };
         let mut rejected = learner.rejected_by_reason.clone();
@@ -269,17 +271,17 @@ impl Orchestrator {
             grad_steps_per_s: learner.grad_steps_per_s,
             curriculum: Some(self.curriculum.to_proto()),
             recent_outcomes: Some(pb::OutcomeRates {
-                episodes: self.recent.episodes,
+                episodes: self.recent.episodes(),
                 goal: rate(0),
                 obstacle: rate(1),
                 wall: rate(2),
                 active_collision: rate(3),
                 passive_collision: rate(4),
                 timeout: rate(5),
-                mean_return: if self.recent.episodes == 0 {
+                mean_return: if self.recent.episodes() == 0 {
                     0.0
                 } else {
-                    self.recent.return_sum / self.recent.episodes as f64
+                    self.recent.return_sum / self.recent.episodes() as f64
                 },
             }),
             actors: self

@@ -203,13 +203,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
             let tb_shared = shared.clone();
             let dashboard = dashboard.clone();
             let started = Instant::now();
-            let mut tb = match legnav_learner::tensorboard::EventWriter::create(&run_dir.join(TENSORBOARD_DIR)) {
-                Ok(w) => Some(w),
-                Err(e) => {
-                    tracing::warn!(error = %e, "no TensorBoard event file");
-                    None
-                }
-            };
+            let mut tb = crate::telemetry::open_tensorboard(&run_dir);
             async move {
                 let mut last = (Instant::now(), 0u64);
                 // Every second: the metrics gauges and the step budget; every fifth: a log line.
@@ -223,8 +217,13 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                         Some(()) = async { match term.as_mut() { Some(t) => t.recv().await, None => std::future::pending().await } } => break Some("terminate"),
                         _ = tick.tick() => {
                             let l = snapshot();
-                            lock(&orchestrator).export_metrics();
-                            record_history(&dashboard, &lock(&orchestrator), &l, &lock(&tb_shared).last_losses, started);
+                            let losses = lock(&tb_shared).last_losses;
+                            let status = {
+                                let o = lock(&orchestrator);
+                                o.export_metrics();
+                                o.status(&l)
+                            };
+                            record_history(&dashboard, &status, &l, &losses, started);
                             ticks += 1;
                             if budget > 0 && l.inserted >= budget {
                                 break Some("budget spent");
@@ -235,8 +234,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                             if !ticks.is_multiple_of(5) {
                                 continue;
                             }
-                            let status = lock(&orchestrator).status(&l);
-                            let c = status.curriculum.unwrap_or_default();
+                            let c = status.curriculum.clone().unwrap_or_default();
                             let r = status.recent_outcomes.unwrap_or_default();
                             let rate = (l.inserted - last.1) as f64 / last.0.elapsed().as_secs_f64();
                             last = (Instant::now(), l.inserted);
@@ -253,33 +251,26 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                                 actors = status.actors.iter().filter(|a| a.alive).count(),
                                 "progress"
                             );
-                            if let Some(w) = tb.as_mut() {
-                                let losses = lock(&tb_shared).last_losses;
-                                let scalars = [
-                                    ("episode/return_mean", r.mean_return),
-                                    ("episode/success_rate", r.goal),
-                                    ("episode/outcome/obstacle", r.obstacle),
-                                    ("episode/outcome/wall", r.wall),
-                                    ("episode/outcome/active_collision", r.active_collision),
-                                    ("episode/outcome/passive_collision", r.passive_collision),
-                                    ("episode/outcome/timeout", r.timeout),
-                                    ("curriculum/level", f64::from(c.level)),
-                                    ("curriculum/rolling_success", c.rolling_success),
-                                    ("curriculum/goal_distance_max_m", f64::from(c.max_goal_distance)),
-                                    ("loss/critic", f64::from(losses.critic)),
-                                    ("loss/actor", f64::from(losses.actor)),
-                                    ("loss/alpha", f64::from(losses.alpha_loss)),
-                                    ("train/alpha", f64::from(losses.alpha)),
-                                    ("train/entropy", f64::from(losses.entropy)),
-                                    ("throughput/env_steps_per_s", rate),
-                                    ("throughput/grad_steps_per_s", l.grad_steps_per_s),
-                                ];
-                                let written = scalars.iter().try_for_each(|(tag, v)| w.scalar(tag, l.inserted, *v));
-                                if let Err(e) = written {
-                                    tracing::warn!(error = %e, "TensorBoard event file: giving up on it");
-                                    tb = None;
-                                }
-                            }
+                            let scalars = [
+                                ("episode/return_mean", r.mean_return),
+                                ("episode/success_rate", r.goal),
+                                ("episode/outcome/obstacle", r.obstacle),
+                                ("episode/outcome/wall", r.wall),
+                                ("episode/outcome/active_collision", r.active_collision),
+                                ("episode/outcome/passive_collision", r.passive_collision),
+                                ("episode/outcome/timeout", r.timeout),
+                                ("curriculum/level", f64::from(c.level)),
+                                ("curriculum/rolling_success", c.rolling_success),
+                                ("curriculum/goal_distance_max_m", f64::from(c.max_goal_distance)),
+                                ("loss/critic", f64::from(losses.critic)),
+                                ("loss/actor", f64::from(losses.actor)),
+                                ("loss/alpha", f64::from(losses.alpha_loss)),
+                                ("train/alpha", f64::from(losses.alpha)),
+                                ("train/entropy", f64::from(losses.entropy)),
+                                ("throughput/env_steps_per_s", rate),
+                                ("throughput/grad_steps_per_s", l.grad_steps_per_s),
+                            ];
+                            crate::telemetry::write_scalars(&mut tb, l.inserted, &scalars);
                         }
                     }
                 };
@@ -413,12 +404,11 @@ pub struct TrainServiceOptions {
 /// One second of the run for the dashboard: a history sample and the status it shows.
 fn record_history(
     dashboard: &crate::dashboard::DashboardState,
-    orchestrator: &Orchestrator,
+    status: &pb::RunStatus,
     l: &LearnerSnapshot,
     losses: &legnav_policy::offpolicy::Losses,
     started: Instant,
 ) {
-    let status = orchestrator.status(l);
     let c = status.curriculum.clone().unwrap_or_default();
     let r = status.recent_outcomes.unwrap_or_default();
     let t = started.elapsed().as_secs_f64();
@@ -448,7 +438,7 @@ fn record_history(
         &c.unlocked_scenarios,
     );
     drop(history);
-    *dashboard.status.lock().unwrap_or_else(|p| p.into_inner()) = status_json(&status);
+    *dashboard.status.lock().unwrap_or_else(|p| p.into_inner()) = status_json(status);
 }
 
 fn exe() -> Result<PathBuf> {

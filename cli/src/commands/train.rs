@@ -155,10 +155,7 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
         .open(run_dir.join("progress.jsonl"))
         .with_context(|| format!("opening {}", run_dir.join("progress.jsonl").display()))?;
     let profile = Some(preset.sim.profile.as_str());
-    let mut tb =
-        legnav_learner::tensorboard::EventWriter::create(&run_dir.join(super::service::TENSORBOARD_DIR))
-            .map_err(|e| tracing::warn!(error = %e, "no TensorBoard event file"))
-            .ok();
+    let mut tb = crate::telemetry::open_tensorboard(&run_dir);
     let mut window = OutcomeCounts::default();
     let mut window_start = (Instant::now(), trainer.progress().env_steps, trainer.progress().updates);
     let mut next_log = trainer.progress().env_steps + preset.run.log_every_env_steps;
@@ -205,31 +202,25 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
                 "progress"
             );
             writeln!(progress_file, "{}", serde_json::to_string(&line)?)?;
-            if let Some(w) = tb.as_mut() {
-                let share = |k: usize| {
-                    if window.episodes == 0 { f64::NAN } else { k as f64 / window.episodes as f64 }
-                };
-                let scalars = [
-                    ("episode/return_mean", f64::from(line.mean_train_return)),
-                    ("episode/success_rate", line.success_rate),
-                    ("episode/outcome/obstacle", share(window.obstacle)),
-                    ("episode/outcome/wall", share(window.wall)),
-                    ("episode/outcome/active_collision", share(window.active_collision)),
-                    ("episode/outcome/passive_collision", share(window.passive_collision)),
-                    ("episode/outcome/timeout", share(window.timeout)),
-                    ("loss/critic", f64::from(line.critic_loss)),
-                    ("loss/actor", f64::from(line.actor_loss)),
-                    ("train/alpha", f64::from(line.alpha)),
-                    ("train/entropy", f64::from(line.entropy)),
-                    ("throughput/env_steps_per_s", line.env_steps_per_s),
-                    ("throughput/grad_steps_per_s", line.grad_steps_per_s),
-                ];
-                if let Err(e) = scalars.iter().try_for_each(|(tag, v)| w.scalar(tag, p.env_steps as u64, *v))
-                {
-                    tracing::warn!(error = %e, "TensorBoard event file: giving up on it");
-                    tb = None;
-                }
-            }
+            let share = |k: usize| {
+                if window.episodes == 0 { f64::NAN } else { k as f64 / window.episodes as f64 }
+            };
+            let scalars = [
+                ("episode/return_mean", f64::from(line.mean_train_return)),
+                ("episode/success_rate", line.success_rate),
+                ("episode/outcome/obstacle", share(window.obstacle)),
+                ("episode/outcome/wall", share(window.wall)),
+                ("episode/outcome/active_collision", share(window.active_collision)),
+                ("episode/outcome/passive_collision", share(window.passive_collision)),
+                ("episode/outcome/timeout", share(window.timeout)),
+                ("loss/critic", f64::from(line.critic_loss)),
+                ("loss/actor", f64::from(line.actor_loss)),
+                ("train/alpha", f64::from(line.alpha)),
+                ("train/entropy", f64::from(line.entropy)),
+                ("throughput/env_steps_per_s", line.env_steps_per_s),
+                ("throughput/grad_steps_per_s", line.grad_steps_per_s),
+            ];
+            crate::telemetry::write_scalars(&mut tb, p.env_steps as u64, &scalars);
             window = OutcomeCounts::default();
             window_start = (Instant::now(), p.env_steps, p.updates);
             next_log = p.env_steps + preset.run.log_every_env_steps;
