@@ -93,6 +93,11 @@ impl Mlp {
     }
 }
 
+/// ln 2π, the normal density's constant.
+pub(crate) fn log_2pi() -> f32 {
+    (2.0 * std::f32::consts::PI).ln()
+}
+
 /// Bounds of the actor's log σ (SB3 and the TQC code clamp to [−20, 2]).
 pub const LOG_STD_MIN: f32 = -20.0;
 pub const LOG_STD_MAX: f32 = 2.0;
@@ -141,8 +146,7 @@ impl Actor {
         let (mean, log_std) = self.distribution(obs);
         let u = mean + log_std.clone().exp() * noise.clone();
         let action = u.tanh();
-        let gaussian =
-            noise.powf_scalar(2.0).mul_scalar(-0.5) - log_std - 0.5 * (2.0 * std::f32::consts::PI).ln();
+        let gaussian = noise.powf_scalar(2.0).mul_scalar(-0.5) - log_std - 0.5 * log_2pi();
         let squash = (action.clone().powf_scalar(2.0).neg().add_scalar(1.0 + 1e-6)).log();
         let log_prob = (gaussian - squash).sum_dim(1);
         ActionSample { action, log_prob }
@@ -195,9 +199,7 @@ impl GaussianActor {
     pub fn log_prob(mean: Tensor<2>, log_std: Tensor<1>, action: Tensor<2>) -> Tensor<2> {
         let log_std = log_std.unsqueeze_dim::<2>(0);
         let z = (action - mean) / log_std.clone().exp();
-        (z.powf_scalar(2.0).mul_scalar(-0.5) - log_std)
-            .sub_scalar(0.5 * (2.0 * std::f32::consts::PI).ln())
-            .sum_dim(1)
+        (z.powf_scalar(2.0).mul_scalar(-0.5) - log_std).sub_scalar(0.5 * log_2pi()).sum_dim(1)
     }
 }
 

@@ -22,7 +22,7 @@ use crate::acting::{Policy, PolicyHead, matrix, to_vec};
 use crate::calf::CalfConfig;
 use crate::checkpoint::{FORMAT, FORMAT_VERSION, PolicyHeader, policy_file_bytes};
 use crate::encoder::{Encoder, EncoderSpec};
-use crate::nets::{Activation, GaussianActor, Mlp, linear};
+use crate::nets::{Activation, GaussianActor, Mlp, linear, log_2pi};
 use legnav_sim::batch::BatchEnv;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -344,7 +344,7 @@ impl Ppo {
             v.clear();
         }
         r.ended.clear();
-        let log_2pi = (2.0 * std::f32::consts::PI).ln();
+        let norm_const = 0.5 * log_2pi();
         for _ in 0..t_len {
             let (mean, std, value) = self.evaluate(&self.obs, n);
             let mut actions = vec![0.0f32; n * a];
@@ -356,7 +356,7 @@ impl Ppo {
                     let u = mean[i * a + j] + std[j] * eps;
                     actions[i * a + j] = u;
                     clipped[i * a + j] = u.clamp(-1.0, 1.0);
-                    log_probs[i] += -0.5 * eps * eps - std[j].ln() - 0.5 * log_2pi;
+                    log_probs[i] += -0.5 * eps * eps - std[j].ln() - norm_const;
                 }
             }
             env.step_normalised(&clipped)?;
@@ -466,7 +466,7 @@ impl Ppo {
                     }
                 };
                 // Gaussian entropy Σ_i (½ log 2πe + log σ_i).
-                let entropy = log_std.add_scalar(0.5 * (1.0 + log_2pi_f32())).sum();
+                let entropy = log_std.add_scalar(0.5 * (1.0 + log_2pi())).sum();
                 let loss = policy_loss.clone() + value_loss.clone().mul_scalar(cfg.value_coef)
                     - entropy.clone().mul_scalar(cfg.entropy_coef);
 
@@ -530,10 +530,6 @@ pub fn train_pendulum(steps: usize, seed: u64) -> Result<Ppo, legnav_sim::SimErr
         );
     }
     Ok(ppo)
-}
-
-fn log_2pi_f32() -> f32 {
-    (2.0 * std::f32::consts::PI).ln()
 }
 
 fn scalar(t: Tensor<1>) -> f32 {
@@ -694,7 +690,7 @@ mod tests {
         let log_std = Tensor::<1>::from_data(TensorData::new(vec![0.0f32, 2f32.ln()], [2]), &device);
         let a = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 0.0], [1, 2]), &device);
         let got = to_vec(GaussianActor::log_prob(mean, log_std, a))[0];
-        let expected = -0.5 - 0.125 - 2f32.ln() - log_2pi_f32();
+        let expected = -0.5 - 0.125 - 2f32.ln() - log_2pi();
         assert!((got - expected).abs() < 1e-5, "{got} vs {expected}");
     }
 
