@@ -10,25 +10,29 @@ use std::time::{Duration, Instant};
 use legnav_policy::acting::{ActMode, Policy, TokenCache};
 use legnav_proto::chunk::{ChunkBuilder, Layout};
 use legnav_proto::v1 as pb;
-use legnav_proto::v1::learner_client::LearnerClient;
 use legnav_proto::v1::orchestrator_client::OrchestratorClient;
 use legnav_sim::batch::BatchEnv;
 use legnav_sim::reward::Outcome;
 use legnav_sim::{EpisodeSettings, SimConfig, SimModel, VecEnv};
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
-use tonic::transport::{Channel, Endpoint};
+use legnav_transport::grpc::{GrpcDataPlane, connect_channel};
+use legnav_transport::shm::ShmDataPlane;
+use legnav_transport::{DataPlane, TransportError, TransportKind};
+use tonic::transport::Channel;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ActorError {
     #[error("simulator: {0}")]
     Sim(#[from] legnav_sim::SimError),
-    #[error("could not reach the learner at {addr} within {secs} s: {reason}")]
-    Unreachable { addr: String, secs: u64, reason: String },
+    #[error("{0}")]
+    Transport(#[from] TransportError),
     #[error("{0}")]
     Rpc(#[from] tonic::Status),
     #[error("weights: {0}")]
     Weights(String),
+    #[error("the learner offers no shared-memory data plane (it is on another host, or serves gRPC only); use --transport grpc")]
+    NoSharedMemory,
     #[error("runtime: {0}")]
     Runtime(#[from] std::io::Error),
 }
@@ -44,6 +48,8 @@ pub struct ActorConfig {
     pub chunk_steps: usize,
     pub profile: String,
     pub token: String,
+    /// The data plane for chunks and weights; the control plane is always gRPC.
+    pub transport: TransportKind,
     /// Give up when the learner has been unreachable this long.
     pub connect_timeout: Duration,
     /// Stop after this many env steps (0: until the learner goes away).
@@ -61,49 +67,28 @@ fn outcome_to_proto(o: Outcome) -> pb::Outcome {
     }
 }
 
-struct Clients {
-    learner: LearnerClient<Channel>,
-    orchestrator: OrchestratorClient<Channel>,
+async fn orchestrator_client(cfg: &ActorConfig) -> Result<OrchestratorClient<Channel>, ActorError> {
+    let addr = cfg.orchestrator.as_deref().unwrap_or(&cfg.learner);
+    Ok(OrchestratorClient::new(connect_channel(addr, cfg.connect_timeout).await?))
 }
 
-async fn connect(addr: &str, timeout: Duration) -> Result<Channel, ActorError> {
-    let start = Instant::now();
-    let mut backoff = Duration::from_millis(100);
-    loop {
-        let endpoint = Endpoint::from_shared(addr.to_string())
-            .map_err(|e| ActorError::Unreachable { addr: addr.into(), secs: 0, reason: e.to_string() })?
-            .connect_timeout(Duration::from_secs(5))
-            .http2_keep_alive_interval(Duration::from_secs(10))
-            .keep_alive_timeout(Duration::from_secs(20))
-            .keep_alive_while_idle(true);
-        match endpoint.connect().await {
-            Ok(c) => return Ok(c),
-            Err(e) if start.elapsed() < timeout => {
-                tracing::debug!(error = %e, ?backoff, "learner not reachable yet");
-                tokio::time::sleep(backoff).await;
-                backoff = (backoff * 2).min(Duration::from_secs(2));
-            }
-            Err(e) => {
-                return Err(ActorError::Unreachable {
-                    addr: addr.into(),
-                    secs: timeout.as_secs(),
-                    reason: e.to_string(),
-                });
-            }
+/// The data plane the config asks for, as actor `id`.
+fn data_plane(
+    cfg: &ActorConfig,
+    rt: &tokio::runtime::Runtime,
+    id: u32,
+    reply: &pb::RegisterReply,
+) -> Result<Box<dyn DataPlane>, ActorError> {
+    Ok(match cfg.transport {
+        TransportKind::Grpc => {
+            Box::new(GrpcDataPlane::connect(rt.handle().clone(), &cfg.learner, id, cfg.connect_timeout)?)
         }
-    }
-}
-
-async fn clients(cfg: &ActorConfig) -> Result<Clients, ActorError> {
-    let channel = connect(&cfg.learner, cfg.connect_timeout).await?;
-    let orchestrator = match &cfg.orchestrator {
-        Some(a) => connect(a, cfg.connect_timeout).await?,
-        None => channel.clone(),
-    };
-    let max = legnav_proto::MAX_MESSAGE_BYTES;
-    Ok(Clients {
-        learner: LearnerClient::new(channel).max_decoding_message_size(max).max_encoding_message_size(max),
-        orchestrator: OrchestratorClient::new(orchestrator),
+        TransportKind::Shm => {
+            if reply.shm_prefix.is_empty() {
+                return Err(ActorError::NoSharedMemory);
+            }
+            Box::new(ShmDataPlane::open(&reply.shm_prefix, id, cfg.connect_timeout)?)
+        }
     })
 }
 
@@ -128,10 +113,9 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
     };
     let (o, n) = (layout.observation_len, cfg.envs);
 
-    let mut actor_id = cfg.requested_id;
-    let mut c = rt.block_on(clients(cfg))?;
-    let register = |c: &mut Clients, id: Option<u32>| {
-        rt.block_on(c.orchestrator.register(pb::RegisterRequest {
+    let mut orchestrator = rt.block_on(orchestrator_client(cfg))?;
+    let register = |c: &mut OrchestratorClient<Channel>, id: Option<u32>| {
+        rt.block_on(c.register(pb::RegisterRequest {
             protocol_version: legnav_proto::PROTOCOL_VERSION,
             name: cfg.name.clone(),
             requested_id: id.map_or(-1, i64::from),
@@ -139,14 +123,14 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
         }))
         .map(|r| r.into_inner())
     };
-    let reply = register(&mut c, actor_id)?;
-    actor_id = Some(reply.actor_id);
+    let reply = register(&mut orchestrator, cfg.requested_id)?;
     let id = reply.actor_id;
+    let mut data = data_plane(cfg, &rt, id, &reply)?;
     let mut curriculum = reply.curriculum.unwrap_or_default();
     let env_seed = reply.run_seed ^ (u64::from(id) + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15);
     let mut venv = VecEnv::with_model(model.clone(), n, env_seed, settings_for(&model, &curriculum)?)?;
     venv.reset()?;
-    tracing::info!(actor = id, envs = n, "actor started");
+    tracing::info!(actor = id, envs = n, transport = data.kind().name(), "actor started");
 
     let mut rng = Pcg64Mcg::seed_from_u64(env_seed ^ 0xac7);
     let mut policy: Option<Policy> = None;
@@ -166,28 +150,18 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
 
     // Step buffers, reused: the observations acted on and the next ones (final ones at ends).
     let (mut obs, mut next) = (vec![0.0f32; n * o], vec![0.0f32; n * o]);
-    // One outbound stream of chunks, one inbound stream of acks.
-    let (mut chunk_tx, mut acks) = open_stream(&rt, &mut c)?;
     loop {
         // Newest weights, between chunks.
-        match rt.block_on(
-            c.learner.get_weights(pb::WeightsRequest { actor_id: id, have_version: weights_version }),
-        ) {
-            Ok(w) => {
-                let w = w.into_inner();
-                if !w.policy.is_empty() {
-                    if crc32fast::hash(&w.policy) != w.crc32 {
-                        return Err(ActorError::Weights(format!("version {}: checksum mismatch", w.version)));
-                    }
-                    let (_, p) =
-                        legnav_policy::checkpoint::load_policy(&w.policy, &format!("weights v{}", w.version))
-                            .map_err(|e| ActorError::Weights(e.to_string()))?;
-                    policy = Some(p);
-                    weights_version = w.version;
-                    cache.invalidate();
-                    tracing::debug!(actor = id, version = w.version, "new weights");
-                }
+        match data.newer_weights(weights_version) {
+            Ok(Some(w)) => {
+                let (_, p) = legnav_policy::checkpoint::load_policy(&w.policy, &format!("weights v{}", w.version))
+                    .map_err(|e| ActorError::Weights(e.to_string()))?;
+                policy = Some(p);
+                weights_version = w.version;
+                cache.invalidate();
+                tracing::debug!(actor = id, version = w.version, "new weights");
             }
+            Ok(None) => {}
             Err(e) => tracing::warn!(error = %e, "weights request failed"),
         }
         builder.start(venv.observations());
@@ -238,25 +212,15 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
         let chunk = builder.finish(id, seq, weights_version, curriculum.version, &env_ids);
         seq += 1;
         // Send and wait for the ack (one chunk in flight: the learner's back-pressure).
-        let sent = rt.block_on(async {
-            chunk_tx.send(chunk.clone()).await.map_err(|_| tonic::Status::unavailable("stream closed"))?;
-            match acks.message().await? {
-                Some(ack) => Ok(ack),
-                None => Err(tonic::Status::unavailable("the learner closed the stream")),
-            }
-        });
-        let ack = match sent {
+        let ack = match data.push(&chunk) {
             Ok(a) => a,
             Err(e) => {
                 tracing::warn!(actor = id, error = %e, "lost the learner; reconnecting");
-                c = rt.block_on(clients(cfg))?;
-                register(&mut c, actor_id)?;
-                (chunk_tx, acks) = open_stream(&rt, &mut c)?;
+                orchestrator = rt.block_on(orchestrator_client(cfg))?;
+                let reply = register(&mut orchestrator, Some(id))?;
+                data = data_plane(cfg, &rt, id, &reply)?;
                 // Resend the chunk the learner never acknowledged.
-                rt.block_on(async {
-                    chunk_tx.send(chunk).await.map_err(|_| tonic::Status::unavailable("stream closed"))?;
-                    acks.message().await?.ok_or_else(|| tonic::Status::unavailable("stream closed"))
-                })?
+                data.push(&chunk)?
             }
         };
         if !ack.accepted {
@@ -269,7 +233,7 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
             actor_id: id,
             episodes: std::mem::take(&mut episodes),
         };
-        let state = rt.block_on(c.orchestrator.report_episodes(report))?.into_inner();
+        let state = rt.block_on(orchestrator.report_episodes(report))?.into_inner();
         let hb = pb::Heartbeat {
             actor_id: id,
             env_steps,
@@ -277,7 +241,7 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
             curriculum_version: state.version,
             env_steps_per_s: rate,
         };
-        rt.block_on(c.orchestrator.send_heartbeat(hb))?;
+        rt.block_on(orchestrator.send_heartbeat(hb))?;
         if state.version != curriculum.version {
             venv.set_settings(settings_for(&model, &state)?);
             tracing::info!(
@@ -292,17 +256,4 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
             return Ok(env_steps);
         }
     }
-}
-
-type ChunkSender = tokio::sync::mpsc::Sender<pb::TrajectoryChunk>;
-
-fn open_stream(
-    rt: &tokio::runtime::Runtime,
-    c: &mut Clients,
-) -> Result<(ChunkSender, tonic::Streaming<pb::ChunkAck>), ActorError> {
-    let (tx, rx) = tokio::sync::mpsc::channel(2);
-    let acks = rt
-        .block_on(c.learner.push_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx)))?
-        .into_inner();
-    Ok((tx, acks))
 }

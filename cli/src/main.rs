@@ -4,6 +4,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use legnav::commands::{bench, eval, learner, render, scan, scenarios, service, step, train};
 use legnav::profile::{ConfigArgs, ScenarioArgs};
+use legnav_transport::TransportKind;
 
 // burn's CPU backend allocates and frees large tensors on every operation; glibc hands them
 // back to the kernel each time (munmap + TLB shootdowns cost a quarter of a CALF update).
@@ -179,9 +180,10 @@ enum Command {
         /// Service: environments per actor.
         #[arg(long)]
         envs_per_actor: Option<usize>,
-        /// Service data plane: `grpc` (works everywhere); `shm` (iceoryx2) is not built yet.
-        #[arg(long, default_value = "grpc")]
-        transport: String,
+        /// Service data plane for chunks and weights: `shm` (iceoryx2 shared memory, the local
+        /// default) or `grpc`. The control plane is gRPC either way.
+        #[arg(long, default_value = "shm")]
+        transport: TransportKind,
         /// Shared secret actors must present.
         #[arg(long, env = "LEGNAV_TOKEN")]
         token: Option<String>,
@@ -206,6 +208,10 @@ enum Command {
         resume: bool,
         #[arg(long, env = "LEGNAV_TOKEN")]
         token: Option<String>,
+        /// `shm`: serve chunks and weights over iceoryx2 for actors on this host as well as
+        /// over gRPC; `grpc`: gRPC only.
+        #[arg(long, default_value = "shm")]
+        transport: TransportKind,
         /// Prometheus `/metrics` (port 0: any free port, written to DIR/metrics.addr; `off`).
         #[arg(long, default_value = "127.0.0.1:0")]
         metrics_addr: String,
@@ -234,6 +240,9 @@ enum Command {
         profile: String,
         #[arg(long, env = "LEGNAV_TOKEN", default_value = "")]
         token: String,
+        /// Data plane: `grpc` (any host) or `shm` (iceoryx2, on the learner's host).
+        #[arg(long, default_value = "grpc")]
+        transport: TransportKind,
         /// Stop after this many env steps (0: until the learner goes away).
         #[arg(long, default_value_t = 0)]
         max_steps: u64,
@@ -345,6 +354,9 @@ enum BenchCommand {
         /// Comma-separated actor counts (each compared with a single process of as many envs).
         #[arg(long, value_delimiter = ',', default_value = "1,2")]
         actors: Vec<usize>,
+        /// Comma-separated data planes to time the service with.
+        #[arg(long, value_delimiter = ',', default_value = "shm,grpc")]
+        transport: Vec<TransportKind>,
         /// Seconds timed per run, after its warm-up.
         #[arg(long, default_value_t = 30.0)]
         seconds: f64,
@@ -530,13 +542,6 @@ fn run(cli: Cli) -> Result<()> {
                     envs,
                 });
             }
-            match transport.as_str() {
-                "grpc" => {}
-                "shm" => anyhow::bail!(
-                    "--transport shm (iceoryx2) is not built yet; use --transport grpc, which also works on one host"
-                ),
-                other => anyhow::bail!("unknown --transport {other:?} (grpc or shm)"),
-            }
             let (mut p, run_dir, resume) = match &resume {
                 Some(dir) => {
                     let path = dir.join("config.toml");
@@ -580,9 +585,20 @@ fn run(cli: Cli) -> Result<()> {
                 resume,
                 token,
                 metrics_addr,
+                transport,
             })
         }
-        Command::Learner { preset, config, run_dir, listen, resume, token, metrics_addr, supervisor_pid } => {
+        Command::Learner {
+            preset,
+            config,
+            run_dir,
+            listen,
+            resume,
+            token,
+            transport,
+            metrics_addr,
+            supervisor_pid,
+        } => {
             let preset = if resume && config.is_none() && preset.is_none() {
                 let path = run_dir.join("config.toml");
                 let text =
@@ -600,6 +616,7 @@ fn run(cli: Cli) -> Result<()> {
                 token,
                 metrics_addr,
                 supervisor_pid,
+                transport,
             })
         }
         Command::Actor {
@@ -611,6 +628,7 @@ fn run(cli: Cli) -> Result<()> {
             chunk_steps,
             profile,
             token,
+            transport,
             max_steps,
             connect_timeout,
             metrics_addr,
@@ -642,6 +660,7 @@ fn run(cli: Cli) -> Result<()> {
                 chunk_steps,
                 profile,
                 token,
+                transport,
                 connect_timeout: std::time::Duration::from_secs(connect_timeout),
                 max_env_steps: max_steps,
             })?;
@@ -707,17 +726,18 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
-        Command::Bench { what: BenchCommand::Train { preset, actors, seconds, json } } => {
+        Command::Bench { what: BenchCommand::Train { preset, actors, transport, seconds, json } } => {
             let preset = service::load_preset(Some(&preset), None)?;
-            let r = legnav::commands::bench_train::run(preset, &actors, seconds)?;
+            let r = legnav::commands::bench_train::run(preset, &actors, &transport, seconds)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
                 println!("preset {} threads {}", r.preset, r.threads);
                 for x in &r.results {
                     println!(
-                        "{:>14} actors {} envs {:>3}: {:>7.0} env-steps/s {:>6.2} gradient steps/s{}",
+                        "{:>14} {:>4} actors {} envs {:>3}: {:>7.0} env-steps/s {:>6.2} gradient steps/s{}",
                         x.mode,
+                        x.transport.unwrap_or(""),
                         x.actors,
                         x.envs,
                         x.env_steps_per_s,

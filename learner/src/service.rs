@@ -9,6 +9,7 @@ use legnav_proto::chunk::{Expect, validate};
 use legnav_proto::v1 as pb;
 use legnav_proto::v1::learner_server::Learner;
 use tokio_stream::{Stream, StreamExt};
+use legnav_transport::{LearnerEndpoint, UNDECODABLE};
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::{Command, Shared, locked};
@@ -32,7 +33,7 @@ fn rejected(seq: u64, reason: String, version: u64) -> pb::ChunkAck {
 impl LearnerService {
     /// Validates, applies back-pressure, hands the chunk to the learner thread and waits until
     /// it is in replay.
-    async fn ingest(&self, chunk: pb::TrajectoryChunk) -> Result<pb::ChunkAck, Status> {
+    async fn ingest_chunk(self, chunk: pb::TrajectoryChunk) -> Result<pb::ChunkAck, Status> {
         let seq = chunk.seq;
         let version = locked(&self.shared).weights_version;
         let decoded = match validate(&chunk, &self.expect) {
@@ -95,6 +96,24 @@ impl LearnerService {
     }
 }
 
+impl LearnerEndpoint for LearnerService {
+    fn ingest(
+        &self,
+        chunk: pb::TrajectoryChunk,
+    ) -> impl Future<Output = Result<pb::ChunkAck, Status>> + Send + 'static {
+        self.clone().ingest_chunk(chunk)
+    }
+
+    fn refuse(&self, reason: &'static str, detail: &str) {
+        locked(&self.shared).reject(reason);
+        tracing::warn!(reason, detail, "refused a message before decoding");
+    }
+
+    fn newest_weights(&self) -> Option<Arc<pb::Weights>> {
+        locked(&self.shared).weights.clone()
+    }
+}
+
 type AckStream = Pin<Box<dyn Stream<Item = Result<pb::ChunkAck, Status>> + Send>>;
 
 #[tonic::async_trait]
@@ -111,11 +130,10 @@ impl Learner for LearnerService {
         tokio::spawn(async move {
             while let Some(message) = inbound.next().await {
                 let reply = match message {
-                    Ok(chunk) => this.ingest(chunk).await,
+                    Ok(chunk) => this.clone().ingest_chunk(chunk).await,
                     Err(status) => {
                         // Undecodable or oversize messages end the stream; the actor reconnects.
-                        locked(&this.shared).reject("malformed");
-                        tracing::warn!(%status, "bad message on a trajectory stream");
+                        this.refuse(UNDECODABLE, status.message());
                         Err(status)
                     }
                 };

@@ -95,6 +95,8 @@ pub struct Orchestrator {
     recent: OutcomeWindow,
     recent_limit: u64,
     rejected: BTreeMap<String, u64>,
+    /// The learner's shared-memory service prefix, handed to registering actors.
+    pub shm_prefix: Option<String>,
 }
 
 impl Orchestrator {
@@ -109,6 +111,7 @@ impl Orchestrator {
             recent: OutcomeWindow::default(),
             recent_limit: 500,
             rejected: BTreeMap::new(),
+            shm_prefix: None,
         }
     }
 
@@ -188,6 +191,7 @@ impl Orchestrator {
             actor_id: id,
             run_seed: self.run_seed,
             curriculum: Some(self.curriculum.to_proto()),
+            shm_prefix: self.shm_prefix.clone().unwrap_or_default(),
         })
     }
 

@@ -1,5 +1,5 @@
 //! `legnav bench train`: end-to-end env-steps/s of the service (`legnav train`: learner +
-//! orchestrator + N actor processes over gRPC) against the single-process loop with the same
+//! orchestrator + N actor processes over shared memory and/or gRPC) against the single-process loop with the same
 //! preset, the same number of environments and the same samples-per-insert ratio.
 
 use std::path::Path;
@@ -11,6 +11,7 @@ use legnav_policy::offpolicy::OffPolicy;
 use legnav_policy::preset::TrainPreset;
 use legnav_policy::train::OffPolicyTrainer;
 use legnav_sim::{SimConfig, SimModel, VecEnv};
+use legnav_transport::TransportKind;
 use serde::Serialize;
 
 #[derive(Debug, Serialize)]
@@ -18,6 +19,9 @@ pub struct TrainBenchResult {
     /// `single-process` or `service`.
     pub mode: &'static str,
     pub actors: usize,
+    /// Service only: the data plane.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub transport: Option<&'static str>,
     pub envs: usize,
     pub env_steps_per_s: f64,
     pub grad_steps_per_s: f64,
@@ -61,8 +65,14 @@ fn single_process(preset: &TrainPreset, envs: usize, seconds: f64) -> Result<(f6
 }
 
 /// `legnav train` with `actors` actors, timed for `seconds` once the warm-up is over.
-fn service(preset: &TrainPreset, actors: usize, seconds: f64, dir: &Path) -> Result<(f64, f64)> {
-    let run = dir.join(format!("service-{actors}"));
+fn service(
+    preset: &TrainPreset,
+    actors: usize,
+    transport: TransportKind,
+    seconds: f64,
+    dir: &Path,
+) -> Result<(f64, f64)> {
+    let run = dir.join(format!("service-{actors}-{}", transport.name()));
     std::fs::create_dir_all(dir)?;
     let config = dir.join(format!("preset-{actors}.toml"));
     std::fs::write(&config, preset.to_toml())?;
@@ -73,6 +83,7 @@ fn service(preset: &TrainPreset, actors: usize, seconds: f64, dir: &Path) -> Res
         .arg("--run-dir")
         .arg(&run)
         .args(["--actors", &actors.to_string(), "--metrics-addr", "off"])
+        .args(["--transport", transport.name()])
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -124,9 +135,17 @@ fn service(preset: &TrainPreset, actors: usize, seconds: f64, dir: &Path) -> Res
     measured
 }
 
-pub fn run(mut preset: TrainPreset, actor_counts: &[usize], seconds: f64) -> Result<TrainBench> {
+pub fn run(
+    mut preset: TrainPreset,
+    actor_counts: &[usize],
+    transports: &[TransportKind],
+    seconds: f64,
+) -> Result<TrainBench> {
     if actor_counts.is_empty() || actor_counts.contains(&0) {
         bail!("--actors needs one or more positive actor counts");
+    }
+    if transports.is_empty() {
+        bail!("--transport needs one or more of shm, grpc");
     }
     preset.service.total_env_steps = 0;
     let dir = tempfile::tempdir().context("a scratch directory for the service runs")?;
@@ -137,22 +156,26 @@ pub fn run(mut preset: TrainPreset, actor_counts: &[usize], seconds: f64) -> Res
         results.push(TrainBenchResult {
             mode: "single-process",
             actors: 0,
+            transport: None,
             envs,
             env_steps_per_s: single_steps,
             grad_steps_per_s: single_updates,
             seconds,
             overhead: None,
         });
-        let (steps, updates) = service(&preset, actors, seconds, dir.path())?;
-        results.push(TrainBenchResult {
-            mode: "service",
-            actors,
-            envs,
-            env_steps_per_s: steps,
-            grad_steps_per_s: updates,
-            seconds,
-            overhead: Some(1.0 - steps / single_steps.max(1e-9)),
-        });
+        for &transport in transports {
+            let (steps, updates) = service(&preset, actors, transport, seconds, dir.path())?;
+            results.push(TrainBenchResult {
+                mode: "service",
+                actors,
+                transport: Some(transport.name()),
+                envs,
+                env_steps_per_s: steps,
+                grad_steps_per_s: updates,
+                seconds,
+                overhead: Some(1.0 - steps / single_steps.max(1e-9)),
+            });
+        }
     }
     Ok(TrainBench {
         bench: "train",

@@ -15,6 +15,7 @@ use legnav_policy::preset::TrainPreset;
 use legnav_proto::chunk::{Expect, Layout};
 use legnav_proto::v1 as pb;
 use legnav_sim::SimConfig;
+use legnav_transport::TransportKind;
 use tracing::info;
 
 /// File in the run directory holding the learner's bound address.
@@ -29,6 +30,8 @@ pub struct LearnerOptions {
     pub metrics_addr: Option<std::net::SocketAddr>,
     /// Stop with a final checkpoint when this process is no longer the parent.
     pub supervisor_pid: Option<u32>,
+    /// `Shm`: also serve the data plane over iceoryx2 for actors on this host.
+    pub transport: TransportKind,
 }
 
 /// Directory of the run's TensorBoard event files (`tensorboard --logdir RUN_DIR/tensorboard`).
@@ -86,7 +89,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     std::fs::write(opts.run_dir.join("sim.toml"), sim.to_toml_string())?;
     let run_id = opts.run_dir.file_name().map_or_else(|| "run".into(), |n| n.to_string_lossy().into_owned());
     let orchestrator = Arc::new(Mutex::new(Orchestrator::new(
-        run_id,
+        run_id.clone(),
         preset.seed,
         opts.token.clone(),
         Curriculum::new(curriculum_config(&preset)),
@@ -167,6 +170,17 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         is_registered: registered,
         token: opts.token.clone(),
         stopped: stopped.clone(),
+    };
+    let shm_server = match opts.transport {
+        TransportKind::Shm => {
+            let prefix = legnav_transport::shm::service_prefix(&run_id, &opts.run_dir);
+            let server =
+                legnav_transport::shm::ShmServer::spawn(&prefix, learner_service.clone(), rt.handle().clone())
+                    .context("opening the shared-memory data plane (use --transport grpc to go without)")?;
+            lock(&orchestrator).shm_prefix = Some(prefix);
+            Some(server)
+        }
+        TransportKind::Grpc => None,
     };
     let s = shared.clone();
     let snapshot: Arc<dyn Fn() -> LearnerSnapshot + Send + Sync> = Arc::new(move || {
@@ -301,6 +315,9 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
             .context("serving gRPC")?;
         Ok(())
     });
+    if let Some(server) = shm_server {
+        server.stop();
+    }
     drop(commands);
     let _ = learner_thread.join();
     let _ = std::fs::remove_file(opts.run_dir.join(ADDR_FILE));
@@ -399,6 +416,7 @@ pub struct TrainServiceOptions {
     pub resume: bool,
     pub token: Option<String>,
     pub metrics_addr: Option<std::net::SocketAddr>,
+    pub transport: TransportKind,
 }
 
 /// One second of the run for the dashboard: a history sample and the status it shows.
@@ -458,12 +476,14 @@ fn spawn_learner(o: &TrainServiceOptions, resume: bool) -> Result<Child> {
         .arg("--metrics-addr")
         .arg(o.metrics_addr.map_or_else(|| "off".to_string(), |a| a.to_string()))
         .arg("--supervisor-pid")
-        .arg(std::process::id().to_string());
+        .arg(std::process::id().to_string())
+        .args(["--transport", o.transport.name()]);
     if resume {
         cmd.arg("--resume");
     }
     if let Some(t) = &o.token {
-        cmd.arg("--token").arg(t);
+        // Secrets go through the environment: a command line is readable by every user.
+        cmd.env("LEGNAV_TOKEN", t);
     }
     cmd.stdin(Stdio::null()).spawn().context("starting the learner process")
 }
@@ -491,9 +511,10 @@ fn spawn_actor(o: &TrainServiceOptions, addr: &str, id: usize) -> Result<Child> 
         .args(["--envs", &s.envs_per_actor.to_string(), "--chunk-steps", &s.chunk_steps.to_string()])
         .args(["--profile", &o.preset.sim.profile])
         .args(["--metrics-addr", &actor_metrics_addr(o.metrics_addr, id)])
-        .args(["--supervisor-pid", &std::process::id().to_string()]);
+        .args(["--supervisor-pid", &std::process::id().to_string()])
+        .args(["--transport", o.transport.name()]);
     if let Some(t) = &o.token {
-        cmd.arg("--token").arg(t);
+        cmd.env("LEGNAV_TOKEN", t);
     }
     cmd.stdin(Stdio::null()).spawn().with_context(|| format!("starting actor {id}"))
 }

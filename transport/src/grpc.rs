@@ -1,0 +1,142 @@
+//! The gRPC data plane: chunks on one client-streaming call per connection (one ack back per
+//! chunk, one chunk in flight), weights by a unary call. Keepalive detects a dead peer on an
+//! idle connection; connecting retries with exponential backoff up to a deadline.
+
+use std::time::{Duration, Instant};
+
+use legnav_proto::v1 as pb;
+use legnav_proto::v1::learner_client::LearnerClient;
+use tokio::runtime::Handle;
+use tonic::transport::{Channel, Endpoint};
+
+use crate::{DataPlane, TransportError, TransportKind, verify_weights};
+
+/// Connects to `addr` (`http://host:port`), retrying with backoff (0.1 s doubling to 2 s)
+/// until `timeout` has passed.
+pub async fn connect_channel(addr: &str, timeout: Duration) -> Result<Channel, TransportError> {
+    let start = Instant::now();
+    let mut backoff = Duration::from_millis(100);
+    let endpoint = Endpoint::from_shared(addr.to_string())
+        .map_err(|e| TransportError::Disconnected(format!("{addr} is not a valid address: {e}")))?
+        .connect_timeout(Duration::from_secs(5))
+        .http2_keep_alive_interval(Duration::from_secs(10))
+        .keep_alive_timeout(Duration::from_secs(20))
+        .keep_alive_while_idle(true);
+    loop {
+        match endpoint.connect().await {
+            Ok(c) => return Ok(c),
+            Err(e) if start.elapsed() < timeout => {
+                tracing::debug!(error = %e, ?backoff, addr, "not reachable yet");
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(Duration::from_secs(2));
+            }
+            Err(e) => {
+                return Err(TransportError::Disconnected(format!(
+                    "could not reach {addr} within {} s: {e}",
+                    timeout.as_secs()
+                )));
+            }
+        }
+    }
+}
+
+/// A learner client with the message-size limits both ends agree on.
+pub fn learner_client(channel: Channel) -> LearnerClient<Channel> {
+    let max = legnav_proto::MAX_MESSAGE_BYTES;
+    LearnerClient::new(channel).max_decoding_message_size(max).max_encoding_message_size(max)
+}
+
+pub struct GrpcDataPlane {
+    runtime: Handle,
+    addr: String,
+    connect_timeout: Duration,
+    actor_id: u32,
+    client: LearnerClient<Channel>,
+    stream: Option<(tokio::sync::mpsc::Sender<pb::TrajectoryChunk>, tonic::Streaming<pb::ChunkAck>)>,
+}
+
+impl GrpcDataPlane {
+    /// Connects to the learner at `addr`. Must not be called from inside `runtime`.
+    pub fn connect(
+        runtime: Handle,
+        addr: &str,
+        actor_id: u32,
+        connect_timeout: Duration,
+    ) -> Result<Self, TransportError> {
+        let channel = runtime.block_on(connect_channel(addr, connect_timeout))?;
+        Ok(Self {
+            runtime,
+            addr: addr.to_string(),
+            connect_timeout,
+            actor_id,
+            client: learner_client(channel),
+            stream: None,
+        })
+    }
+
+    fn open_stream(&mut self) -> Result<(), TransportError> {
+        let (tx, rx) = tokio::sync::mpsc::channel(2);
+        let acks = self
+            .runtime
+            .block_on(self.client.push_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx)))?
+            .into_inner();
+        self.stream = Some((tx, acks));
+        Ok(())
+    }
+}
+
+fn gone(status: tonic::Status) -> TransportError {
+    match status.code() {
+        tonic::Code::Unavailable | tonic::Code::Cancelled | tonic::Code::Unknown => {
+            TransportError::Disconnected(status.message().to_string())
+        }
+        _ => TransportError::Rpc(status),
+    }
+}
+
+impl DataPlane for GrpcDataPlane {
+    fn push(&mut self, chunk: &pb::TrajectoryChunk) -> Result<pb::ChunkAck, TransportError> {
+        if self.stream.is_none() {
+            self.open_stream()?;
+        }
+        let Some((tx, acks)) = self.stream.as_mut() else {
+            return Err(TransportError::Disconnected("no trajectory stream".into()));
+        };
+        let result = self.runtime.block_on(async {
+            tx.send(chunk.clone())
+                .await
+                .map_err(|_| TransportError::Disconnected("the trajectory stream closed".into()))?;
+            match acks.message().await {
+                Ok(Some(ack)) => Ok(ack),
+                Ok(None) => Err(TransportError::Disconnected("the learner closed the stream".into())),
+                Err(status) => Err(gone(status)),
+            }
+        });
+        if result.is_err() {
+            // A stream that failed once is finished; the next push opens a new one.
+            self.stream = None;
+        }
+        result
+    }
+
+    fn newer_weights(&mut self, have: u64) -> Result<Option<pb::Weights>, TransportError> {
+        let request = pb::WeightsRequest { actor_id: self.actor_id, have_version: have };
+        let w = self.runtime.block_on(self.client.get_weights(request)).map_err(gone)?.into_inner();
+        if w.policy.is_empty() || w.version <= have {
+            return Ok(None);
+        }
+        verify_weights(&w)?;
+        Ok(Some(w))
+    }
+
+    fn reconnect(&mut self) -> Result<(), TransportError> {
+        self.stream = None;
+        let channel = self.runtime.block_on(connect_channel(&self.addr, self.connect_timeout))?;
+        self.client = learner_client(channel);
+        Ok(())
+    }
+
+    fn kind(&self) -> TransportKind {
+        TransportKind::Grpc
+    }
+}

@@ -1,0 +1,519 @@
+//! The iceoryx2 data plane for actors on the learner's host.
+//!
+//! Two services per run, named from the run's shared-memory prefix ([`service_prefix`]):
+//! - `PREFIX/chunks`, request-response with `[u8]` slices both ways: the request is a
+//!   `TrajectoryChunk` encoded straight into the loaned shared-memory sample, the response is
+//!   the reply envelope ([`encode_reply`]): the `ChunkAck`, or an error when the learner is
+//!   stopping. The server answers only once the chunk is in replay, so an actor waiting for
+//!   its response is being held back exactly as a gRPC actor waiting for its ack.
+//! - `PREFIX/weights`, publish-subscribe with `[u8]`, history 1, a buffer of 1 and safe
+//!   overflow: the newest `Weights` message replaces older ones, and an actor that subscribes
+//!   late is handed the current version on connection.
+//!
+//! Every participant must open a service with identical settings or the open fails as
+//! incompatible, so [`chunk_service`] and [`weights_service`] are the only places they are
+//! written. Ports of `ipc::Service` are not `Send`: the server lives on its own thread and
+//! reaches the async learner through a runtime handle. Nothing here busy-spins: idle loops
+//! sleep with a backoff from 50 µs to 1–2 ms.
+//!
+//! Crash handling: a process killed with SIGKILL leaves its node's files and segments behind;
+//! the server removes dead nodes' resources on start (and both sides do again while waiting),
+//! so a restarted learner opens its services fresh and a waiting actor sees the dead server
+//! disconnect instead of waiting forever.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use iceoryx2::config::Config;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use legnav_proto::v1 as pb;
+use prost::Message;
+use tokio::runtime::Handle;
+
+use crate::{DataPlane, LearnerEndpoint, OVERSIZE, TransportError, TransportKind, UNDECODABLE, verify_weights};
+
+/// At most this many actors per host share one learner's services (it sizes the segments,
+/// which are sparse: only touched pages cost memory).
+pub const MAX_ACTORS_PER_HOST: usize = 64;
+
+/// First request slice reserved per actor; segments grow by powers of two beyond it.
+const INITIAL_CHUNK_BYTES: usize = 1 << 20;
+const INITIAL_WEIGHTS_BYTES: usize = 4 << 20;
+
+type ChunkService = iceoryx2::service::port_factory::request_response::PortFactory<
+    ipc::Service,
+    [u8],
+    (),
+    [u8],
+    (),
+>;
+type WeightsService =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], ()>;
+
+fn shm_error(what: &str, e: impl std::fmt::Debug) -> TransportError {
+    TransportError::Shm(format!("{what}: {e:?}"))
+}
+
+/// The services' name prefix for a run: `legnav/<run id>-<hash of the run directory>`, so two
+/// runs with the same directory name (e.g. `run`) never share segments while a learner that
+/// restarts in the same directory finds its actors' services again.
+pub fn service_prefix(run_id: &str, run_dir: &std::path::Path) -> String {
+    let dir = run_dir.canonicalize().unwrap_or_else(|_| run_dir.to_path_buf());
+    let hash = crc32fast::hash(dir.as_os_str().as_encoded_bytes());
+    let id: String = run_id
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+        .take(64)
+        .collect();
+    format!("legnav/{id}-{hash:08x}")
+}
+
+fn config() -> Config {
+    // Built-in defaults, not a config file found by chance in the working directory or home.
+    Config::default()
+}
+
+fn node(name: &str) -> Result<Node<ipc::Service>, TransportError> {
+    // iceoryx2's own warnings go to `tracing` (feature); errors only unless IOX2_LOG_LEVEL says.
+    set_log_level_from_env_or(LogLevel::Error);
+    let name = NodeName::new(name).map_err(|e| shm_error("node name", e))?;
+    NodeBuilder::new()
+        .name(&name)
+        .config(&config())
+        // Ctrl-C and SIGTERM belong to the process (its final checkpoint), not to iceoryx2.
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| shm_error("creating the node", e))
+}
+
+fn service_name(prefix: &str, leaf: &str) -> Result<ServiceName, TransportError> {
+    ServiceName::new(&format!("{prefix}/{leaf}")).map_err(|e| shm_error("service name", e))
+}
+
+/// The chunk service, opened or created with the one set of settings every side uses.
+pub fn chunk_service(node: &Node<ipc::Service>, prefix: &str) -> Result<ChunkService, TransportError> {
+    node.service_builder(&service_name(prefix, "chunks")?)
+        .request_response::<[u8], [u8]>()
+        // Two servers: a restarted learner may meet its dead predecessor before cleanup.
+        .max_servers(2)
+        .max_clients(MAX_ACTORS_PER_HOST)
+        .max_nodes(MAX_ACTORS_PER_HOST + 4)
+        .max_active_requests_per_client(2)
+        .max_response_buffer_size(2)
+        .max_borrowed_responses_per_pending_response(1)
+        .enable_safe_overflow_for_requests(false)
+        .enable_safe_overflow_for_responses(false)
+        .open_or_create()
+        .map_err(|e| shm_error("opening the chunk service", e))
+}
+
+/// The weights service: newest value only, kept for late subscribers.
+pub fn weights_service(node: &Node<ipc::Service>, prefix: &str) -> Result<WeightsService, TransportError> {
+    node.service_builder(&service_name(prefix, "weights")?)
+        .publish_subscribe::<[u8]>()
+        .max_publishers(2)
+        .max_subscribers(MAX_ACTORS_PER_HOST)
+        .max_nodes(MAX_ACTORS_PER_HOST + 4)
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .subscriber_max_borrowed_samples(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| shm_error("opening the weights service", e))
+}
+
+/// Tag of the reply envelope's first byte.
+const REPLY_ACK: u8 = 0;
+const REPLY_ERROR: u8 = 1;
+
+/// The server's answer to one request: the ack, or why the learner could not take the chunk
+/// (it is stopping; the actor reconnects and sends it again, as after a gRPC error).
+pub fn encode_reply(reply: &Result<pb::ChunkAck, String>) -> Vec<u8> {
+    match reply {
+        Ok(ack) => {
+            let mut v = Vec::with_capacity(1 + ack.encoded_len());
+            v.push(REPLY_ACK);
+            ack.encode(&mut v).expect("a Vec grows as needed");
+            v
+        }
+        Err(message) => {
+            let mut v = vec![REPLY_ERROR];
+            v.extend_from_slice(message.as_bytes());
+            v
+        }
+    }
+}
+
+pub fn decode_reply(bytes: &[u8]) -> Result<pb::ChunkAck, TransportError> {
+    match bytes.split_first() {
+        Some((&REPLY_ACK, rest)) => pb::ChunkAck::decode(rest)
+            .map_err(|e| TransportError::BadReply(format!("undecodable ack: {e}"))),
+        Some((&REPLY_ERROR, rest)) => Err(TransportError::Disconnected(String::from_utf8_lossy(rest).into())),
+        Some((tag, _)) => Err(TransportError::BadReply(format!("unknown reply tag {tag}"))),
+        None => Err(TransportError::BadReply("empty reply".into())),
+    }
+}
+
+/// An idle-loop sleep that starts short (a reply is usually close) and backs off to `max`.
+struct Backoff {
+    now: Duration,
+    max: Duration,
+}
+
+impl Backoff {
+    fn new(max: Duration) -> Self {
+        Self { now: Duration::from_micros(50), max }
+    }
+    fn reset(&mut self) {
+        self.now = Duration::from_micros(50);
+    }
+    fn sleep(&mut self) {
+        std::thread::sleep(self.now);
+        self.now = (self.now * 2).min(self.max);
+    }
+}
+
+/// The learner's shared-memory server thread.
+pub struct ShmServer {
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl ShmServer {
+    /// Opens the run's services (removing what dead processes left behind) and serves them
+    /// on a new thread until [`ShmServer::stop`]. `runtime` runs the endpoint's async ingest.
+    pub fn spawn<E: LearnerEndpoint>(prefix: &str, endpoint: E, runtime: Handle) -> Result<Self, TransportError> {
+        let stop = Arc::new(AtomicBool::new(false));
+        let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel(1);
+        let prefix = prefix.to_string();
+        let flag = stop.clone();
+        let thread = std::thread::Builder::new()
+            .name("shm-server".into())
+            .spawn(move || {
+                let ports = ServerPorts::open(&prefix);
+                match ports {
+                    Ok(ports) => {
+                        let _ = ready_tx.send(Ok(()));
+                        ports.serve(&endpoint, &runtime, &flag);
+                    }
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                    }
+                }
+            })
+            .map_err(|e| shm_error("starting the server thread", e))?;
+        match ready_rx.recv() {
+            Ok(Ok(())) => Ok(Self { stop, thread: Some(thread) }),
+            Ok(Err(e)) => {
+                let _ = thread.join();
+                Err(e)
+            }
+            Err(_) => Err(TransportError::Shm("the server thread ended during setup".into())),
+        }
+    }
+
+    /// Stops serving: requests in flight are dropped (their actors see the disconnect).
+    pub fn stop(mut self) {
+        self.shutdown();
+    }
+
+    fn shutdown(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for ShmServer {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}
+
+struct ServerPorts {
+    node: Node<ipc::Service>,
+    // The factories keep the services open for the ports' lifetime.
+    _chunks: ChunkService,
+    _weights: WeightsService,
+    server: iceoryx2::port::server::Server<ipc::Service, [u8], (), [u8], ()>,
+    publisher: iceoryx2::port::publisher::Publisher<ipc::Service, [u8], ()>,
+}
+
+type Active = iceoryx2::active_request::ActiveRequest<ipc::Service, [u8], (), [u8], ()>;
+
+impl ServerPorts {
+    fn open(prefix: &str) -> Result<Self, TransportError> {
+        let node = node(&format!("legnav-learner-{}", std::process::id()))?;
+        let cleaned = node.try_cleanup_dead_nodes();
+        if cleaned.cleanups > 0 || cleaned.failed_cleanups > 0 {
+            tracing::info!(
+                removed = cleaned.cleanups,
+                failed = cleaned.failed_cleanups,
+                "removed shared-memory resources of dead processes"
+            );
+        }
+        let chunks = chunk_service(&node, prefix)?;
+        let weights = weights_service(&node, prefix)?;
+        let server = chunks
+            .server_builder()
+            .initial_max_slice_len(256)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(|e| shm_error("creating the chunk server", e))?;
+        let publisher = weights
+            .publisher_builder()
+            .initial_max_slice_len(INITIAL_WEIGHTS_BYTES)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| shm_error("creating the weights publisher", e))?;
+        tracing::info!(prefix, "shared-memory data plane open");
+        Ok(Self { node, _chunks: chunks, _weights: weights, server, publisher })
+    }
+
+    fn respond(request: &Active, reply: &Result<pb::ChunkAck, String>) {
+        let bytes = encode_reply(reply);
+        let sent = request
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| format!("{e:?}"))
+            .and_then(|r| r.write_from_slice(&bytes).send().map_err(|e| format!("{e:?}")));
+        if let Err(e) = sent {
+            tracing::warn!(error = %e, "could not answer a chunk request (the actor is gone?)");
+        }
+    }
+
+    fn serve<E: LearnerEndpoint>(self, endpoint: &E, runtime: &Handle, stop: &AtomicBool) {
+        type Ingest = tokio::task::JoinHandle<Result<pb::ChunkAck, tonic::Status>>;
+        let mut in_flight: Vec<(Active, Ingest)> = Vec::new();
+        let mut published = 0u64;
+        let mut backoff = Backoff::new(Duration::from_millis(1));
+        let mut last_maintenance = Instant::now();
+        while !stop.load(Ordering::SeqCst) {
+            let mut busy = false;
+            loop {
+                let request = match self.server.receive() {
+                    Ok(Some(r)) => r,
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::warn!(error = ?e, "receiving a chunk request failed");
+                        break;
+                    }
+                };
+                busy = true;
+                let bytes = request.payload();
+                if bytes.len() > legnav_proto::MAX_MESSAGE_BYTES {
+                    let detail = format!("{} bytes, limit {}", bytes.len(), legnav_proto::MAX_MESSAGE_BYTES);
+                    endpoint.refuse(OVERSIZE, &detail);
+                    Self::respond(&request, &Ok(rejected(0, format!("message of {detail}"))));
+                    continue;
+                }
+                match pb::TrajectoryChunk::decode(bytes) {
+                    Ok(chunk) => {
+                        let task = runtime.spawn(endpoint.ingest(chunk));
+                        in_flight.push((request, task));
+                    }
+                    Err(e) => {
+                        endpoint.refuse(UNDECODABLE, &e.to_string());
+                        Self::respond(&request, &Ok(rejected(0, format!("undecodable chunk: {e}"))));
+                    }
+                }
+            }
+            let mut i = 0;
+            while i < in_flight.len() {
+                if !in_flight[i].1.is_finished() {
+                    i += 1;
+                    continue;
+                }
+                busy = true;
+                let (request, task) = in_flight.swap_remove(i);
+                let reply = match runtime.block_on(task) {
+                    Ok(Ok(ack)) => Ok(ack),
+                    Ok(Err(status)) => Err(status.message().to_string()),
+                    Err(e) => Err(format!("the ingest task failed: {e}")),
+                };
+                Self::respond(&request, &reply);
+            }
+            if let Some(w) = endpoint.newest_weights()
+                && w.version > published
+            {
+                busy = true;
+                match self.publish(&w) {
+                    Ok(()) => published = w.version,
+                    Err(e) => tracing::warn!(error = %e, version = w.version, "publishing weights failed"),
+                }
+            }
+            if last_maintenance.elapsed() > Duration::from_millis(100) {
+                // Late subscribers get the history (the newest weights) on connection.
+                let _ = self.publisher.update_connections();
+                last_maintenance = Instant::now();
+            }
+            if busy {
+                backoff.reset();
+            } else {
+                backoff.sleep();
+            }
+        }
+        drop(in_flight);
+        drop(self.node);
+    }
+
+    fn publish(&self, w: &pb::Weights) -> Result<(), TransportError> {
+        let mut sample =
+            self.publisher.loan_slice(w.encoded_len()).map_err(|e| shm_error("loaning a weights sample", e))?;
+        // Encoded in place: the only copy of the blob is the one into shared memory.
+        w.encode(&mut sample.payload_mut()).map_err(|e| shm_error("encoding weights", e))?;
+        sample.send().map_err(|e| shm_error("sending weights", e))?;
+        Ok(())
+    }
+}
+
+fn rejected(seq: u64, reason: String) -> pb::ChunkAck {
+    pb::ChunkAck { seq, accepted: false, reason, weights_version: 0 }
+}
+
+/// An actor's side of the shared-memory data plane.
+pub struct ShmDataPlane {
+    prefix: String,
+    actor_id: u32,
+    timeout: Duration,
+    ports: Option<ClientPorts>,
+}
+
+struct ClientPorts {
+    node: Node<ipc::Service>,
+    _chunks: ChunkService,
+    _weights: WeightsService,
+    client: iceoryx2::port::client::Client<ipc::Service, [u8], (), [u8], ()>,
+    subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, [u8], ()>,
+}
+
+impl ClientPorts {
+    fn open(prefix: &str, actor_id: u32) -> Result<Self, TransportError> {
+        let node = node(&format!("legnav-actor-{actor_id}-{}", std::process::id()))?;
+        let chunks = chunk_service(&node, prefix)?;
+        let weights = weights_service(&node, prefix)?;
+        let client = chunks
+            .client_builder()
+            .initial_max_slice_len(INITIAL_CHUNK_BYTES)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_active_requests(1)
+            .create()
+            .map_err(|e| shm_error("creating the chunk client", e))?;
+        let subscriber =
+            weights.subscriber_builder().create().map_err(|e| shm_error("creating the weights subscriber", e))?;
+        Ok(Self { node, _chunks: chunks, _weights: weights, client, subscriber })
+    }
+}
+
+impl ShmDataPlane {
+    /// Opens the run's services as actor `actor_id`. `timeout` bounds how long a push waits
+    /// for a server to appear (a learner that is starting or restarting).
+    pub fn open(prefix: &str, actor_id: u32, timeout: Duration) -> Result<Self, TransportError> {
+        let ports = ClientPorts::open(prefix, actor_id)?;
+        Ok(Self { prefix: prefix.to_string(), actor_id, timeout, ports: Some(ports) })
+    }
+
+    fn ports(&mut self) -> Result<&mut ClientPorts, TransportError> {
+        if self.ports.is_none() {
+            self.ports = Some(ClientPorts::open(&self.prefix, self.actor_id)?);
+        }
+        self.ports.as_mut().ok_or_else(|| TransportError::Shm("ports".into()))
+    }
+
+    /// Sends raw bytes as one request and waits for the reply: what [`DataPlane::push`] does
+    /// with an encoded chunk (public so tests can send what no honest actor would).
+    pub fn push_bytes(&mut self, len: usize, fill: impl Fn(&mut [u8])) -> Result<pb::ChunkAck, TransportError> {
+        let timeout = self.timeout;
+        let ports = self.ports()?;
+        let start = Instant::now();
+        let mut backoff = Backoff::new(Duration::from_millis(20));
+        let pending = loop {
+            let mut request =
+                ports.client.loan_slice(len).map_err(|e| shm_error("loaning a request sample", e))?;
+            fill(request.payload_mut());
+            let pending = request.send().map_err(|e| shm_error("sending a chunk", e))?;
+            if pending.number_of_server_connections() > 0 {
+                break pending;
+            }
+            // Nobody received it: the learner is not (yet, or no longer) serving.
+            drop(pending);
+            if start.elapsed() > timeout {
+                return Err(TransportError::Disconnected(format!(
+                    "no learner served {} for {} s",
+                    self.prefix,
+                    timeout.as_secs()
+                )));
+            }
+            let _ = ports.node.try_cleanup_dead_nodes();
+            let _ = ports.client.update_connections();
+            backoff.sleep();
+        };
+        let mut backoff = Backoff::new(Duration::from_millis(2));
+        let mut last_check = Instant::now();
+        loop {
+            match pending.receive() {
+                Ok(Some(response)) => return decode_reply(response.payload()),
+                Ok(None) => {}
+                Err(e) => return Err(TransportError::Disconnected(format!("receiving the ack: {e:?}"))),
+            }
+            if !pending.is_connected() {
+                return Err(TransportError::Disconnected("the learner dropped the request".into()));
+            }
+            if last_check.elapsed() > Duration::from_secs(1) {
+                // A learner killed with SIGKILL stays "connected" until its node is cleaned up.
+                let _ = ports.node.try_cleanup_dead_nodes();
+                last_check = Instant::now();
+            }
+            backoff.sleep();
+        }
+    }
+}
+
+impl DataPlane for ShmDataPlane {
+    fn push(&mut self, chunk: &pb::TrajectoryChunk) -> Result<pb::ChunkAck, TransportError> {
+        let result = self.push_bytes(chunk.encoded_len(), |mut buf| {
+            // The slice is exactly `encoded_len` long, so encoding cannot run out of room.
+            let _ = chunk.encode(&mut buf);
+        });
+        if matches!(result, Err(TransportError::Disconnected(_))) {
+            self.ports = None;
+        }
+        result
+    }
+
+    fn newer_weights(&mut self, have: u64) -> Result<Option<pb::Weights>, TransportError> {
+        let ports = self.ports()?;
+        let mut newest: Option<pb::Weights> = None;
+        loop {
+            match ports.subscriber.receive() {
+                Ok(Some(sample)) => {
+                    let w = pb::Weights::decode(sample.payload())
+                        .map_err(|e| TransportError::BadReply(format!("undecodable weights: {e}")))?;
+                    if w.version > newest.as_ref().map_or(have, |n| n.version) {
+                        newest = Some(w);
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => return Err(TransportError::Shm(format!("receiving weights: {e:?}"))),
+            }
+        }
+        if let Some(w) = &newest {
+            verify_weights(w)?;
+        }
+        Ok(newest)
+    }
+
+    fn reconnect(&mut self) -> Result<(), TransportError> {
+        self.ports = None;
+        self.ports()?;
+        Ok(())
+    }
+
+    fn kind(&self) -> TransportKind {
+        TransportKind::Shm
+    }
+}
