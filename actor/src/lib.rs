@@ -14,11 +14,11 @@ use legnav_proto::v1::orchestrator_client::OrchestratorClient;
 use legnav_sim::batch::BatchEnv;
 use legnav_sim::reward::Outcome;
 use legnav_sim::{EpisodeSettings, SimConfig, SimModel, VecEnv};
-use rand::{RngExt, SeedableRng};
-use rand_pcg::Pcg64Mcg;
 use legnav_transport::grpc::{GrpcDataPlane, connect_channel};
 use legnav_transport::shm::ShmDataPlane;
 use legnav_transport::{DataPlane, TransportError, TransportKind};
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64Mcg;
 use tonic::transport::Channel;
 
 #[derive(Debug, thiserror::Error)]
@@ -31,7 +31,9 @@ pub enum ActorError {
     Rpc(#[from] tonic::Status),
     #[error("weights: {0}")]
     Weights(String),
-    #[error("the learner offers no shared-memory data plane (it is on another host, or serves gRPC only); use --transport grpc")]
+    #[error(
+        "the learner offers no shared-memory data plane (it is on another host, or serves gRPC only); use --transport grpc"
+    )]
     NoSharedMemory,
     #[error("runtime: {0}")]
     Runtime(#[from] std::io::Error),
@@ -154,8 +156,9 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
         // Newest weights, between chunks.
         match data.newer_weights(weights_version) {
             Ok(Some(w)) => {
-                let (_, p) = legnav_policy::checkpoint::load_policy(&w.policy, &format!("weights v{}", w.version))
-                    .map_err(|e| ActorError::Weights(e.to_string()))?;
+                let (_, p) =
+                    legnav_policy::checkpoint::load_policy(&w.policy, &format!("weights v{}", w.version))
+                        .map_err(|e| ActorError::Weights(e.to_string()))?;
                 policy = Some(p);
                 weights_version = w.version;
                 cache.invalidate();

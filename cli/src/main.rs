@@ -308,6 +308,32 @@ enum ModelCommand {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// The data plane alone: chunk throughput and round trips, weight broadcast delays, for
+    /// iceoryx2 shared memory and gRPC on loopback.
+    Transport {
+        #[arg(long, value_delimiter = ',', default_value = "shm,grpc")]
+        transport: Vec<TransportKind>,
+        /// Comma-separated numbers of actor threads pushing chunks.
+        #[arg(long, value_delimiter = ',', default_value = "1,4")]
+        clients: Vec<usize>,
+        /// Comma-separated numbers of weight subscribers.
+        #[arg(long, value_delimiter = ',', default_value = "1,4")]
+        subscribers: Vec<usize>,
+        /// Envs per chunk.
+        #[arg(long, default_value_t = 64)]
+        envs: usize,
+        /// Steps per chunk.
+        #[arg(long, default_value_t = 16)]
+        steps: usize,
+        /// Size of the weight blob in bytes.
+        #[arg(long, default_value_t = 1_500_000)]
+        weights_bytes: usize,
+        /// Seconds per chunk measurement (the weights run publishes every 20 ms as long).
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
     /// Gradient steps/s of the learner and acting passes/s, on LegNav observations.
     Learner {
         #[arg(long, value_enum, default_value = "calf")]
@@ -721,6 +747,62 @@ fn run(cli: Cli) -> Result<()> {
                             "act batch {act_batch:>4} token cache {:<5}: {obs_per_s:>10.0} observations/s",
                             token_cache
                         ),
+                    }
+                }
+            }
+            Ok(())
+        }
+        Command::Bench {
+            what:
+                BenchCommand::Transport {
+                    transport,
+                    clients,
+                    subscribers,
+                    envs,
+                    steps,
+                    weights_bytes,
+                    seconds,
+                    json,
+                },
+        } => {
+            let r = legnav::commands::bench_transport::run(
+                &legnav::commands::bench_transport::TransportBenchOptions {
+                    transports: transport,
+                    clients,
+                    subscribers,
+                    envs,
+                    steps,
+                    weights_bytes,
+                    seconds,
+                },
+            )?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+                return Ok(());
+            }
+            use legnav::commands::bench_transport::TransportResult as R;
+            for x in &r.results {
+                match x {
+                    R::Chunks {
+                        transport,
+                        clients,
+                        chunk_bytes,
+                        chunks_per_s,
+                        mb_per_s,
+                        p50_ms,
+                        p99_ms,
+                        ..
+                    } => {
+                        println!(
+                            "{transport:>4} chunks  {clients} clients  {:.2} MB each: {chunks_per_s:>8.1} chunks/s {mb_per_s:>8.1} MB/s  round trip p50 {p50_ms:.2} ms p99 {p99_ms:.2} ms",
+                            *chunk_bytes as f64 / 1e6
+                        );
+                    }
+                    R::Weights { transport, subscribers, blob_bytes, versions, p50_ms, p99_ms, .. } => {
+                        println!(
+                            "{transport:>4} weights {subscribers} subscribers {:.2} MB × {versions}: delay p50 {p50_ms:.2} ms p99 {p99_ms:.2} ms",
+                            *blob_bytes as f64 / 1e6
+                        );
                     }
                 }
             }

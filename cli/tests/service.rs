@@ -73,19 +73,21 @@ fn u(v: &Value, k: &str) -> u64 {
 /// Learner (orchestrator embedded) + one actor: trajectories flow, updates happen, weights
 /// versions advance and reach the actor, the curriculum is visible; SIGTERM writes a final
 /// checkpoint, and a restarted learner continues from it with monotone counters.
-#[test]
-fn two_process_smoke_over_grpc_and_resume() {
+fn two_process_smoke_and_resume(transport: &str) {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let run_s = run.to_str().unwrap();
     let learner = legnav()
         .args(["learner", "--preset", "smoke", "--run-dir", run_s, "--listen", "127.0.0.1:0"])
+        .args(["--transport", transport])
         .spawn()
         .unwrap();
     let mut procs = Killed(vec![learner]);
     let addr = wait_addr(&run);
-    let actor =
-        legnav().args(["actor", "--learner", &addr, "--envs", "4", "--chunk-steps", "16"]).spawn().unwrap();
+    let actor = legnav()
+        .args(["actor", "--learner", &addr, "--envs", "4", "--chunk-steps", "16", "--transport", transport])
+        .spawn()
+        .unwrap();
     procs.0.push(actor);
     let s = wait_status(&addr, 80, "updates and weights at the actor", |s| {
         u(s, "learner_updates") > 0
@@ -118,6 +120,16 @@ fn two_process_smoke_over_grpc_and_resume() {
     );
     assert!(u(&s, "weights_version") >= before.1, "weights version went back");
     assert!(u(&s, "replay_size") > 0, "replay came back with the checkpoint");
+}
+
+#[test]
+fn two_process_smoke_over_grpc_and_resume() {
+    two_process_smoke_and_resume("grpc");
+}
+
+#[test]
+fn two_process_smoke_over_shared_memory_and_resume() {
+    two_process_smoke_and_resume("shm");
 }
 
 /// Malformed, wrong-shape, NaN, oversize, wrong-version chunks and an unregistered actor are

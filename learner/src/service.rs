@@ -8,11 +8,87 @@ use std::time::Duration;
 use legnav_proto::chunk::{Expect, validate};
 use legnav_proto::v1 as pb;
 use legnav_proto::v1::learner_server::Learner;
-use tokio_stream::{Stream, StreamExt};
 use legnav_transport::{LearnerEndpoint, UNDECODABLE};
+use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::{Command, Shared, locked};
+
+/// A `LearnerService` whose learner thread only counts what it inserts, for measuring and
+/// testing transports without the networks (`legnav bench transport`, the conformance suite).
+pub struct StandIn {
+    pub service: LearnerService,
+    pub shared: Arc<Mutex<Shared>>,
+    /// Actors the service accepts chunks from.
+    pub registered: Arc<Mutex<std::collections::BTreeSet<u32>>>,
+    /// Transitions the stand-in learner thread took.
+    pub inserted: Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl StandIn {
+    /// A fresh stand-in whose limiter never holds chunks back.
+    pub fn new(expect: Expect) -> Self {
+        let shared = Arc::new(Mutex::new(Shared::default()));
+        locked(&shared).limiter = crate::RateLimiter::new(0.0, 0.0, u64::MAX);
+        Self::sharing(expect, shared, Arc::default(), Arc::default())
+    }
+
+    /// Another service (a restarted learner) over the same counters and registry.
+    pub fn sharing(
+        expect: Expect,
+        shared: Arc<Mutex<Shared>>,
+        registered: Arc<Mutex<std::collections::BTreeSet<u32>>>,
+        inserted: Arc<std::sync::atomic::AtomicU64>,
+    ) -> Self {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Command>(4);
+        let (s, i) = (shared.clone(), inserted.clone());
+        std::thread::spawn(move || {
+            while let Ok(command) = rx.recv() {
+                match command {
+                    Command::Chunk(chunk, ack) => {
+                        let n = (chunk.num_envs * chunk.steps) as u64;
+                        i.fetch_add(n, std::sync::atomic::Ordering::SeqCst);
+                        locked(&s).limiter.inserted(n);
+                        let _ = ack.send(());
+                    }
+                    Command::Shutdown(reply) => {
+                        let _ = reply.send(Ok(()));
+                        return;
+                    }
+                }
+            }
+        });
+        let r = registered.clone();
+        let service = LearnerService {
+            shared: shared.clone(),
+            commands: tx,
+            expect,
+            max_policy_lag: u64::MAX,
+            is_registered: Arc::new(move |id| r.lock().unwrap_or_else(|p| p.into_inner()).contains(&id)),
+            token: None,
+            stopped: Arc::new(tokio::sync::Notify::new()),
+        };
+        Self { service, shared, registered, inserted }
+    }
+
+    pub fn register(&self, actor: u32) {
+        self.registered.lock().unwrap_or_else(|p| p.into_inner()).insert(actor);
+    }
+
+    /// Publishes `policy` as weights `version`, as the learner thread does.
+    pub fn publish(&self, version: u64, policy: Vec<u8>) {
+        let w = pb::Weights {
+            version,
+            algo: "sac".into(),
+            model: "calf".into(),
+            crc32: crc32fast::hash(&policy),
+            policy: policy.into(),
+        };
+        let mut s = locked(&self.shared);
+        s.weights = Some(Arc::new(w));
+        s.weights_version = version;
+    }
+}
 
 #[derive(Clone)]
 pub struct LearnerService {

@@ -3,14 +3,12 @@
 //! answers. A stand-in learner thread inserts chunks by counting their transitions, so what is
 //! tested is the transport and the service's handling, not the networks.
 
-use std::collections::BTreeSet;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::Receiver;
-use std::sync::{Arc, Mutex};
+use std::sync::Mutex;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use legnav_learner::service::LearnerService;
-use legnav_learner::{Command, RateLimiter, Shared};
+use legnav_learner::RateLimiter;
+use legnav_learner::service::{LearnerService, StandIn};
 use legnav_proto::chunk::{ChunkBuilder, Expect, Layout};
 use legnav_proto::v1 as pb;
 use legnav_transport::grpc::GrpcDataPlane;
@@ -20,11 +18,11 @@ use legnav_transport::{DataPlane, TransportError, TransportKind};
 const KINDS: [TransportKind; 2] = [TransportKind::Grpc, TransportKind::Shm];
 const LAYOUT: Layout = Layout { observation_len: 662, global_len: 14, frame_len: 216 };
 
+const EXPECT: Expect = Expect { layout: LAYOUT, action_len: 2, max_transitions: 1 << 16 };
+
 struct Harness {
     rt: tokio::runtime::Runtime,
-    shared: Arc<Mutex<Shared>>,
-    registered: Arc<Mutex<BTreeSet<u32>>>,
-    inserted: Arc<AtomicU64>,
+    stand_in: StandIn,
     grpc_addr: String,
     prefix: String,
     shm: Option<ShmServer>,
@@ -35,60 +33,25 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-/// Stands in for the learner thread: inserts by counting, answers shutdowns.
-fn stand_in_learner(commands: Receiver<Command>, shared: Arc<Mutex<Shared>>, inserted: Arc<AtomicU64>) {
-    while let Ok(command) = commands.recv() {
-        match command {
-            Command::Chunk(chunk, ack) => {
-                let n = (chunk.num_envs * chunk.steps) as u64;
-                inserted.fetch_add(n, Ordering::SeqCst);
-                lock(&shared).limiter.inserted(n);
-                let _ = ack.send(());
-            }
-            Command::Shutdown(reply) => {
-                let _ = reply.send(Ok(()));
-                return;
-            }
-        }
-    }
-}
-
 impl Harness {
     fn start() -> Self {
         let dir = tempfile::tempdir().unwrap();
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-        let shared = Arc::new(Mutex::new(Shared::default()));
-        // Always room: the back-pressure case sets its own limiter.
-        lock(&shared).limiter = RateLimiter::new(0.0, 0.0, u64::MAX);
-        let (tx, rx) = std::sync::mpsc::sync_channel(4);
-        let inserted = Arc::new(AtomicU64::new(0));
-        let (s, i) = (shared.clone(), inserted.clone());
-        std::thread::spawn(move || stand_in_learner(rx, s, i));
-        let registered = Arc::new(Mutex::new(BTreeSet::new()));
-        let r = registered.clone();
-        let service = LearnerService {
-            shared: shared.clone(),
-            commands: tx,
-            expect: Expect { layout: LAYOUT, action_len: 2, max_transitions: 1 << 16 },
-            max_policy_lag: 100,
-            is_registered: Arc::new(move |id| lock(&r).contains(&id)),
-            token: None,
-            stopped: Arc::new(tokio::sync::Notify::new()),
-        };
+        let stand_in = StandIn::new(EXPECT);
         let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).unwrap();
         let grpc_addr = format!("http://{}", listener.local_addr().unwrap());
         let max = legnav_proto::MAX_MESSAGE_BYTES;
-        let grpc = pb::learner_server::LearnerServer::new(service.clone())
+        let grpc = pb::learner_server::LearnerServer::new(stand_in.service.clone())
             .max_decoding_message_size(max)
             .max_encoding_message_size(max);
         rt.spawn(
             tonic::transport::Server::builder()
                 .add_service(grpc)
-                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+                .serve_with_incoming(legnav_transport::grpc::incoming(listener)),
         );
         let prefix = service_prefix("conformance", dir.path());
-        let shm = ShmServer::spawn(&prefix, service, rt.handle().clone()).unwrap();
-        Self { rt, shared, registered, inserted, grpc_addr, prefix, shm: Some(shm), _dir: dir }
+        let shm = ShmServer::spawn(&prefix, stand_in.service.clone(), rt.handle().clone()).unwrap();
+        Self { rt, stand_in, grpc_addr, prefix, shm: Some(shm), _dir: dir }
     }
 
     fn client(&self, kind: TransportKind, actor: u32) -> Box<dyn DataPlane> {
@@ -96,25 +59,23 @@ impl Harness {
     }
 
     fn register(&self, actor: u32) {
-        lock(&self.registered).insert(actor);
+        self.stand_in.register(actor);
     }
 
     fn publish(&self, version: u64) {
-        let policy = format!("policy file of version {version}").into_bytes();
-        let w = pb::Weights {
-            version,
-            algo: "sac".into(),
-            model: "calf".into(),
-            crc32: crc32fast::hash(&policy),
-            policy: policy.into(),
-        };
-        let mut s = lock(&self.shared);
-        s.weights = Some(Arc::new(w));
-        s.weights_version = version;
+        self.stand_in.publish(version, format!("policy file of version {version}").into_bytes());
+    }
+
+    fn shared(&self) -> std::sync::MutexGuard<'_, legnav_learner::Shared> {
+        lock(&self.stand_in.shared)
+    }
+
+    fn inserted(&self) -> u64 {
+        self.stand_in.inserted.load(Ordering::SeqCst)
     }
 
     fn rejected(&self, reason: &str) -> u64 {
-        lock(&self.shared).rejected.get(reason).copied().unwrap_or(0)
+        self.shared().rejected.get(reason).copied().unwrap_or(0)
     }
 }
 
@@ -152,13 +113,13 @@ fn valid_chunks_are_acknowledged_once_inserted() {
         h.register(actor);
         let mut c = h.client(kind, actor);
         assert_eq!(c.kind(), kind);
-        let before = h.inserted.load(Ordering::SeqCst);
+        let before = h.inserted();
         for seq in 0..3 {
             let ack = c.push(&chunk(actor, seq, 4)).unwrap();
             assert!(ack.accepted, "{kind:?}: {}", ack.reason);
             assert_eq!(ack.seq, seq, "{kind:?}");
             // The ack comes only after the learner thread took the chunk.
-            assert_eq!(h.inserted.load(Ordering::SeqCst), before + 4 * (seq + 1), "{kind:?}");
+            assert_eq!(h.inserted(), before + 4 * (seq + 1), "{kind:?}");
         }
     }
 }
@@ -263,7 +224,7 @@ fn back_pressure_withholds_the_ack_and_a_stopping_learner_says_so() {
     h.register(5);
     for kind in KINDS {
         // Owes 10 updates, allows 1: inserting must wait.
-        lock(&h.shared).limiter = RateLimiter { inserted: 10, ..RateLimiter::new(1.0, 0.0, 0) };
+        h.shared().limiter = RateLimiter { inserted: 10, ..RateLimiter::new(1.0, 0.0, 0) };
         let (tx, rx) = std::sync::mpsc::channel();
         let (handle, addr, prefix) = (h.rt.handle().clone(), h.grpc_addr.clone(), h.prefix.clone());
         let pusher = std::thread::spawn(move || {
@@ -273,20 +234,21 @@ fn back_pressure_withholds_the_ack_and_a_stopping_learner_says_so() {
             }
         });
         assert!(rx.recv_timeout(Duration::from_millis(500)).is_err(), "{kind:?}: the ack came while behind");
-        lock(&h.shared).limiter.updates = 10;
+        h.shared().limiter.updates = 10;
         let ack = rx.recv_timeout(Duration::from_secs(5)).expect("no ack after catching up").unwrap();
         assert!(ack.accepted, "{kind:?}");
         // Behind again, then the learner stops: the second push fails instead of hanging.
-        lock(&h.shared).limiter.updates = 0;
+        h.shared().limiter.updates = 0;
         std::thread::sleep(Duration::from_millis(200));
-        lock(&h.shared).stopped = true;
-        let second = rx.recv_timeout(Duration::from_secs(5)).expect("a stopping learner left the actor waiting");
+        h.shared().stopped = true;
+        let second =
+            rx.recv_timeout(Duration::from_secs(5)).expect("a stopping learner left the actor waiting");
         match second {
             Err(TransportError::Disconnected(m)) => assert!(m.contains("shutting down"), "{kind:?}: {m}"),
             other => panic!("{kind:?}: {other:?}"),
         }
         pusher.join().unwrap();
-        let mut s = lock(&h.shared);
+        let mut s = h.shared();
         s.stopped = false;
         s.limiter = RateLimiter::new(0.0, 0.0, u64::MAX);
     }
@@ -298,7 +260,7 @@ fn back_pressure_withholds_the_ack_and_a_stopping_learner_says_so() {
 fn a_vanished_server_is_reported_and_a_new_one_reached() {
     let mut h = Harness::start();
     h.register(6);
-    lock(&h.shared).limiter = RateLimiter { inserted: 10, ..RateLimiter::new(1.0, 0.0, 0) };
+    h.shared().limiter = RateLimiter { inserted: 10, ..RateLimiter::new(1.0, 0.0, 0) };
     let (tx, rx) = std::sync::mpsc::channel();
     let prefix = h.prefix.clone();
     let pusher = std::thread::spawn(move || {
@@ -313,7 +275,7 @@ fn a_vanished_server_is_reported_and_a_new_one_reached() {
     }
     let first = rx.recv_timeout(Duration::from_secs(5)).expect("the actor kept waiting on a stopped server");
     assert!(matches!(first, Err(TransportError::Disconnected(_))), "{first:?}");
-    lock(&h.shared).limiter = RateLimiter::new(0.0, 0.0, u64::MAX);
+    h.shared().limiter = RateLimiter::new(0.0, 0.0, u64::MAX);
     // A new server on the same services (a restarted learner).
     let service = restarted_service(&h);
     h.shm = Some(ShmServer::spawn(&h.prefix, service, h.rt.handle().clone()).unwrap());
@@ -323,19 +285,8 @@ fn a_vanished_server_is_reported_and_a_new_one_reached() {
 }
 
 fn restarted_service(h: &Harness) -> LearnerService {
-    let (tx, rx) = std::sync::mpsc::sync_channel(4);
-    let (s, i) = (h.shared.clone(), h.inserted.clone());
-    std::thread::spawn(move || stand_in_learner(rx, s, i));
-    let r = h.registered.clone();
-    LearnerService {
-        shared: h.shared.clone(),
-        commands: tx,
-        expect: Expect { layout: LAYOUT, action_len: 2, max_transitions: 1 << 16 },
-        max_policy_lag: 100,
-        is_registered: Arc::new(move |id| lock(&r).contains(&id)),
-        token: None,
-        stopped: Arc::new(tokio::sync::Notify::new()),
-    }
+    let s = &h.stand_in;
+    StandIn::sharing(EXPECT, s.shared.clone(), s.registered.clone(), s.inserted.clone()).service
 }
 
 /// A gRPC client that sends arbitrary bytes as a `TrajectoryChunk` frame.
@@ -389,7 +340,8 @@ mod raw_grpc {
             .map_err(|e| tonic::Status::unavailable(e.to_string()))?;
         let mut grpc = tonic::client::Grpc::new(channel);
         grpc.ready().await.map_err(|e| tonic::Status::unavailable(e.to_string()))?;
-        let path = tonic::codegen::http::uri::PathAndQuery::from_static("/legnav.v1.Learner/PushTrajectories");
+        let path =
+            tonic::codegen::http::uri::PathAndQuery::from_static("/legnav.v1.Learner/PushTrajectories");
         let request = tonic::Request::new(tokio_stream::iter(vec![bytes]));
         let mut replies = grpc.streaming(request, path, Raw).await?.into_inner();
         match replies.message().await? {

@@ -40,6 +40,13 @@ pub async fn connect_channel(addr: &str, timeout: Duration) -> Result<Channel, T
     }
 }
 
+/// The server side of a listener: with TCP_NODELAY, because Nagle's algorithm holding the
+/// small ack back until the peer's delayed ACK adds about 40 ms to every chunk's round trip
+/// (measured with `legnav bench transport`).
+pub fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::TcpIncoming {
+    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
+}
+
 /// A learner client with the message-size limits both ends agree on.
 pub fn learner_client(channel: Channel) -> LearnerClient<Channel> {
     let max = legnav_proto::MAX_MESSAGE_BYTES;

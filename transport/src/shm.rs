@@ -33,7 +33,9 @@ use legnav_proto::v1 as pb;
 use prost::Message;
 use tokio::runtime::Handle;
 
-use crate::{DataPlane, LearnerEndpoint, OVERSIZE, TransportError, TransportKind, UNDECODABLE, verify_weights};
+use crate::{
+    DataPlane, LearnerEndpoint, OVERSIZE, TransportError, TransportKind, UNDECODABLE, verify_weights,
+};
 
 /// At most this many actors per host share one learner's services (it sizes the segments,
 /// which are sparse: only touched pages cost memory).
@@ -43,15 +45,9 @@ pub const MAX_ACTORS_PER_HOST: usize = 64;
 const INITIAL_CHUNK_BYTES: usize = 1 << 20;
 const INITIAL_WEIGHTS_BYTES: usize = 4 << 20;
 
-type ChunkService = iceoryx2::service::port_factory::request_response::PortFactory<
-    ipc::Service,
-    [u8],
-    (),
-    [u8],
-    (),
->;
-type WeightsService =
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], ()>;
+type ChunkService =
+    iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, [u8], (), [u8], ()>;
+type WeightsService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], ()>;
 
 fn shm_error(what: &str, e: impl std::fmt::Debug) -> TransportError {
     TransportError::Shm(format!("{what}: {e:?}"))
@@ -149,8 +145,9 @@ pub fn encode_reply(reply: &Result<pb::ChunkAck, String>) -> Vec<u8> {
 
 pub fn decode_reply(bytes: &[u8]) -> Result<pb::ChunkAck, TransportError> {
     match bytes.split_first() {
-        Some((&REPLY_ACK, rest)) => pb::ChunkAck::decode(rest)
-            .map_err(|e| TransportError::BadReply(format!("undecodable ack: {e}"))),
+        Some((&REPLY_ACK, rest)) => {
+            pb::ChunkAck::decode(rest).map_err(|e| TransportError::BadReply(format!("undecodable ack: {e}")))
+        }
         Some((&REPLY_ERROR, rest)) => Err(TransportError::Disconnected(String::from_utf8_lossy(rest).into())),
         Some((tag, _)) => Err(TransportError::BadReply(format!("unknown reply tag {tag}"))),
         None => Err(TransportError::BadReply("empty reply".into())),
@@ -185,7 +182,11 @@ pub struct ShmServer {
 impl ShmServer {
     /// Opens the run's services (removing what dead processes left behind) and serves them
     /// on a new thread until [`ShmServer::stop`]. `runtime` runs the endpoint's async ingest.
-    pub fn spawn<E: LearnerEndpoint>(prefix: &str, endpoint: E, runtime: Handle) -> Result<Self, TransportError> {
+    pub fn spawn<E: LearnerEndpoint>(
+        prefix: &str,
+        endpoint: E,
+        runtime: Handle,
+    ) -> Result<Self, TransportError> {
         let stop = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel(1);
         let prefix = prefix.to_string();
@@ -362,8 +363,10 @@ impl ServerPorts {
     }
 
     fn publish(&self, w: &pb::Weights) -> Result<(), TransportError> {
-        let mut sample =
-            self.publisher.loan_slice(w.encoded_len()).map_err(|e| shm_error("loaning a weights sample", e))?;
+        let mut sample = self
+            .publisher
+            .loan_slice(w.encoded_len())
+            .map_err(|e| shm_error("loaning a weights sample", e))?;
         // Encoded in place: the only copy of the blob is the one into shared memory.
         w.encode(&mut sample.payload_mut()).map_err(|e| shm_error("encoding weights", e))?;
         sample.send().map_err(|e| shm_error("sending weights", e))?;
@@ -403,8 +406,10 @@ impl ClientPorts {
             .max_active_requests(1)
             .create()
             .map_err(|e| shm_error("creating the chunk client", e))?;
-        let subscriber =
-            weights.subscriber_builder().create().map_err(|e| shm_error("creating the weights subscriber", e))?;
+        let subscriber = weights
+            .subscriber_builder()
+            .create()
+            .map_err(|e| shm_error("creating the weights subscriber", e))?;
         Ok(Self { node, _chunks: chunks, _weights: weights, client, subscriber })
     }
 }
@@ -426,7 +431,11 @@ impl ShmDataPlane {
 
     /// Sends raw bytes as one request and waits for the reply: what [`DataPlane::push`] does
     /// with an encoded chunk (public so tests can send what no honest actor would).
-    pub fn push_bytes(&mut self, len: usize, fill: impl Fn(&mut [u8])) -> Result<pb::ChunkAck, TransportError> {
+    pub fn push_bytes(
+        &mut self,
+        len: usize,
+        fill: impl Fn(&mut [u8]),
+    ) -> Result<pb::ChunkAck, TransportError> {
         let timeout = self.timeout;
         let ports = self.ports()?;
         let start = Instant::now();

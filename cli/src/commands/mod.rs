@@ -1,5 +1,6 @@
 pub mod bench;
 pub mod bench_train;
+pub mod bench_transport;
 pub mod eval;
 pub mod learner;
 pub mod render;

@@ -174,9 +174,12 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     let shm_server = match opts.transport {
         TransportKind::Shm => {
             let prefix = legnav_transport::shm::service_prefix(&run_id, &opts.run_dir);
-            let server =
-                legnav_transport::shm::ShmServer::spawn(&prefix, learner_service.clone(), rt.handle().clone())
-                    .context("opening the shared-memory data plane (use --transport grpc to go without)")?;
+            let server = legnav_transport::shm::ShmServer::spawn(
+                &prefix,
+                learner_service.clone(),
+                rt.handle().clone(),
+            )
+            .context("opening the shared-memory data plane (use --transport grpc to go without)")?;
             lock(&orchestrator).shm_prefix = Some(prefix);
             Some(server)
         }
@@ -310,7 +313,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                     .max_encoding_message_size(max),
             )
             .add_service(pb::orchestrator_server::OrchestratorServer::new(orchestrator_service))
-            .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), shutdown)
+            .serve_with_incoming_shutdown(legnav_transport::grpc::incoming(listener), shutdown)
             .await
             .context("serving gRPC")?;
         Ok(())
