@@ -129,14 +129,16 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
     let id = reply.actor_id;
     let mut data = data_plane(cfg, &rt, id, &reply)?;
     let mut curriculum = reply.curriculum.unwrap_or_default();
-    let env_seed = reply.run_seed ^ (u64::from(id) + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    let (env_seed, act_seed) = legnav_policy::train::actor_seeds(reply.run_seed, id);
     let mut venv = VecEnv::with_model(model.clone(), n, env_seed, settings_for(&model, &curriculum)?)?;
     venv.reset()?;
     tracing::info!(actor = id, envs = n, transport = data.kind().name(), "actor started");
 
-    let mut rng = Pcg64Mcg::seed_from_u64(env_seed ^ 0xac7);
+    let mut rng = Pcg64Mcg::seed_from_u64(act_seed);
     let mut policy: Option<Policy> = None;
     let mut weights_version = 0u64;
+    // The newest version a learner's ack has named.
+    let mut announced = 0u64;
     let mut cache = TokenCache::default();
     let mut starts = vec![true; n];
     let mut builder = ChunkBuilder::new(layout, 2, n, pb::FloatEncoding::F32);
@@ -153,19 +155,30 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
     // Step buffers, reused: the observations acted on and the next ones (final ones at ends).
     let (mut obs, mut next) = (vec![0.0f32; n * o], vec![0.0f32; n * o]);
     loop {
-        // Newest weights, between chunks.
-        match data.newer_weights(weights_version) {
-            Ok(Some(w)) => {
-                let (_, p) =
-                    legnav_policy::checkpoint::load_policy(&w.policy, &format!("weights v{}", w.version))
-                        .map_err(|e| ActorError::Weights(e.to_string()))?;
-                policy = Some(p);
-                weights_version = w.version;
-                cache.invalidate();
-                tracing::debug!(actor = id, version = w.version, "new weights");
+        // Newest weights, between chunks: at least the version the last ack announced (over
+        // shared memory the publication may trail the ack by a moment).
+        let deadline = Instant::now() + Duration::from_secs(2);
+        loop {
+            match data.newer_weights(weights_version) {
+                Ok(Some(w)) => {
+                    let (_, p) =
+                        legnav_policy::checkpoint::load_policy(&w.policy, &format!("weights v{}", w.version))
+                            .map_err(|e| ActorError::Weights(e.to_string()))?;
+                    policy = Some(p);
+                    weights_version = w.version;
+                    cache.invalidate();
+                    tracing::debug!(actor = id, version = w.version, "new weights");
+                }
+                Ok(None) => {}
+                Err(e) => {
+                    tracing::warn!(error = %e, "weights request failed");
+                    break;
+                }
             }
-            Ok(None) => {}
-            Err(e) => tracing::warn!(error = %e, "weights request failed"),
+            if weights_version >= announced || Instant::now() > deadline {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(1));
         }
         builder.start(venv.observations());
         for _ in 0..cfg.chunk_steps {
@@ -226,6 +239,7 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
                 data.push(&chunk)?
             }
         };
+        announced = announced.max(ack.weights_version);
         if !ack.accepted {
             metrics::counter!("legnav_actor_chunks_rejected_total").increment(1);
             tracing::warn!(actor = id, seq = ack.seq, reason = %ack.reason, "chunk rejected");

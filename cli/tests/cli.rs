@@ -418,7 +418,8 @@ fn bench_train_compares_the_service_with_one_process() {
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["bench"], "train");
     let r = v["results"].as_array().unwrap();
-    assert_eq!((r[0]["mode"].as_str(), r[1]["mode"].as_str()), (Some("single-process"), Some("service")));
+    let modes: Vec<_> = r.iter().map(|x| (x["mode"].as_str().unwrap(), x["transport"].as_str())).collect();
+    assert_eq!(modes, [("single-process", None), ("service", Some("shm")), ("service", Some("grpc"))]);
     assert_eq!(r[0]["envs"], r[1]["envs"]);
     for x in r {
         let (steps, updates) =
@@ -427,5 +428,44 @@ fn bench_train_compares_the_service_with_one_process() {
         // smoke: 0.125 gradient steps per transition, held by the limiter in the service.
         assert!((updates / steps - 0.125).abs() < 0.03, "ratio {} in {x}", updates / steps);
     }
-    assert!(r[1]["overhead"].as_f64().is_some());
+    assert!(r[1]["overhead"].as_f64().is_some() && r[2]["overhead"].as_f64().is_some());
+}
+
+/// `legnav bench transport` measures chunks and weights over both data planes.
+#[test]
+fn bench_transport_times_both_data_planes() {
+    let out = legnav(&[
+        "bench",
+        "transport",
+        "--clients",
+        "1",
+        "--subscribers",
+        "2",
+        "--envs",
+        "8",
+        "--steps",
+        "4",
+        "--weights-bytes",
+        "100000",
+        "--seconds",
+        "0.5",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["bench"], "transport");
+    let r = v["results"].as_array().unwrap();
+    let seen: Vec<_> =
+        r.iter().map(|x| (x["transport"].as_str().unwrap(), x["test"].as_str().unwrap())).collect();
+    assert_eq!(seen, [("shm", "chunks"), ("shm", "weights"), ("grpc", "chunks"), ("grpc", "weights")]);
+    for x in r {
+        let p50 = x["p50_ms"].as_f64().unwrap();
+        assert!(p50 > 0.0 && p50 < 1000.0, "{x}");
+        if x["test"] == "chunks" {
+            assert!(x["chunks_per_s"].as_f64().unwrap() > 1.0, "{x}");
+            assert!(x["chunk_bytes"].as_u64().unwrap() > 8 * 662 * 4, "{x}");
+        } else {
+            assert_eq!(x["subscribers"], 2);
+        }
+    }
 }

@@ -310,3 +310,80 @@ fn supervisor_restarts_a_killed_learner_and_no_child_outlives_it() {
         header.updates
     );
 }
+
+/// Strict lock-step (tolerance 0: the ack waits for the updates a chunk pays for), one actor
+/// with chunks of one step and weights published after every update: the service makes the
+/// single-process loop's updates. After the same env steps the learner's policy equals the
+/// single-process trainer's bit for bit (every loss on the way was the same, or they would
+/// have drifted apart).
+#[test]
+fn lock_step_service_reproduces_the_single_process_learner() {
+    use legnav_policy::acting::ActMode;
+    use legnav_policy::offpolicy::OffPolicy;
+    use legnav_policy::preset::TrainPreset;
+    use legnav_policy::train::{OffPolicyTrainer, actor_seeds};
+    use legnav_sim::batch::BatchEnv;
+    use legnav_sim::{SimConfig, SimModel, VecEnv};
+    use rand::SeedableRng;
+
+    let mut preset = TrainPreset::builtin("smoke").unwrap();
+    preset.learner.learning_starts = 64;
+    preset.service.tolerance_updates = 0.0;
+    preset.service.publish_every_updates = 1;
+    preset.service.chunk_steps = 1;
+    preset.curriculum.enabled = false;
+    let (envs, steps) = (4usize, 48usize);
+    let updates = ((envs * steps - 64) as f64 * preset.learner.updates_per_transition) as u64;
+
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let config = dir.path().join("lockstep.toml");
+    std::fs::write(&config, preset.to_toml()).unwrap();
+    let learner = legnav()
+        .args(["learner", "--config", config.to_str().unwrap(), "--run-dir", run.to_str().unwrap()])
+        .args(["--listen", "127.0.0.1:0", "--transport", "shm"])
+        .spawn()
+        .unwrap();
+    let mut procs = Killed(vec![learner]);
+    let addr = wait_addr(&run);
+    let mut actor = legnav()
+        .args(["actor", "--learner", &addr, "--id", "0", "--envs", &envs.to_string(), "--chunk-steps", "1"])
+        .args(["--max-steps", &(envs * steps).to_string(), "--transport", "shm"])
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while actor.try_wait().unwrap().is_none() {
+        assert!(start.elapsed() < Duration::from_secs(120), "the actor did not finish its steps");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(actor.wait().unwrap().success());
+    let s = status(&addr).unwrap();
+    assert_eq!(u(&s, "env_steps"), (envs * steps) as u64);
+    assert_eq!(u(&s, "learner_updates"), updates, "strict lock-step took other updates: {s}");
+    terminate(&mut procs.0[0]);
+    let (_, service_policy) = legnav_policy::checkpoint::load_policy(
+        &std::fs::read(run.join("policy.safetensors")).unwrap(),
+        "service",
+    )
+    .unwrap();
+
+    // The same run in one process.
+    let sim = SimConfig::profile(&preset.sim.profile).unwrap();
+    let learner = OffPolicy::new(preset.learner.clone(), sim.observation_len(), 2, preset.seed).unwrap();
+    let mut trainer = OffPolicyTrainer::like_service(learner, preset.seed, preset.run.replay_capacity);
+    let model = SimModel::new(sim.clone()).unwrap();
+    let mut settings = model.settings_for(&["random"], preset.sim.max_goal_distance).unwrap();
+    settings.ghost_probability = preset.sim.ghost_probability;
+    let mut venv = VecEnv::with_model(model, envs, actor_seeds(preset.seed, 0).0, settings).unwrap();
+    trainer.begin(&mut venv).unwrap();
+    for _ in 0..steps {
+        trainer.step(&mut venv).unwrap();
+    }
+    assert_eq!(trainer.progress().updates, updates);
+    let obs = venv.observations().to_vec();
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(0);
+    let single = trainer.learner.policy().act(&obs, envs, ActMode::Deterministic, &mut rng);
+    let service = service_policy.act(&obs, envs, ActMode::Deterministic, &mut rng);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&single), bits(&service), "single {single:?} service {service:?}");
+}

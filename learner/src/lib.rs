@@ -7,7 +7,12 @@
 //! transitions inserted after the warm-up, the learner owes `ρ·I − U` updates. It updates
 //! while it owes at least `1 − tolerance`, and a chunk is only accepted while it owes less
 //! than `1 + tolerance`: an actor whose chunk waits for its ack is being slowed down. With
-//! tolerance 0 actors and learner move in lock-step.
+//! tolerance 0 actors and learner move in strict lock-step: the ack of a chunk then also
+//! waits for the updates it pays for, so one actor with chunks of one step and weights
+//! published after every update reproduces the single-process loop update for update.
+//!
+//! Weights are first published when the warm-up ends (actors act uniformly before), then
+//! every K updates.
 
 pub mod limiter;
 pub mod service;
@@ -164,6 +169,11 @@ impl LearnerCore {
             );
         });
         self.state.limiter.inserted(chunk.transitions() as u64);
+        if self.state.weights_version == 0 && self.state.limiter.inserted >= self.state.limiter.warmup {
+            // The warm-up is over: actors switch from uniform actions to the (untrained)
+            // policy at the step where the single-process loop does.
+            self.publish();
+        }
         metrics::counter!("legnav_env_steps_total").increment(chunk.transitions() as u64);
         metrics::gauge!("legnav_replay_size").set(self.state.buffer.len() as f64);
         let mut s = locked(&self.shared);
@@ -264,6 +274,14 @@ impl LearnerCore {
             match command {
                 Some(Command::Chunk(chunk, ack)) => {
                     self.insert(&chunk);
+                    if self.state.limiter.tolerance == 0.0 {
+                        // Strict lock-step: the ack also waits for the updates this chunk
+                        // pays for, so the actor's next chunk is acted with the weights they
+                        // made, as in the single-process loop.
+                        while self.state.limiter.may_update() {
+                            self.update();
+                        }
+                    }
                     let _ = ack.send(());
                 }
                 Some(Command::Shutdown(reply)) => {

@@ -24,13 +24,25 @@ pub struct TrainProgress {
     pub last_losses: Losses,
 }
 
+/// How the service's actor `actor_id` seeds itself for run seed `run_seed`: its `VecEnv` and
+/// its generator of warm-up actions and acting noise.
+pub fn actor_seeds(run_seed: u64, actor_id: u32) -> (u64, u64) {
+    let env_seed = run_seed ^ (u64::from(actor_id) + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    (env_seed, env_seed ^ 0xac7)
+}
+
 /// What the loop carries between steps and across a checkpoint. The environments are not in
 /// it: a resumed run starts fresh episodes (seeded from the run seed and the resume count).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct LoopState {
     pub buffer: ReplayBuffer,
-    /// Warm-up actions, acting noise and mini-batch sampling (Pcg64Mcg).
+    /// Warm-up actions and acting noise, and mini-batch sampling unless `sample_rng` is set
+    /// (Pcg64Mcg).
     pub rng: Pcg64Mcg,
+    /// Mini-batch sampling on a generator of its own, as the service's learner does (its
+    /// actors draw actions on theirs): see [`OffPolicyTrainer::like_service`].
+    #[serde(default)]
+    pub sample_rng: Option<Pcg64Mcg>,
     pub progress: TrainProgress,
     recent_returns: VecDeque<f32>,
     /// Gradient steps earned by collected transitions but not yet taken.
@@ -63,8 +75,20 @@ impl OffPolicyTrainer {
             recent_returns: VecDeque::new(),
             owed_updates: 0.0,
             resumes: 0,
+            sample_rng: None,
         };
         Self::from_parts(learner, state)
+    }
+
+    /// A trainer that draws exactly what the service does with one actor (id 0) for run seed
+    /// `run_seed`: actions from that actor's generator, mini-batches from the learner's. Step
+    /// it on a `VecEnv` seeded with [`actor_seeds`]`(run_seed, 0).0`; with the service in
+    /// strict lock-step, chunks of one step and weights published after every update, both
+    /// make the same updates.
+    pub fn like_service(learner: OffPolicy, run_seed: u64, replay_cap: usize) -> Self {
+        let mut t = Self::new(learner, actor_seeds(run_seed, 0).1, replay_cap);
+        t.state.sample_rng = Some(Pcg64Mcg::seed_from_u64(run_seed));
+        t
     }
 
     fn from_parts(learner: OffPolicy, state: LoopState) -> Self {
@@ -150,9 +174,12 @@ impl OffPolicyTrainer {
         if st.progress.env_steps > cfg.learning_starts {
             st.owed_updates += n as f64 * cfg.updates_per_transition;
             while st.owed_updates >= 1.0 {
-                st.buffer.sample(cfg.batch_size, &mut st.rng, &mut self.batch);
+                let rng = st.sample_rng.as_mut().unwrap_or(&mut st.rng);
+                st.buffer.sample(cfg.batch_size, rng, &mut self.batch);
                 st.progress.last_losses = self.learner.update(&self.batch);
                 st.owed_updates -= 1.0;
+                // The cached tokens of older frames came from the CNN before this update.
+                self.cache.invalidate();
             }
         }
         st.progress.updates = self.learner.updates();

@@ -44,12 +44,13 @@ fn single_process(preset: &TrainPreset, envs: usize, seconds: f64) -> Result<(f6
     let sim = SimConfig::profile(&preset.sim.profile)?;
     let learner = OffPolicy::new(preset.learner.clone(), sim.observation_len(), 2, preset.seed)
         .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
-    let mut trainer = OffPolicyTrainer::new(learner, preset.seed, preset.run.replay_capacity);
+    let mut trainer = OffPolicyTrainer::like_service(learner, preset.seed, preset.run.replay_capacity);
     let model = SimModel::new(sim)?;
     let names: Vec<&str> = preset.sim.scenarios.iter().map(String::as_str).collect();
     let mut settings = model.settings_for(&names, preset.sim.max_goal_distance)?;
     settings.ghost_probability = preset.sim.ghost_probability;
-    let mut venv = VecEnv::with_model(model, envs, preset.seed, settings)?;
+    let env_seed = legnav_policy::train::actor_seeds(preset.seed, 0).0;
+    let mut venv = VecEnv::with_model(model, envs, env_seed, settings)?;
     trainer.begin(&mut venv)?;
     while trainer.progress().env_steps <= preset.learner.learning_starts {
         trainer.step(&mut venv)?;

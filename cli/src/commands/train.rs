@@ -122,7 +122,7 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
             let learner = OffPolicy::new(preset.learner.clone(), sim.observation_len(), 2, preset.seed)
                 .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
             let cap = preset.run.replay_capacity;
-            (preset.clone(), dir, OffPolicyTrainer::new(learner, preset.seed, cap))
+            (preset.clone(), dir, OffPolicyTrainer::like_service(learner, preset.seed, cap))
         }
     };
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
@@ -136,8 +136,11 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
     let names: Vec<&str> = preset.sim.scenarios.iter().map(String::as_str).collect();
     let mut settings = model.settings_for(&names, preset.sim.max_goal_distance)?;
     settings.ghost_probability = preset.sim.ghost_probability;
-    // A resumed run starts fresh episodes on streams of its own.
-    let env_seed = preset.seed.wrapping_add(u64::from(trainer.state.resumes) << 32);
+    // Seeded as the service's first actor; a resumed run starts fresh episodes on streams of
+    // its own.
+    let env_seed = legnav_policy::train::actor_seeds(preset.seed, 0)
+        .0
+        .wrapping_add(u64::from(trainer.state.resumes) << 32);
     let mut venv = VecEnv::with_model(model, preset.sim.envs, env_seed, settings)?;
     trainer.begin(&mut venv)?;
     info!(
