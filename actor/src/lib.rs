@@ -14,12 +14,12 @@ use legnav_proto::v1::orchestrator_client::OrchestratorClient;
 use legnav_sim::batch::BatchEnv;
 use legnav_sim::reward::Outcome;
 use legnav_sim::{EpisodeSettings, SimConfig, SimModel, VecEnv};
-use legnav_transport::grpc::{GrpcDataPlane, connect_channel};
+use legnav_transport::auth::Credentials;
+use legnav_transport::grpc::{AuthChannel, GrpcDataPlane, connect_channel};
 use legnav_transport::shm::ShmDataPlane;
 use legnav_transport::{DataPlane, TransportError, TransportKind};
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
-use tonic::transport::Channel;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ActorError {
@@ -49,7 +49,8 @@ pub struct ActorConfig {
     pub envs: usize,
     pub chunk_steps: usize,
     pub profile: String,
-    pub token: String,
+    /// The run's shared token, presented on every call (`None`: the run has none).
+    pub token: Option<String>,
     /// The data plane for chunks and weights; the control plane is always gRPC.
     pub transport: TransportKind,
     /// Give up when the learner has been unreachable this long.
@@ -69,9 +70,10 @@ fn outcome_to_proto(o: Outcome) -> pb::Outcome {
     }
 }
 
-async fn orchestrator_client(cfg: &ActorConfig) -> Result<OrchestratorClient<Channel>, ActorError> {
+async fn orchestrator_client(cfg: &ActorConfig) -> Result<OrchestratorClient<AuthChannel>, ActorError> {
     let addr = cfg.orchestrator.as_deref().unwrap_or(&cfg.learner);
-    Ok(OrchestratorClient::new(connect_channel(addr, cfg.connect_timeout).await?))
+    let channel = connect_channel(addr, cfg.connect_timeout).await?;
+    Ok(OrchestratorClient::with_interceptor(channel, Credentials::new(cfg.token.as_deref())))
 }
 
 /// The data plane the config asks for, as actor `id`.
@@ -82,9 +84,13 @@ fn data_plane(
     reply: &pb::RegisterReply,
 ) -> Result<Box<dyn DataPlane>, ActorError> {
     Ok(match cfg.transport {
-        TransportKind::Grpc => {
-            Box::new(GrpcDataPlane::connect(rt.handle().clone(), &cfg.learner, id, cfg.connect_timeout)?)
-        }
+        TransportKind::Grpc => Box::new(GrpcDataPlane::connect(
+            rt.handle().clone(),
+            &cfg.learner,
+            id,
+            cfg.token.as_deref(),
+            cfg.connect_timeout,
+        )?),
         TransportKind::Shm => {
             if reply.shm_prefix.is_empty() {
                 return Err(ActorError::NoSharedMemory);
@@ -116,12 +122,12 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
     let (o, n) = (layout.observation_len, cfg.envs);
 
     let mut orchestrator = rt.block_on(orchestrator_client(cfg))?;
-    let register = |c: &mut OrchestratorClient<Channel>, id: Option<u32>| {
+    let register = |c: &mut OrchestratorClient<AuthChannel>, id: Option<u32>| {
         rt.block_on(c.register(pb::RegisterRequest {
             protocol_version: legnav_proto::PROTOCOL_VERSION,
             name: cfg.name.clone(),
             requested_id: id.map_or(-1, i64::from),
-            token: cfg.token.clone(),
+            token: cfg.token.clone().unwrap_or_default(),
         }))
         .map(|r| r.into_inner())
     };

@@ -184,9 +184,10 @@ enum Command {
         /// default) or `grpc`. The control plane is gRPC either way.
         #[arg(long, default_value = "shm")]
         transport: TransportKind,
-        /// Shared secret actors must present.
-        #[arg(long, env = "LEGNAV_TOKEN")]
-        token: Option<String>,
+        /// File holding the run's shared token (else $LEGNAV_TOKEN; never a command-line
+        /// value, which every user can read in the process list).
+        #[arg(long, value_name = "FILE")]
+        token_file: Option<PathBuf>,
         /// The learner's Prometheus `/metrics` (port 0: any free port, written to
         /// RUN_DIR/metrics.addr; `off`: none). With a fixed port P, actor i serves on P + 1 + i.
         #[arg(long, default_value = "127.0.0.1:0")]
@@ -206,8 +207,10 @@ enum Command {
         /// Continue from DIR/checkpoint.
         #[arg(long)]
         resume: bool,
-        #[arg(long, env = "LEGNAV_TOKEN")]
-        token: Option<String>,
+        /// File holding the run's shared token (else $LEGNAV_TOKEN; never a command-line
+        /// value, which every user can read in the process list).
+        #[arg(long, value_name = "FILE")]
+        token_file: Option<PathBuf>,
         /// `shm`: serve chunks and weights over iceoryx2 for actors on this host as well as
         /// over gRPC; `grpc`: gRPC only.
         #[arg(long, default_value = "shm")]
@@ -238,8 +241,10 @@ enum Command {
         chunk_steps: usize,
         #[arg(long, default_value = "paper")]
         profile: String,
-        #[arg(long, env = "LEGNAV_TOKEN", default_value = "")]
-        token: String,
+        /// File holding the run's shared token (else $LEGNAV_TOKEN; never a command-line
+        /// value, which every user can read in the process list).
+        #[arg(long, value_name = "FILE")]
+        token_file: Option<PathBuf>,
         /// Data plane: `grpc` (any host) or `shm` (iceoryx2, on the learner's host).
         #[arg(long, default_value = "grpc")]
         transport: TransportKind,
@@ -270,6 +275,9 @@ enum Command {
         addr: String,
         #[arg(long)]
         json: bool,
+        /// File holding the run's token (else $LEGNAV_TOKEN).
+        #[arg(long, value_name = "FILE")]
+        token_file: Option<PathBuf>,
     },
     /// Networks.
     Model {
@@ -554,7 +562,7 @@ fn run(cli: Cli) -> Result<()> {
             actors,
             envs_per_actor,
             transport,
-            token,
+            token_file,
             metrics_addr,
         } => {
             if single_process {
@@ -609,7 +617,7 @@ fn run(cli: Cli) -> Result<()> {
                 preset: p,
                 run_dir,
                 resume,
-                token,
+                token: legnav_transport::auth::load_token(token_file.as_deref())?,
                 metrics_addr,
                 transport,
             })
@@ -620,7 +628,7 @@ fn run(cli: Cli) -> Result<()> {
             run_dir,
             listen,
             resume,
-            token,
+            token_file,
             transport,
             metrics_addr,
             supervisor_pid,
@@ -639,7 +647,7 @@ fn run(cli: Cli) -> Result<()> {
                 run_dir,
                 listen,
                 resume,
-                token,
+                token: legnav_transport::auth::load_token(token_file.as_deref())?,
                 metrics_addr,
                 supervisor_pid,
                 transport,
@@ -653,7 +661,7 @@ fn run(cli: Cli) -> Result<()> {
             envs,
             chunk_steps,
             profile,
-            token,
+            token_file,
             transport,
             max_steps,
             connect_timeout,
@@ -685,7 +693,7 @@ fn run(cli: Cli) -> Result<()> {
                 envs,
                 chunk_steps,
                 profile,
-                token,
+                token: legnav_transport::auth::load_token(token_file.as_deref())?,
                 transport,
                 connect_timeout: std::time::Duration::from_secs(connect_timeout),
                 max_env_steps: max_steps,
@@ -709,7 +717,10 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", out.display());
             Ok(())
         }
-        Command::Status { addr, json } => service::status(&addr, json),
+        Command::Status { addr, json, token_file } => {
+            let token = legnav_transport::auth::load_token(token_file.as_deref())?;
+            service::status(&addr, json, token.as_deref())
+        }
         Command::Model { what: ModelCommand::Summary { model, algo, config, json } } => {
             let s = learner::summary(model, algo, &config.load()?)?;
             if json {

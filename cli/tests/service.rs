@@ -199,6 +199,35 @@ fn bad_messages_are_rejected_and_counted() {
         assert_eq!(s.transitions_inserted, 1);
         let hb = orch.send_heartbeat(pb::Heartbeat { actor_id: 4242, ..Default::default() }).await;
         assert_eq!(hb.unwrap_err().code(), tonic::Code::PermissionDenied);
+        // A stream of nothing but bad chunks is closed after MAX_STRIKES; others are untouched.
+        let (tx, rx) = tokio::sync::mpsc::channel(16);
+        let mut acks = client
+            .push_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+            .unwrap()
+            .into_inner();
+        let bad = pb::TrajectoryChunk { protocol_version: 7, ..good.clone() };
+        let mut replies = 0;
+        let ended = loop {
+            // Once the server has closed the stream the send may fail; the status still comes.
+            let _ = tx.send(bad.clone()).await;
+            match acks.message().await {
+                Ok(Some(_)) => replies += 1,
+                Ok(None) => break None,
+                Err(status) => break Some(status),
+            }
+        };
+        let status = ended.expect("the stream ended without an error");
+        assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+        assert_eq!(replies, legnav_learner::service::MAX_STRIKES, "acks before the cut");
+        let (tx, rx) = tokio::sync::mpsc::channel(2);
+        let mut acks = client
+            .push_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+            .unwrap()
+            .into_inner();
+        tx.send(pb::TrajectoryChunk { seq: 1, ..good.clone() }).await.unwrap();
+        assert!(acks.message().await.unwrap().unwrap().accepted, "a fresh stream is served");
     });
 }
 
@@ -386,4 +415,73 @@ fn lock_step_service_reproduces_the_single_process_learner() {
     let service = service_policy.act(&obs, envs, ActMode::Deterministic, &mut rng);
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert_eq!(bits(&single), bits(&service), "single {single:?} service {service:?}");
+}
+
+/// With a run token: every call must present it. An actor with the right token trains, one
+/// with a wrong token is refused and counted, `legnav status` needs it too, and the token
+/// never appears in the logs.
+#[test]
+fn the_run_token_guards_every_call_and_is_never_logged() {
+    let token = "tok-3f9a1c77e2";
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let token_file = dir.path().join("token");
+    std::fs::write(&token_file, format!("{token}\n")).unwrap();
+    let log = dir.path().join("learner.log");
+    let learner = Command::new(env!("CARGO_BIN_EXE_legnav"))
+        .args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
+        .env("LEGNAV_TOKEN", token)
+        .env("RUST_LOG", "debug")
+        .stdout(std::fs::File::create(&log).unwrap())
+        .stderr(std::fs::File::create(dir.path().join("learner.err")).unwrap())
+        .spawn()
+        .unwrap();
+    let mut procs = Killed(vec![learner]);
+    let addr = wait_addr(&run);
+    // Wrong token: refused at once, the actor exits with the reason.
+    let wrong = Command::new(env!("CARGO_BIN_EXE_legnav"))
+        .args(["actor", "--learner", &addr, "--envs", "2", "--connect-timeout", "5"])
+        .env("LEGNAV_TOKEN", "not-the-token")
+        .output()
+        .unwrap();
+    assert!(!wrong.status.success());
+    let err = String::from_utf8_lossy(&wrong.stderr);
+    assert!(err.contains("token"), "{err}");
+    // No token at all for `legnav status`: refused; from the file: served.
+    let out = Command::new(env!("CARGO_BIN_EXE_legnav"))
+        .args(["status", "--addr", &addr, "--json"])
+        .env_remove("LEGNAV_TOKEN")
+        .output()
+        .unwrap();
+    assert!(!out.status.success(), "status without the token was served");
+    let status_with_token = || {
+        let out = Command::new(env!("CARGO_BIN_EXE_legnav"))
+            .args(["status", "--addr", &addr, "--json", "--token-file", token_file.to_str().unwrap()])
+            .env_remove("LEGNAV_TOKEN")
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice::<Value>(&out.stdout).unwrap()
+    };
+    let right = legnav()
+        .args(["actor", "--learner", &addr, "--envs", "4", "--token-file", token_file.to_str().unwrap()])
+        .env_remove("LEGNAV_TOKEN")
+        .spawn()
+        .unwrap();
+    procs.0.push(right);
+    let start = Instant::now();
+    let s = loop {
+        let s = status_with_token();
+        if u(&s, "env_steps") > 0 {
+            break s;
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "the actor with the token never trained: {s}");
+        std::thread::sleep(Duration::from_millis(250));
+    };
+    assert!(u(&s["rejected_by_reason"], "auth") >= 2, "refusals not counted: {s}");
+    terminate(&mut procs.0[0]);
+    for f in ["learner.log", "learner.err"] {
+        let text = std::fs::read_to_string(dir.path().join(f)).unwrap();
+        assert!(!text.contains(token), "{f} shows the token");
+    }
 }

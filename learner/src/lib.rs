@@ -308,7 +308,7 @@ impl LearnerCore {
 
 /// Every reason the learner rejects a message for (the `reason` label of
 /// `legnav_rejected_messages_total`).
-pub const REJECTION_REASONS: [&str; 10] = [
+pub const REJECTION_REASONS: [&str; 11] = [
     "version",
     "shape",
     "non_finite",
@@ -319,6 +319,7 @@ pub const REJECTION_REASONS: [&str; 10] = [
     "stale",
     "unknown_actor",
     "auth",
+    "disconnected",
 ];
 
 /// Describes the learner's metrics and sets its rejection counters to zero, so that a healthy

@@ -190,6 +190,9 @@ impl LearnerEndpoint for LearnerService {
     }
 }
 
+/// Consecutive rejected chunks after which a gRPC trajectory stream is closed.
+pub const MAX_STRIKES: u32 = 8;
+
 type AckStream = Pin<Box<dyn Stream<Item = Result<pb::ChunkAck, Status>> + Send>>;
 
 #[tonic::async_trait]
@@ -204,9 +207,36 @@ impl Learner for LearnerService {
         let (tx, rx) = tokio::sync::mpsc::channel(4);
         let this = self.clone();
         tokio::spawn(async move {
+            let mut strikes = 0u32;
             while let Some(message) = inbound.next().await {
                 let reply = match message {
-                    Ok(chunk) => this.clone().ingest_chunk(chunk).await,
+                    Ok(chunk) => match this.clone().ingest_chunk(chunk).await {
+                        Ok(ack) if !ack.accepted => {
+                            strikes += 1;
+                            if strikes >= MAX_STRIKES {
+                                // A client that only sends what it must not is cut off; the
+                                // others' streams are untouched.
+                                locked(&this.shared).reject("disconnected");
+                                tracing::warn!(
+                                    strikes,
+                                    "closing a trajectory stream that sent only bad chunks"
+                                );
+                                let _ = tx.send(Ok(ack)).await;
+                                let _ = tx
+                                    .send(Err(Status::resource_exhausted(format!(
+                                        "{strikes} rejected chunks in a row: disconnected"
+                                    ))))
+                                    .await;
+                                break;
+                            }
+                            Ok(ack)
+                        }
+                        Ok(ack) => {
+                            strikes = 0;
+                            Ok(ack)
+                        }
+                        Err(status) => Err(status),
+                    },
                     Err(status) => {
                         // Undecodable or oversize messages end the stream; the actor reconnects.
                         this.refuse(UNDECODABLE, status.message());

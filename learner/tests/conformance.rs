@@ -3,6 +3,8 @@
 //! answers. A stand-in learner thread inserts chunks by counting their transitions, so what is
 //! tested is the transport and the service's handling, not the networks.
 
+#![allow(clippy::unwrap_used)]
+
 use std::sync::Mutex;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
@@ -87,9 +89,9 @@ fn client(
     actor: u32,
 ) -> Box<dyn DataPlane> {
     match kind {
-        TransportKind::Grpc => {
-            Box::new(GrpcDataPlane::connect(rt.clone(), grpc_addr, actor, Duration::from_secs(10)).unwrap())
-        }
+        TransportKind::Grpc => Box::new(
+            GrpcDataPlane::connect(rt.clone(), grpc_addr, actor, None, Duration::from_secs(10)).unwrap(),
+        ),
         TransportKind::Shm => Box::new(ShmDataPlane::open(prefix, actor, Duration::from_secs(10)).unwrap()),
     }
 }

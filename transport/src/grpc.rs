@@ -9,7 +9,11 @@ use legnav_proto::v1::learner_client::LearnerClient;
 use tokio::runtime::Handle;
 use tonic::transport::{Channel, Endpoint};
 
+use crate::auth::Credentials;
 use crate::{DataPlane, TransportError, TransportKind, verify_weights};
+
+/// A client channel that presents the run's token on every call.
+pub type AuthChannel = tonic::service::interceptor::InterceptedService<Channel, Credentials>;
 
 /// Connects to `addr` (`http://host:port`), retrying with backoff (0.1 s doubling to 2 s)
 /// until `timeout` has passed.
@@ -47,10 +51,12 @@ pub fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::
     tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
 }
 
-/// A learner client with the message-size limits both ends agree on.
-pub fn learner_client(channel: Channel) -> LearnerClient<Channel> {
+/// A learner client with the message-size limits both ends agree on and the run's token.
+pub fn learner_client(channel: Channel, token: Option<&str>) -> LearnerClient<AuthChannel> {
     let max = legnav_proto::MAX_MESSAGE_BYTES;
-    LearnerClient::new(channel).max_decoding_message_size(max).max_encoding_message_size(max)
+    LearnerClient::with_interceptor(channel, Credentials::new(token))
+        .max_decoding_message_size(max)
+        .max_encoding_message_size(max)
 }
 
 pub struct GrpcDataPlane {
@@ -58,16 +64,19 @@ pub struct GrpcDataPlane {
     addr: String,
     connect_timeout: Duration,
     actor_id: u32,
-    client: LearnerClient<Channel>,
+    token: Option<String>,
+    client: LearnerClient<AuthChannel>,
     stream: Option<(tokio::sync::mpsc::Sender<pb::TrajectoryChunk>, tonic::Streaming<pb::ChunkAck>)>,
 }
 
 impl GrpcDataPlane {
-    /// Connects to the learner at `addr`. Must not be called from inside `runtime`.
+    /// Connects to the learner at `addr`, presenting `token` on every call. Must not be
+    /// called from inside `runtime`.
     pub fn connect(
         runtime: Handle,
         addr: &str,
         actor_id: u32,
+        token: Option<&str>,
         connect_timeout: Duration,
     ) -> Result<Self, TransportError> {
         let channel = runtime.block_on(connect_channel(addr, connect_timeout))?;
@@ -76,7 +85,8 @@ impl GrpcDataPlane {
             addr: addr.to_string(),
             connect_timeout,
             actor_id,
-            client: learner_client(channel),
+            token: token.map(str::to_string),
+            client: learner_client(channel, token),
             stream: None,
         })
     }
@@ -139,7 +149,7 @@ impl DataPlane for GrpcDataPlane {
     fn reconnect(&mut self) -> Result<(), TransportError> {
         self.stream = None;
         let channel = self.runtime.block_on(connect_channel(&self.addr, self.connect_timeout))?;
-        self.client = learner_client(channel);
+        self.client = learner_client(channel, self.token.as_deref());
         Ok(())
     }
 

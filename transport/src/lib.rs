@@ -14,6 +14,7 @@
 //! The control plane (registration, heartbeats, episode reports, status) is always gRPC.
 //! This crate knows messages and transports, nothing of learning or simulation.
 
+pub mod auth;
 pub mod grpc;
 pub mod shm;
 

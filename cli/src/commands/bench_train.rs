@@ -105,7 +105,7 @@ fn service(
             std::thread::sleep(Duration::from_millis(100));
         };
         let warm = loop {
-            if let Ok(s) = super::service::fetch_status(&addr)
+            if let Ok(s) = super::service::fetch_status(&addr, None)
                 && s.transitions_inserted > preset.learner.learning_starts as u64
                 && s.actors.iter().filter(|a| a.alive).count() == actors
             {
@@ -118,7 +118,7 @@ fn service(
         };
         let t0 = Instant::now();
         std::thread::sleep(Duration::from_secs_f64(seconds));
-        let s = super::service::fetch_status(&addr)?;
+        let s = super::service::fetch_status(&addr, None)?;
         let dt = t0.elapsed().as_secs_f64();
         Ok((
             (s.transitions_inserted - warm.transitions_inserted) as f64 / dt,

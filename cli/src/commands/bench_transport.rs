@@ -113,7 +113,7 @@ fn connect(
 ) -> Result<Box<dyn DataPlane>> {
     let timeout = Duration::from_secs(10);
     Ok(match kind {
-        TransportKind::Grpc => Box::new(GrpcDataPlane::connect(rt, grpc_addr, actor, timeout)?),
+        TransportKind::Grpc => Box::new(GrpcDataPlane::connect(rt, grpc_addr, actor, None, timeout)?),
         TransportKind::Shm => Box::new(ShmDataPlane::open(prefix, actor, timeout)?),
     })
 }

@@ -18,6 +18,9 @@ use legnav_sim::SimConfig;
 use legnav_transport::TransportKind;
 use tracing::info;
 
+/// HTTP/2 streams one connection may have open at once (an actor needs two or three).
+const MAX_STREAMS_PER_CONNECTION: u32 = 16;
+
 /// File in the run directory holding the learner's bound address.
 pub const ADDR_FILE: &str = "learner.addr";
 
@@ -304,15 +307,26 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                 }
             }
         };
+        let refused = {
+            let shared = shared.clone();
+            Arc::new(move || lock(&shared).reject("auth")) as Arc<dyn Fn() + Send + Sync>
+        };
+        let auth = legnav_transport::auth::require(opts.token.as_deref(), refused);
         tonic::transport::Server::builder()
             .http2_keepalive_interval(Some(Duration::from_secs(10)))
             .http2_keepalive_timeout(Some(Duration::from_secs(20)))
-            .add_service(
+            // A misbehaving client cannot open streams without bound.
+            .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
+            .add_service(tonic::service::interceptor::InterceptedService::new(
                 pb::learner_server::LearnerServer::new(learner_service)
                     .max_decoding_message_size(max)
                     .max_encoding_message_size(max),
-            )
-            .add_service(pb::orchestrator_server::OrchestratorServer::new(orchestrator_service))
+                auth.clone(),
+            ))
+            .add_service(tonic::service::interceptor::InterceptedService::new(
+                pb::orchestrator_server::OrchestratorServer::new(orchestrator_service),
+                auth,
+            ))
             .serve_with_incoming_shutdown(legnav_transport::grpc::incoming(listener), shutdown)
             .await
             .context("serving gRPC")?;
@@ -328,18 +342,24 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
 }
 
 /// The run status from the orchestrator at `addr`.
-pub fn fetch_status(addr: &str) -> Result<pb::RunStatus> {
+pub fn fetch_status(addr: &str, token: Option<&str>) -> Result<pb::RunStatus> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     rt.block_on(async {
-        let mut c = pb::orchestrator_client::OrchestratorClient::connect(addr.to_string())
+        let channel = tonic::transport::Endpoint::from_shared(addr.to_string())
+            .with_context(|| format!("{addr} is not an address"))?
+            .connect()
             .await
             .with_context(|| format!("connecting to {addr}"))?;
+        let mut c = pb::orchestrator_client::OrchestratorClient::with_interceptor(
+            channel,
+            legnav_transport::auth::Credentials::new(token),
+        );
         anyhow::Ok(c.get_status(pb::StatusRequest {}).await?.into_inner())
     })
 }
 
-pub fn status(addr: &str, json: bool) -> Result<()> {
-    let s = fetch_status(addr)?;
+pub fn status(addr: &str, json: bool, token: Option<&str>) -> Result<()> {
+    let s = fetch_status(addr, token)?;
     if json {
         println!("{}", serde_json::to_string(&status_json(&s))?);
         return Ok(());
