@@ -256,7 +256,18 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
             actor_id: id,
             episodes: std::mem::take(&mut episodes),
         };
-        let state = rt.block_on(orchestrator.report_episodes(report))?.into_inner();
+        let state = match rt.block_on(orchestrator.report_episodes(report.clone())) {
+            Ok(s) => s.into_inner(),
+            Err(e) if e.code() == tonic::Code::Unauthenticated => return Err(e.into()),
+            Err(e) => {
+                // An orchestrator of its own may be rescheduled: find it again, rejoin under
+                // the same id, and hand in the episodes once more.
+                tracing::warn!(actor = id, error = %e, "lost the orchestrator; reconnecting");
+                orchestrator = rt.block_on(orchestrator_client(cfg))?;
+                register(&mut orchestrator, Some(id))?;
+                rt.block_on(orchestrator.report_episodes(report))?.into_inner()
+            }
+        };
         let hb = pb::Heartbeat {
             actor_id: id,
             env_steps,

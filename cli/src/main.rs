@@ -215,6 +215,10 @@ enum Command {
         /// over gRPC; `grpc`: gRPC only.
         #[arg(long, default_value = "shm")]
         transport: TransportKind,
+        /// The orchestrator's address when it runs as a process of its own
+        /// (`legnav orchestrator`); without it the orchestrator is embedded.
+        #[arg(long, value_name = "URL")]
+        orchestrator: Option<String>,
         /// Prometheus `/metrics` (port 0: any free port, written to DIR/metrics.addr; `off`).
         #[arg(long, default_value = "127.0.0.1:0")]
         metrics_addr: String,
@@ -222,6 +226,28 @@ enum Command {
         /// longer the parent.
         #[arg(long, hide = true)]
         supervisor_pid: Option<u32>,
+    },
+    /// The orchestrator role on its own (clusters): curriculum, actor registry, run status,
+    /// `/metrics` and the dashboard; the learner's counters are polled from it.
+    Orchestrator {
+        #[arg(long, conflicts_with = "config")]
+        preset: Option<String>,
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+        /// Where its state (the curriculum), its address and the TensorBoard scalars go.
+        #[arg(long, value_name = "DIR")]
+        run_dir: PathBuf,
+        #[arg(long, default_value = "127.0.0.1:50052")]
+        listen: String,
+        /// The learner's gRPC address, e.g. http://learner:50051.
+        #[arg(long, value_name = "URL")]
+        learner: String,
+        /// File holding the run's shared token (else $LEGNAV_TOKEN).
+        #[arg(long, value_name = "FILE")]
+        token_file: Option<PathBuf>,
+        /// Prometheus `/metrics` and the dashboard (port 0: any free port; `off`).
+        #[arg(long, default_value = "127.0.0.1:0")]
+        metrics_addr: String,
     },
     /// The actor role: steps B environments and streams trajectories to the learner.
     Actor {
@@ -630,6 +656,7 @@ fn run(cli: Cli) -> Result<()> {
             resume,
             token_file,
             transport,
+            orchestrator,
             metrics_addr,
             supervisor_pid,
         } => {
@@ -651,6 +678,21 @@ fn run(cli: Cli) -> Result<()> {
                 metrics_addr,
                 supervisor_pid,
                 transport,
+                orchestrator,
+            })
+        }
+        Command::Orchestrator { preset, config, run_dir, listen, learner, token_file, metrics_addr } => {
+            let preset = match (&preset, &config) {
+                (None, None) if run_dir.join("config.toml").exists() => service::run_preset(&run_dir)?,
+                _ => service::load_preset(preset.as_deref(), config.as_deref())?,
+            };
+            service::run_orchestrator(service::OrchestratorOptions {
+                preset,
+                run_dir,
+                listen,
+                learner,
+                token: legnav_transport::auth::load_token(token_file.as_deref())?,
+                metrics_addr: legnav::telemetry::parse_addr(&metrics_addr)?,
             })
         }
         Command::Actor {

@@ -485,3 +485,56 @@ fn the_run_token_guards_every_call_and_is_never_logged() {
         assert!(!text.contains(token), "{f} shows the token");
     }
 }
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// The orchestrator as a process of its own (`legnav orchestrator`, as on a cluster):
+/// learner, orchestrator and an actor; the status the orchestrator serves shows the learner's
+/// counters and the actor; restarted, the orchestrator restores its curriculum from its state
+/// file and the actor rejoins it by itself while the learner trains on.
+#[test]
+fn a_separate_orchestrator_runs_the_curriculum_and_survives_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let (lrun, orun) = (dir.path().join("learner"), dir.path().join("orchestrator"));
+    let (l, o) = (format!("127.0.0.1:{}", free_port()), format!("127.0.0.1:{}", free_port()));
+    let (lurl, ourl) = (format!("http://{l}"), format!("http://{o}"));
+    let learner = legnav()
+        .args(["learner", "--preset", "smoke", "--run-dir", lrun.to_str().unwrap(), "--listen", &l])
+        .args(["--orchestrator", &ourl, "--transport", "grpc"])
+        .spawn()
+        .unwrap();
+    let orchestrator_cmd = || {
+        legnav()
+            .args(["orchestrator", "--preset", "smoke", "--run-dir", orun.to_str().unwrap()])
+            .args(["--listen", &o, "--learner", &lurl])
+            .spawn()
+            .unwrap()
+    };
+    let mut procs = Killed(vec![learner, orchestrator_cmd()]);
+    let actor = legnav()
+        .args(["actor", "--learner", &lurl, "--orchestrator", &ourl, "--envs", "4", "--transport", "grpc"])
+        .spawn()
+        .unwrap();
+    procs.0.push(actor);
+    let s = wait_status(&ourl, 90, "training through a separate orchestrator", |s| {
+        u(s, "learner_updates") > 0
+            && u(&s["actors"][0], "weights_version") >= 1
+            && u(&s["recent_outcomes"], "episodes") > 0
+    });
+    assert_eq!(s["rejected_messages"], 0, "{s}");
+    let (version, steps) = (u(&s["curriculum"], "version"), u(&s, "env_steps"));
+    terminate(&mut procs.0[1]);
+    let saved: Value =
+        serde_json::from_str(&std::fs::read_to_string(orun.join("orchestrator-state.json")).unwrap())
+            .unwrap();
+    let saved_version = saved["version"].as_u64().unwrap();
+    assert!(saved_version >= version, "saved {saved} after seeing version {version}");
+    std::thread::sleep(Duration::from_millis(500));
+    procs.0[1] = orchestrator_cmd();
+    let s = wait_status(&ourl, 60, "the actor back with the restarted orchestrator", |s| {
+        u(s, "env_steps") > steps && s["actors"][0]["alive"].as_bool() == Some(true)
+    });
+    assert!(u(&s["curriculum"], "version") >= saved_version, "curriculum went back: {s}");
+}

@@ -59,6 +59,32 @@ pub struct Shared {
     pub grad_steps_per_s: f64,
     pub last_losses: legnav_policy::offpolicy::Losses,
     pub stopped: bool,
+    /// Mini-batch size (for samples per insert).
+    pub batch_size: usize,
+    /// The iceoryx2 service prefix when the learner serves shared memory.
+    pub shm_prefix: Option<String>,
+}
+
+impl Shared {
+    /// The counters as the `GetStats` reply carries them.
+    pub fn stats(&self) -> pb::LearnerStats {
+        let l = &self.last_losses;
+        pb::LearnerStats {
+            updates: self.limiter.updates,
+            inserted: self.limiter.inserted,
+            replay_size: self.replay_size,
+            weights_version: self.weights_version,
+            grad_steps_per_s: self.grad_steps_per_s,
+            samples_per_insert: self.limiter.samples_per_insert(self.batch_size),
+            rejected_by_reason: self.rejected.clone().into_iter().collect(),
+            critic_loss: l.critic,
+            actor_loss: l.actor,
+            alpha_loss: l.alpha_loss,
+            alpha: l.alpha,
+            entropy: l.entropy,
+            shm_prefix: self.shm_prefix.clone().unwrap_or_default(),
+        }
+    }
 }
 
 impl Shared {

@@ -65,6 +65,7 @@ impl StandIn {
             expect,
             max_policy_lag: u64::MAX,
             is_registered: Arc::new(move |id| r.lock().unwrap_or_else(|p| p.into_inner()).contains(&id)),
+            registration_grace: Duration::ZERO,
             token: None,
             stopped: Arc::new(tokio::sync::Notify::new()),
         };
@@ -97,6 +98,10 @@ pub struct LearnerService {
     pub expect: Expect,
     pub max_policy_lag: u64,
     pub is_registered: Arc<dyn Fn(u32) -> bool + Send + Sync>,
+    /// How long a chunk from an actor not (yet) known waits for the registry to learn of it:
+    /// zero with the orchestrator in this process, a moment when the registry is a copy
+    /// refreshed from an orchestrator elsewhere.
+    pub registration_grace: Duration,
     pub token: Option<String>,
     /// Notified once the learner has written its final checkpoint on a shutdown request.
     pub stopped: Arc<tokio::sync::Notify>,
@@ -120,6 +125,10 @@ impl LearnerService {
                 return Ok(rejected(seq, e.to_string(), version));
             }
         };
+        let deadline = tokio::time::Instant::now() + self.registration_grace;
+        while !(self.is_registered)(decoded.actor_id) && tokio::time::Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
         if !(self.is_registered)(decoded.actor_id) {
             locked(&self.shared).reject("unknown_actor");
             tracing::warn!(actor = decoded.actor_id, "rejected a chunk from an unregistered actor");
@@ -262,6 +271,13 @@ impl Learner for LearnerService {
             Some(w) if w.version > have => Ok(Response::new((**w).clone())),
             _ => Ok(Response::new(pb::Weights { version: s.weights_version, ..Default::default() })),
         }
+    }
+
+    async fn get_stats(
+        &self,
+        _request: Request<pb::LearnerStatsRequest>,
+    ) -> Result<Response<pb::LearnerStats>, Status> {
+        Ok(Response::new(locked(&self.shared).stats()))
     }
 
     async fn shutdown(

@@ -50,6 +50,22 @@ pub struct LearnerSnapshot {
     pub rejected_by_reason: BTreeMap<String, u64>,
 }
 
+impl LearnerSnapshot {
+    /// The snapshot a learner's `GetStats` reply describes.
+    pub fn from_stats(s: &pb::LearnerStats) -> Self {
+        Self {
+            updates: s.updates,
+            inserted: s.inserted,
+            replay_size: s.replay_size,
+            weights_version: s.weights_version,
+            grad_steps_per_s: s.grad_steps_per_s,
+            samples_per_insert: s.samples_per_insert,
+            rejected: s.rejected_by_reason.values().sum(),
+            rejected_by_reason: s.rejected_by_reason.clone().into_iter().collect(),
+        }
+    }
+}
+
 struct ActorEntry {
     name: String,
     last_seen: Instant,

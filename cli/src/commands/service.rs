@@ -35,6 +35,8 @@ pub struct LearnerOptions {
     pub supervisor_pid: Option<u32>,
     /// `Shm`: also serve the data plane over iceoryx2 for actors on this host.
     pub transport: TransportKind,
+    /// `http://host:port` of an orchestrator in another process (`None`: embedded).
+    pub orchestrator: Option<String>,
 }
 
 /// Directory of the run's TensorBoard event files (`tensorboard --logdir RUN_DIR/tensorboard`).
@@ -90,27 +92,40 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     let sim = SimConfig::profile(&preset.sim.profile)?;
     std::fs::write(opts.run_dir.join("config.toml"), preset.to_toml())?;
     std::fs::write(opts.run_dir.join("sim.toml"), sim.to_toml_string())?;
-    let run_id = opts.run_dir.file_name().map_or_else(|| "run".into(), |n| n.to_string_lossy().into_owned());
-    let orchestrator = Arc::new(Mutex::new(Orchestrator::new(
-        run_id.clone(),
-        preset.seed,
-        opts.token.clone(),
-        Curriculum::new(curriculum_config(&preset)),
-    )));
+    let run_id = run_id_of(&opts.run_dir);
+    // The orchestrator lives in this process unless one elsewhere is named.
+    let embedded = opts.orchestrator.is_none().then(|| {
+        Arc::new(Mutex::new(Orchestrator::new(
+            run_id.clone(),
+            preset.seed,
+            opts.token.clone(),
+            Curriculum::new(curriculum_config(&preset)),
+        )))
+    });
     let _ = std::fs::remove_file(opts.run_dir.join(METRICS_ADDR_FILE));
     let dashboard = crate::dashboard::DashboardState::new();
     if let Some(addr) = opts.metrics_addr {
-        let bound = crate::telemetry::serve(addr, Some(crate::dashboard::router(dashboard.clone())))?;
+        // The dashboard shows the run, so it goes with the orchestrator.
+        let extra = embedded.is_some().then(|| crate::dashboard::router(dashboard.clone()));
+        let bound = crate::telemetry::serve(addr, extra)?;
         legnav_learner::describe_metrics();
-        legnav_orchestrator::describe_metrics();
+        if embedded.is_some() {
+            legnav_orchestrator::describe_metrics();
+        }
         legnav_policy::checkpoint::write_atomically(
             &opts.run_dir.join(METRICS_ADDR_FILE),
             bound.to_string().as_bytes(),
         )?;
     }
     let shared = Arc::new(Mutex::new(Shared::default()));
-    let o = orchestrator.clone();
-    let run_state: Arc<dyn Fn() -> String + Send + Sync> = Arc::new(move || lock(&o).curriculum_json());
+    let run_state: Arc<dyn Fn() -> String + Send + Sync> = match &embedded {
+        Some(o) => {
+            let o = o.clone();
+            Arc::new(move || lock(&o).curriculum_json())
+        }
+        // A separate orchestrator keeps its own state file.
+        None => Arc::new(String::new),
+    };
     let settings = LearnerSettings {
         run_dir: opts.run_dir.clone(),
         profile: preset.sim.profile.clone(),
@@ -126,8 +141,8 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     let core = if opts.resume && has_checkpoint {
         let (core, saved) = LearnerCore::resume(settings, shared.clone(), run_state)
             .with_context(|| format!("resuming the learner from {}", opts.run_dir.display()))?;
-        if let Ok(c) = serde_json::from_str::<Curriculum>(&saved) {
-            lock(&orchestrator).curriculum = c;
+        if let (Some(o), Ok(c)) = (&embedded, serde_json::from_str::<Curriculum>(&saved)) {
+            lock(o).curriculum = c;
         }
         core
     } else {
@@ -139,7 +154,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         LearnerCore::new(learner, settings, shared.clone(), run_state)
     };
     let layout = core.learner.config().replay_layout(sim.observation_len());
-    let batch = core.learner.config().batch_size;
+    lock(&shared).batch_size = core.learner.config().batch_size;
     let expect = Expect {
         layout: Layout {
             observation_len: layout.observation_len(),
@@ -149,8 +164,8 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         action_len: 2,
         max_transitions: 1 << 16,
     };
-    if opts.metrics_addr.is_some() {
-        let (w, o) = (shared.clone(), orchestrator.clone());
+    if let (Some(o), Some(_)) = (&embedded, opts.metrics_addr) {
+        let (w, o) = (shared.clone(), o.clone());
         let sources = crate::dashboard::ViewerSources {
             weights: Arc::new(move || lock(&w).weights.as_ref().map(|w| (w.version, w.policy.to_vec()))),
             curriculum: Arc::new(move || {
@@ -163,14 +178,26 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     let (commands, learner_thread) = legnav_learner::spawn(core)?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let stopped = Arc::new(tokio::sync::Notify::new());
-    let o = orchestrator.clone();
-    let registered: Arc<dyn Fn(u32) -> bool + Send + Sync> = Arc::new(move |id| lock(&o).is_registered(id));
+    let (registered, registration_grace): (Arc<dyn Fn(u32) -> bool + Send + Sync>, Duration) = match &embedded
+    {
+        Some(o) => {
+            let o = o.clone();
+            (Arc::new(move |id| lock(&o).is_registered(id)), Duration::ZERO)
+        }
+        None => {
+            let addr = opts.orchestrator.clone().unwrap_or_default();
+            let copy = Arc::new(Mutex::new(std::collections::BTreeSet::new()));
+            rt.spawn(refresh_registry(addr, opts.token.clone(), copy.clone()));
+            (Arc::new(move |id| lock(&copy).contains(&id)), Duration::from_secs(3))
+        }
+    };
     let learner_service = LearnerService {
         shared: shared.clone(),
         commands: commands.clone(),
         expect,
         max_policy_lag: preset.service.max_policy_lag,
         is_registered: registered,
+        registration_grace,
         token: opts.token.clone(),
         stopped: stopped.clone(),
     };
@@ -183,26 +210,16 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                 rt.handle().clone(),
             )
             .context("opening the shared-memory data plane (use --transport grpc to go without)")?;
-            lock(&orchestrator).shm_prefix = Some(prefix);
+            if let Some(o) = &embedded {
+                lock(o).shm_prefix = Some(prefix.clone());
+            }
+            lock(&shared).shm_prefix = Some(prefix);
             Some(server)
         }
         TransportKind::Grpc => None,
     };
     let s = shared.clone();
-    let snapshot: Arc<dyn Fn() -> LearnerSnapshot + Send + Sync> = Arc::new(move || {
-        let s = lock(&s);
-        LearnerSnapshot {
-            updates: s.limiter.updates,
-            inserted: s.limiter.inserted,
-            replay_size: s.replay_size,
-            weights_version: s.weights_version,
-            grad_steps_per_s: s.grad_steps_per_s,
-            samples_per_insert: s.limiter.samples_per_insert(batch),
-            rejected: s.rejected.values().sum(),
-            rejected_by_reason: s.rejected.clone(),
-        }
-    });
-    let orchestrator_service = OrchestratorService { state: orchestrator.clone(), learner: snapshot.clone() };
+    let stats: StatsSource = Arc::new(move || lock(&s).stats());
     let run_dir = opts.run_dir.clone();
     let budget = preset.service.total_env_steps;
     let supervisor = opts.supervisor_pid;
@@ -213,86 +230,24 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
             .with_context(|| format!("binding the learner to {}", opts.listen))?;
         let addr = listener.local_addr()?;
         legnav_policy::checkpoint::write_atomically(&run_dir.join(ADDR_FILE), addr.to_string().as_bytes())?;
-        info!(%addr, run_dir = %run_dir.display(), "learner and orchestrator listening");
+        info!(%addr, run_dir = %run_dir.display(), embedded_orchestrator = embedded.is_some(), "learner listening");
         let max = legnav_proto::MAX_MESSAGE_BYTES;
         let shutdown = {
             let stopped = stopped.clone();
             let commands = stop_commands;
-            let orchestrator = orchestrator.clone();
-            let snapshot = snapshot.clone();
-            let tb_shared = shared.clone();
-            let dashboard = dashboard.clone();
-            let started = Instant::now();
-            let mut tb = crate::telemetry::open_tensorboard(&run_dir);
+            let ticks = Ticks {
+                orchestrator: embedded.clone(),
+                stats: stats.clone(),
+                dashboard: dashboard.clone(),
+                run_dir: run_dir.clone(),
+                budget,
+                supervisor,
+                state_file: None,
+            };
             async move {
-                let mut last = (Instant::now(), 0u64);
-                // Every second: the metrics gauges and the step budget; every fifth: a log line.
-                let mut tick = tokio::time::interval(Duration::from_secs(1));
-                let mut ticks = 0u64;
-                let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
-                let reason = loop {
-                    tokio::select! {
-                        _ = stopped.notified() => break None,
-                        _ = tokio::signal::ctrl_c() => break Some("interrupt"),
-                        Some(()) = async { match term.as_mut() { Some(t) => t.recv().await, None => std::future::pending().await } } => break Some("terminate"),
-                        _ = tick.tick() => {
-                            let l = snapshot();
-                            let losses = lock(&tb_shared).last_losses;
-                            let status = {
-                                let o = lock(&orchestrator);
-                                o.export_metrics();
-                                o.status(&l)
-                            };
-                            record_history(&dashboard, &status, &l, &losses, started);
-                            ticks += 1;
-                            if budget > 0 && l.inserted >= budget {
-                                break Some("budget spent");
-                            }
-                            if supervisor.is_some_and(|p| std::os::unix::process::parent_id() != p) {
-                                break Some("the supervisor is gone");
-                            }
-                            if !ticks.is_multiple_of(5) {
-                                continue;
-                            }
-                            let c = status.curriculum.clone().unwrap_or_default();
-                            let r = status.recent_outcomes.unwrap_or_default();
-                            let rate = (l.inserted - last.1) as f64 / last.0.elapsed().as_secs_f64();
-                            last = (Instant::now(), l.inserted);
-                            info!(
-                                env_steps = l.inserted,
-                                env_steps_per_s = format!("{rate:.0}"),
-                                updates = l.updates,
-                                grad_steps_per_s = format!("{:.2}", l.grad_steps_per_s),
-                                success = format!("{:.3}", r.goal),
-                                episodes = r.episodes,
-                                level = c.level,
-                                goal_distance = c.max_goal_distance,
-                                weights_version = l.weights_version,
-                                actors = status.actors.iter().filter(|a| a.alive).count(),
-                                "progress"
-                            );
-                            let scalars = [
-                                ("episode/return_mean", r.mean_return),
-                                ("episode/success_rate", r.goal),
-                                ("episode/outcome/obstacle", r.obstacle),
-                                ("episode/outcome/wall", r.wall),
-                                ("episode/outcome/active_collision", r.active_collision),
-                                ("episode/outcome/passive_collision", r.passive_collision),
-                                ("episode/outcome/timeout", r.timeout),
-                                ("curriculum/level", f64::from(c.level)),
-                                ("curriculum/rolling_success", c.rolling_success),
-                                ("curriculum/goal_distance_max_m", f64::from(c.max_goal_distance)),
-                                ("loss/critic", f64::from(losses.critic)),
-                                ("loss/actor", f64::from(losses.actor)),
-                                ("loss/alpha", f64::from(losses.alpha_loss)),
-                                ("train/alpha", f64::from(losses.alpha)),
-                                ("train/entropy", f64::from(losses.entropy)),
-                                ("throughput/env_steps_per_s", rate),
-                                ("throughput/grad_steps_per_s", l.grad_steps_per_s),
-                            ];
-                            crate::telemetry::write_scalars(&mut tb, l.inserted, &scalars);
-                        }
-                    }
+                let reason = tokio::select! {
+                    _ = stopped.notified() => None,
+                    reason = run_ticks(ticks) => Some(reason),
                 };
                 if let Some(reason) = reason {
                     info!(reason, "stopping: writing the final checkpoint");
@@ -307,26 +262,23 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                 }
             }
         };
-        let refused = {
-            let shared = shared.clone();
-            Arc::new(move || lock(&shared).reject("auth")) as Arc<dyn Fn() + Send + Sync>
-        };
-        let auth = legnav_transport::auth::require(opts.token.as_deref(), refused);
-        tonic::transport::Server::builder()
-            .http2_keepalive_interval(Some(Duration::from_secs(10)))
-            .http2_keepalive_timeout(Some(Duration::from_secs(20)))
-            // A misbehaving client cannot open streams without bound.
-            .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
-            .add_service(tonic::service::interceptor::InterceptedService::new(
-                pb::learner_server::LearnerServer::new(learner_service)
-                    .max_decoding_message_size(max)
-                    .max_encoding_message_size(max),
-                auth.clone(),
-            ))
-            .add_service(tonic::service::interceptor::InterceptedService::new(
-                pb::orchestrator_server::OrchestratorServer::new(orchestrator_service),
+        let auth = server_auth(opts.token.as_deref(), &shared);
+        let mut router = grpc_server().add_service(tonic::service::interceptor::InterceptedService::new(
+            pb::learner_server::LearnerServer::new(learner_service)
+                .max_decoding_message_size(max)
+                .max_encoding_message_size(max),
+            auth.clone(),
+        ));
+        if let Some(o) = &embedded {
+            let learner: Arc<dyn Fn() -> LearnerSnapshot + Send + Sync> =
+                Arc::new(move || LearnerSnapshot::from_stats(&stats()));
+            let service = OrchestratorService { state: o.clone(), learner };
+            router = router.add_service(tonic::service::interceptor::InterceptedService::new(
+                pb::orchestrator_server::OrchestratorServer::new(service),
                 auth,
-            ))
+            ));
+        }
+        router
             .serve_with_incoming_shutdown(legnav_transport::grpc::incoming(listener), shutdown)
             .await
             .context("serving gRPC")?;
@@ -339,6 +291,344 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     let _ = learner_thread.join();
     let _ = std::fs::remove_file(opts.run_dir.join(ADDR_FILE));
     result
+}
+
+/// The run's id: its directory's name.
+fn run_id_of(run_dir: &Path) -> String {
+    run_dir.file_name().map_or_else(|| "run".into(), |n| n.to_string_lossy().into_owned())
+}
+
+type StatsSource = Arc<dyn Fn() -> pb::LearnerStats + Send + Sync>;
+
+/// The gRPC server both roles run: keepalive, and a bound on the streams of one connection.
+fn grpc_server() -> tonic::transport::Server {
+    tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(Duration::from_secs(10)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+        .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
+}
+
+/// The token check of a server whose refusals count in `shared`.
+fn server_auth(token: Option<&str>, shared: &Arc<Mutex<Shared>>) -> legnav_transport::auth::RequireToken {
+    let shared = shared.clone();
+    legnav_transport::auth::require(token, Arc::new(move || lock(&shared).reject("auth")))
+}
+
+/// Keeps `copy` equal to the registry of the orchestrator at `addr` (every 0.5 s; a failed
+/// poll keeps the last copy, so a restarting orchestrator does not stop training).
+async fn refresh_registry(
+    addr: String,
+    token: Option<String>,
+    copy: Arc<Mutex<std::collections::BTreeSet<u32>>>,
+) {
+    let mut client = None;
+    loop {
+        if client.is_none() {
+            client =
+                legnav_transport::grpc::connect_channel(&addr, Duration::from_secs(1)).await.ok().map(|c| {
+                    pb::orchestrator_client::OrchestratorClient::with_interceptor(
+                        c,
+                        legnav_transport::auth::Credentials::new(token.as_deref()),
+                    )
+                });
+        }
+        if let Some(c) = client.as_mut() {
+            match c.get_status(pb::StatusRequest {}).await {
+                Ok(s) => *lock(&copy) = s.into_inner().actors.iter().map(|a| a.actor_id).collect(),
+                Err(e) => {
+                    tracing::debug!(error = %e, "the orchestrator did not answer; keeping the registry");
+                    client = None;
+                }
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
+}
+
+/// What the once-a-second loop of a run needs.
+struct Ticks {
+    /// The orchestrator, when this process holds it: then the loop also exports its gauges,
+    /// appends to the dashboard's history and writes TensorBoard scalars every 5 s.
+    orchestrator: Option<Arc<Mutex<Orchestrator>>>,
+    stats: StatsSource,
+    dashboard: Arc<crate::dashboard::DashboardState>,
+    run_dir: PathBuf,
+    /// Env-step budget (0: none).
+    budget: u64,
+    supervisor: Option<u32>,
+    /// Where a separate orchestrator saves its state every 5 s.
+    state_file: Option<PathBuf>,
+}
+
+/// Runs until a signal, the budget or the supervisor's departure; says which.
+async fn run_ticks(t: Ticks) -> &'static str {
+    let started = Instant::now();
+    let mut tb = t.orchestrator.as_ref().map(|_| crate::telemetry::open_tensorboard(&t.run_dir));
+    let mut last = (Instant::now(), 0u64);
+    let mut tick = tokio::time::interval(Duration::from_secs(1));
+    let mut ticks = 0u64;
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+    loop {
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => return "interrupt",
+            Some(()) = async { match term.as_mut() { Some(t) => t.recv().await, None => std::future::pending().await } } => return "terminate",
+            _ = tick.tick() => {}
+        }
+        let stats = (t.stats)();
+        ticks += 1;
+        if t.budget > 0 && stats.inserted >= t.budget {
+            return "budget spent";
+        }
+        if t.supervisor.is_some_and(|p| std::os::unix::process::parent_id() != p) {
+            return "the supervisor is gone";
+        }
+        let Some(orchestrator) = &t.orchestrator else { continue };
+        let l = LearnerSnapshot::from_stats(&stats);
+        let losses = legnav_policy::offpolicy::Losses {
+            critic: stats.critic_loss,
+            actor: stats.actor_loss,
+            alpha_loss: stats.alpha_loss,
+            alpha: stats.alpha,
+            entropy: stats.entropy,
+        };
+        let status = {
+            let o = lock(orchestrator);
+            o.export_metrics();
+            o.status(&l)
+        };
+        record_history(&t.dashboard, &status, &l, &losses, started);
+        if !ticks.is_multiple_of(5) {
+            continue;
+        }
+        if let Some(path) = &t.state_file {
+            let state = lock(orchestrator).curriculum_json();
+            if let Err(e) = legnav_policy::checkpoint::write_atomically(path, state.as_bytes()) {
+                tracing::error!(error = %e, path = %path.display(), "could not save the orchestrator state");
+            }
+        }
+        let c = status.curriculum.clone().unwrap_or_default();
+        let r = status.recent_outcomes.unwrap_or_default();
+        let rate = (l.inserted.saturating_sub(last.1)) as f64 / last.0.elapsed().as_secs_f64();
+        last = (Instant::now(), l.inserted);
+        info!(
+            env_steps = l.inserted,
+            env_steps_per_s = format!("{rate:.0}"),
+            updates = l.updates,
+            grad_steps_per_s = format!("{:.2}", l.grad_steps_per_s),
+            success = format!("{:.3}", r.goal),
+            episodes = r.episodes,
+            level = c.level,
+            goal_distance = c.max_goal_distance,
+            weights_version = l.weights_version,
+            actors = status.actors.iter().filter(|a| a.alive).count(),
+            "progress"
+        );
+        let scalars = [
+            ("episode/return_mean", r.mean_return),
+            ("episode/success_rate", r.goal),
+            ("episode/outcome/obstacle", r.obstacle),
+            ("episode/outcome/wall", r.wall),
+            ("episode/outcome/active_collision", r.active_collision),
+            ("episode/outcome/passive_collision", r.passive_collision),
+            ("episode/outcome/timeout", r.timeout),
+            ("curriculum/level", f64::from(c.level)),
+            ("curriculum/rolling_success", c.rolling_success),
+            ("curriculum/goal_distance_max_m", f64::from(c.max_goal_distance)),
+            ("loss/critic", f64::from(losses.critic)),
+            ("loss/actor", f64::from(losses.actor)),
+            ("loss/alpha", f64::from(losses.alpha_loss)),
+            ("train/alpha", f64::from(losses.alpha)),
+            ("train/entropy", f64::from(losses.entropy)),
+            ("throughput/env_steps_per_s", rate),
+            ("throughput/grad_steps_per_s", l.grad_steps_per_s),
+        ];
+        if let Some(tb) = tb.as_mut() {
+            crate::telemetry::write_scalars(tb, l.inserted, &scalars);
+        }
+    }
+}
+
+/// File in a separate orchestrator's run directory holding its state (the curriculum).
+pub const ORCHESTRATOR_STATE_FILE: &str = "orchestrator-state.json";
+
+/// File in a separate orchestrator's run directory holding its bound address.
+pub const ORCHESTRATOR_ADDR_FILE: &str = "orchestrator.addr";
+
+pub struct OrchestratorOptions {
+    pub preset: TrainPreset,
+    pub run_dir: PathBuf,
+    pub listen: String,
+    /// `http://host:port` of the learner.
+    pub learner: String,
+    pub token: Option<String>,
+    pub metrics_addr: Option<std::net::SocketAddr>,
+}
+
+/// The orchestrator as a process of its own (clusters): the curriculum, the actor registry,
+/// the run status, `/metrics` with the dashboard, and TensorBoard scalars, with the learner's
+/// counters polled from its `GetStats` once a second. Its state is saved every 5 s and on
+/// SIGTERM / Ctrl-C and restored on start, so a rescheduled orchestrator keeps the curriculum.
+/// When the preset's env-step budget is spent it asks the learner to stop (final checkpoint).
+pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
+    let preset = opts.preset;
+    std::fs::create_dir_all(&opts.run_dir).with_context(|| format!("creating {}", opts.run_dir.display()))?;
+    std::fs::write(opts.run_dir.join("config.toml"), preset.to_toml())?;
+    let sim = SimConfig::profile(&preset.sim.profile)?;
+    let mut orchestrator = Orchestrator::new(
+        run_id_of(&opts.run_dir),
+        preset.seed,
+        opts.token.clone(),
+        Curriculum::new(curriculum_config(&preset)),
+    );
+    let state_file = opts.run_dir.join(ORCHESTRATOR_STATE_FILE);
+    if let Ok(text) = std::fs::read_to_string(&state_file) {
+        let c: Curriculum = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not an orchestrator state file", state_file.display()))?;
+        info!(version = c.version, "curriculum restored");
+        orchestrator.curriculum = c;
+    }
+    let orchestrator = Arc::new(Mutex::new(orchestrator));
+    let shared = Arc::new(Mutex::new(Shared::default()));
+    let dashboard = crate::dashboard::DashboardState::new();
+    let latest: Arc<Mutex<pb::LearnerStats>> = Arc::default();
+    let weights: Arc<Mutex<Option<(u64, Vec<u8>)>>> = Arc::default();
+    if let Some(addr) = opts.metrics_addr {
+        let bound = crate::telemetry::serve(addr, Some(crate::dashboard::router(dashboard.clone())))?;
+        legnav_orchestrator::describe_metrics();
+        legnav_policy::checkpoint::write_atomically(
+            &opts.run_dir.join(METRICS_ADDR_FILE),
+            bound.to_string().as_bytes(),
+        )?;
+        let (w, o) = (weights.clone(), orchestrator.clone());
+        let sources = crate::dashboard::ViewerSources {
+            weights: Arc::new(move || lock(&w).clone()),
+            curriculum: Arc::new(move || {
+                let o = lock(&o);
+                (o.curriculum.unlocked(), o.curriculum.goal_distance as f32)
+            }),
+        };
+        crate::dashboard::spawn_viewer(dashboard.clone(), sim, sources)?;
+    }
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    rt.spawn(poll_learner(
+        opts.learner.clone(),
+        opts.token.clone(),
+        latest.clone(),
+        weights.clone(),
+        orchestrator.clone(),
+    ));
+    let l = latest.clone();
+    let stats: StatsSource = Arc::new(move || lock(&l).clone());
+    let run_dir = opts.run_dir.clone();
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(&opts.listen)
+            .await
+            .with_context(|| format!("binding the orchestrator to {}", opts.listen))?;
+        let addr = listener.local_addr()?;
+        legnav_policy::checkpoint::write_atomically(
+            &run_dir.join(ORCHESTRATOR_ADDR_FILE),
+            addr.to_string().as_bytes(),
+        )?;
+        info!(%addr, learner = %opts.learner, "orchestrator listening");
+        let ticks = Ticks {
+            orchestrator: Some(orchestrator.clone()),
+            stats: stats.clone(),
+            dashboard,
+            run_dir: run_dir.clone(),
+            budget: preset.service.total_env_steps,
+            supervisor: None,
+            state_file: Some(state_file.clone()),
+        };
+        let (learner_addr, token, o) = (opts.learner.clone(), opts.token.clone(), orchestrator.clone());
+        let shutdown = async move {
+            let reason = run_ticks(ticks).await;
+            info!(reason, "orchestrator stopping");
+            if let Err(e) = legnav_policy::checkpoint::write_atomically(
+                &state_file,
+                lock(&o).curriculum_json().as_bytes(),
+            ) {
+                tracing::error!(error = %e, "could not save the orchestrator state");
+            }
+            if reason == "budget spent" {
+                stop_learner(&learner_addr, token.as_deref()).await;
+            }
+        };
+        let learner: Arc<dyn Fn() -> LearnerSnapshot + Send + Sync> =
+            Arc::new(move || LearnerSnapshot::from_stats(&stats()));
+        let service = OrchestratorService { state: orchestrator, learner };
+        grpc_server()
+            .add_service(tonic::service::interceptor::InterceptedService::new(
+                pb::orchestrator_server::OrchestratorServer::new(service),
+                server_auth(opts.token.as_deref(), &shared),
+            ))
+            .serve_with_incoming_shutdown(legnav_transport::grpc::incoming(listener), shutdown)
+            .await
+            .context("serving gRPC")?;
+        anyhow::Ok(())
+    })?;
+    let _ = std::fs::remove_file(opts.run_dir.join(ORCHESTRATOR_ADDR_FILE));
+    Ok(())
+}
+
+/// Once a second: the learner's counters (and its shared-memory prefix, for registering
+/// actors); every 5 s the newest weights for the dashboard's viewer.
+async fn poll_learner(
+    addr: String,
+    token: Option<String>,
+    latest: Arc<Mutex<pb::LearnerStats>>,
+    weights: Arc<Mutex<Option<(u64, Vec<u8>)>>>,
+    orchestrator: Arc<Mutex<Orchestrator>>,
+) {
+    let mut client = None;
+    let mut polls = 0u64;
+    loop {
+        if client.is_none() {
+            client = legnav_transport::grpc::connect_channel(&addr, Duration::from_secs(1))
+                .await
+                .ok()
+                .map(|c| legnav_transport::grpc::learner_client(c, token.as_deref()));
+        }
+        if let Some(c) = client.as_mut() {
+            match c.get_stats(pb::LearnerStatsRequest {}).await {
+                Ok(s) => {
+                    let s = s.into_inner();
+                    lock(&orchestrator).shm_prefix = (!s.shm_prefix.is_empty()).then(|| s.shm_prefix.clone());
+                    *lock(&latest) = s;
+                }
+                Err(e) => {
+                    tracing::debug!(error = %e, "the learner did not answer");
+                    client = None;
+                }
+            }
+            let have = lock(&weights).as_ref().map_or(0, |w| w.0);
+            if polls.is_multiple_of(5)
+                && let Some(c) = client.as_mut()
+                && let Ok(w) =
+                    c.get_weights(pb::WeightsRequest { actor_id: u32::MAX, have_version: have }).await
+            {
+                let w = w.into_inner();
+                if !w.policy.is_empty() {
+                    *lock(&weights) = Some((w.version, w.policy.to_vec()));
+                }
+            }
+        }
+        polls += 1;
+        tokio::time::sleep(Duration::from_secs(1)).await;
+    }
+}
+
+/// Asks the learner to write its final checkpoint and stop.
+async fn stop_learner(addr: &str, token: Option<&str>) {
+    let Ok(channel) = legnav_transport::grpc::connect_channel(addr, Duration::from_secs(5)).await else {
+        tracing::warn!(addr, "the learner is gone; nothing to stop");
+        return;
+    };
+    let mut c = legnav_transport::grpc::learner_client(channel, token);
+    let request = pb::ShutdownRequest { token: token.unwrap_or_default().to_string() };
+    match c.shutdown(request).await {
+        Ok(r) => info!(checkpoint = r.into_inner().checkpoint_written, "the learner stopped"),
+        Err(e) => tracing::warn!(error = %e, "the learner did not stop"),
+    }
 }
 
 /// The run status from the orchestrator at `addr`.
