@@ -300,6 +300,9 @@ fn run_id_of(run_dir: &Path) -> String {
 
 type StatsSource = Arc<dyn Fn() -> pb::LearnerStats + Send + Sync>;
 
+/// The newest weights (version, policy file) a separate orchestrator has fetched.
+type NewestWeights = Arc<Mutex<Option<(u64, Vec<u8>)>>>;
+
 /// The gRPC server both roles run: keepalive, and a bound on the streams of one connection.
 fn grpc_server() -> tonic::transport::Server {
     tonic::transport::Server::builder()
@@ -491,7 +494,7 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
     let shared = Arc::new(Mutex::new(Shared::default()));
     let dashboard = crate::dashboard::DashboardState::new();
     let latest: Arc<Mutex<pb::LearnerStats>> = Arc::default();
-    let weights: Arc<Mutex<Option<(u64, Vec<u8>)>>> = Arc::default();
+    let weights: NewestWeights = Arc::default();
     if let Some(addr) = opts.metrics_addr {
         let bound = crate::telemetry::serve(addr, Some(crate::dashboard::router(dashboard.clone())))?;
         legnav_orchestrator::describe_metrics();
@@ -576,7 +579,7 @@ async fn poll_learner(
     addr: String,
     token: Option<String>,
     latest: Arc<Mutex<pb::LearnerStats>>,
-    weights: Arc<Mutex<Option<(u64, Vec<u8>)>>>,
+    weights: NewestWeights,
     orchestrator: Arc<Mutex<Orchestrator>>,
 ) {
     let mut client = None;
