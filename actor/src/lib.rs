@@ -108,6 +108,14 @@ fn settings_for(model: &SimModel, c: &pb::CurriculumState) -> Result<EpisodeSett
     Ok(s)
 }
 
+static READY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Whether this process's actor is registered and has had a chunk acknowledged (its
+/// readiness probe).
+pub fn is_ready() -> bool {
+    READY.load(std::sync::atomic::Ordering::Relaxed)
+}
+
 /// Runs until `max_env_steps` or until the learner is gone for longer than the timeout.
 pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
@@ -246,6 +254,7 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
             }
         };
         announced = announced.max(ack.weights_version);
+        READY.store(true, std::sync::atomic::Ordering::Relaxed);
         if !ack.accepted {
             metrics::counter!("legnav_actor_chunks_rejected_total").increment(1);
             tracing::warn!(actor = id, seq = ack.seq, reason = %ack.reason, "chunk rejected");

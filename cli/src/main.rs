@@ -714,7 +714,7 @@ fn run(cli: Cli) -> Result<()> {
                 anyhow::bail!("--envs and --chunk-steps must be at least 1");
             }
             if let Some(addr) = legnav::telemetry::parse_addr(&metrics_addr)? {
-                legnav::telemetry::serve(addr, None)?;
+                legnav::telemetry::serve(addr, None, std::sync::Arc::new(legnav_actor::is_ready))?;
             }
             if let Some(pid) = supervisor_pid {
                 // An actor holds nothing the run needs (the learner has it all), so it simply

@@ -39,9 +39,14 @@ pub fn parse_addr(text: &str) -> Result<Option<SocketAddr>> {
     text.parse().map(Some).with_context(|| format!("--metrics-addr {text:?}: expected IP:PORT or `off`"))
 }
 
+/// Whether the process can do its work (Kubernetes' readiness probe): `/readyz` answers 200
+/// when it returns true, 503 before.
+pub type Readiness = std::sync::Arc<dyn Fn() -> bool + Send + Sync>;
+
 /// Installs the recorder and serves `GET /metrics` on `addr`, with the routes of `extra`
-/// (the learner's dashboard) beside it; returns the bound address.
-pub fn serve(addr: SocketAddr, extra: Option<axum::Router>) -> Result<SocketAddr> {
+/// (the learner's dashboard) beside it, plus `/healthz` (200 while the process serves at all:
+/// the liveness probe) and `/readyz` (from `ready`); returns the bound address.
+pub fn serve(addr: SocketAddr, extra: Option<axum::Router>, ready: Readiness) -> Result<SocketAddr> {
     let handle = handle()?.clone();
     let listener =
         std::net::TcpListener::bind(addr).with_context(|| format!("binding /metrics to {addr}"))?;
@@ -57,16 +62,31 @@ pub fn serve(addr: SocketAddr, extra: Option<axum::Router>) -> Result<SocketAddr
                 Ok(l) => l,
                 Err(e) => return tracing::error!(error = %e, "metrics endpoint: listener"),
             };
-            let app = axum::Router::new().route(
-                "/metrics",
-                axum::routing::get(move || {
-                    let h = handle.clone();
-                    async move {
-                        h.run_upkeep();
-                        ([(axum::http::header::CONTENT_TYPE, "text/plain; version=0.0.4")], h.render())
-                    }
-                }),
-            );
+            let app = axum::Router::new()
+                .route(
+                    "/metrics",
+                    axum::routing::get(move || {
+                        let h = handle.clone();
+                        async move {
+                            h.run_upkeep();
+                            ([(axum::http::header::CONTENT_TYPE, "text/plain; version=0.0.4")], h.render())
+                        }
+                    }),
+                )
+                .route("/healthz", axum::routing::get(|| async { "ok\n" }))
+                .route(
+                    "/readyz",
+                    axum::routing::get(move || {
+                        let ready = ready();
+                        async move {
+                            if ready {
+                                (axum::http::StatusCode::OK, "ready\n")
+                            } else {
+                                (axum::http::StatusCode::SERVICE_UNAVAILABLE, "starting\n")
+                            }
+                        }
+                    }),
+                );
             let app = match extra {
                 Some(routes) => app.merge(routes),
                 None => app,

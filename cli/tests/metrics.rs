@@ -64,6 +64,12 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
         assert!(start.elapsed() < Duration::from_secs(120), "metrics never showed training:\n{text}");
         std::thread::sleep(Duration::from_millis(500));
     };
+    // The probes Kubernetes uses: alive and ready, learner and (once it trained) actor.
+    let actor_metrics = format!("127.0.0.1:{actor_port}");
+    for addr in [&metrics, &actor_metrics] {
+        assert_eq!(get(addr, "/healthz").as_deref(), Some("ok\n"), "{addr}");
+        assert_eq!(get(addr, "/readyz").as_deref(), Some("ready\n"), "{addr}");
+    }
     for family in [
         "legnav_curriculum_level ",
         "legnav_curriculum_rolling_success ",
@@ -283,4 +289,23 @@ fn which(name: &str) -> Result<std::path::PathBuf, ()> {
     std::env::var_os("PATH")
         .and_then(|paths| std::env::split_paths(&paths).map(|p| p.join(name)).find(|p| p.is_file()))
         .ok_or(())
+}
+
+/// An actor that cannot reach its learner is alive but not ready.
+#[test]
+fn an_actor_without_its_learner_is_alive_but_not_ready() {
+    let port = free_port();
+    let actor = legnav()
+        .args(["actor", "--learner", &format!("http://127.0.0.1:{}", free_port()), "--envs", "1"])
+        .args(["--connect-timeout", "30", "--metrics-addr", &format!("127.0.0.1:{port}")])
+        .spawn()
+        .unwrap();
+    let _procs = Killed(vec![actor]);
+    let addr = format!("127.0.0.1:{port}");
+    let start = Instant::now();
+    while get(&addr, "/healthz").is_none() {
+        assert!(start.elapsed() < Duration::from_secs(20), "no /healthz");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert_eq!(get(&addr, "/readyz"), None, "ready without a learner");
 }

@@ -107,7 +107,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     if let Some(addr) = opts.metrics_addr {
         // The dashboard shows the run, so it goes with the orchestrator.
         let extra = embedded.is_some().then(|| crate::dashboard::router(dashboard.clone()));
-        let bound = crate::telemetry::serve(addr, extra)?;
+        let bound = crate::telemetry::serve(addr, extra, serving())?;
         legnav_learner::describe_metrics();
         if embedded.is_some() {
             legnav_orchestrator::describe_metrics();
@@ -230,6 +230,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
             .with_context(|| format!("binding the learner to {}", opts.listen))?;
         let addr = listener.local_addr()?;
         legnav_policy::checkpoint::write_atomically(&run_dir.join(ADDR_FILE), addr.to_string().as_bytes())?;
+        SERVING.store(true, std::sync::atomic::Ordering::Relaxed);
         info!(%addr, run_dir = %run_dir.display(), embedded_orchestrator = embedded.is_some(), "learner listening");
         let max = legnav_proto::MAX_MESSAGE_BYTES;
         let shutdown = {
@@ -291,6 +292,13 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     let _ = learner_thread.join();
     let _ = std::fs::remove_file(opts.run_dir.join(ADDR_FILE));
     result
+}
+
+/// Set once this process's gRPC server listens: the learner's and orchestrator's readiness.
+static SERVING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+fn serving() -> crate::telemetry::Readiness {
+    Arc::new(|| SERVING.load(std::sync::atomic::Ordering::Relaxed))
 }
 
 /// The run's id: its directory's name.
@@ -496,7 +504,7 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
     let latest: Arc<Mutex<pb::LearnerStats>> = Arc::default();
     let weights: NewestWeights = Arc::default();
     if let Some(addr) = opts.metrics_addr {
-        let bound = crate::telemetry::serve(addr, Some(crate::dashboard::router(dashboard.clone())))?;
+        let bound = crate::telemetry::serve(addr, Some(crate::dashboard::router(dashboard.clone())), serving())?;
         legnav_orchestrator::describe_metrics();
         legnav_policy::checkpoint::write_atomically(
             &opts.run_dir.join(METRICS_ADDR_FILE),
@@ -532,6 +540,7 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
             &run_dir.join(ORCHESTRATOR_ADDR_FILE),
             addr.to_string().as_bytes(),
         )?;
+        SERVING.store(true, std::sync::atomic::Ordering::Relaxed);
         info!(%addr, learner = %opts.learner, "orchestrator listening");
         let ticks = Ticks {
             orchestrator: Some(orchestrator.clone()),
@@ -884,7 +893,7 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
     let _ = std::fs::remove_file(o.run_dir.join(SUPERVISOR_METRICS_ADDR_FILE));
     if let Some(mut a) = o.metrics_addr {
         a.set_port(0);
-        let bound = crate::telemetry::serve(a, None)?;
+        let bound = crate::telemetry::serve(a, None, Arc::new(|| true))?;
         legnav_policy::checkpoint::write_atomically(
             &o.run_dir.join(SUPERVISOR_METRICS_ADDR_FILE),
             bound.to_string().as_bytes(),
