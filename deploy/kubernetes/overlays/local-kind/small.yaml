@@ -1,0 +1,64 @@
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: legnav-actor
+spec:
+  template:
+    spec:
+      containers:
+        - name: actor
+          imagePullPolicy: IfNotPresent
+          args:
+            - actor
+            - --learner=http://legnav-learner:50051
+            - --orchestrator=http://legnav-orchestrator:50052
+            - --envs=4
+            - --chunk-steps=16
+            - --profile=paper
+            - --transport=grpc
+            - --connect-timeout=600
+            - --metrics-addr=0.0.0.0:9300
+            - --token-file=/etc/legnav-token/token
+          resources:
+            requests:
+              cpu: 500m
+              memory: 256Mi
+            limits:
+              cpu: "1"
+              memory: 1Gi
+---
+apiVersion: apps/v1
+kind: StatefulSet
+metadata:
+  name: legnav-learner
+spec:
+  template:
+    spec:
+      containers:
+        - name: learner
+          imagePullPolicy: IfNotPresent
+          resources:
+            requests:
+              cpu: "1"
+              memory: 1Gi
+            limits:
+              memory: 4Gi
+  volumeClaimTemplates:
+    - metadata:
+        name: run
+      spec:
+        accessModes: ["ReadWriteOnce"]
+        resources:
+          requests:
+            storage: 2Gi
+---
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: legnav-orchestrator
+spec:
+  template:
+    spec:
+      containers:
+        - name: orchestrator
+          imagePullPolicy: IfNotPresent
