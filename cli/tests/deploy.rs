@@ -16,11 +16,15 @@ const OVERLAYS: [&str; 2] = ["local-kind", "gpu-cluster"];
 /// A tool, or `None` with a message (a failure when `LEGNAV_REQUIRE_KUBE` is set, as in CI).
 fn tool(env: &str, name: &str) -> Option<PathBuf> {
     let path = std::env::var_os(env).map(PathBuf::from).unwrap_or_else(|| PathBuf::from(name));
-    let found = Command::new(&path).arg("--help").stdout(Stdio::null()).stderr(Stdio::null()).status().is_ok();
+    let found =
+        Command::new(&path).arg("--help").stdout(Stdio::null()).stderr(Stdio::null()).status().is_ok();
     if found {
         return Some(path);
     }
-    assert!(std::env::var_os("LEGNAV_REQUIRE_KUBE").is_none(), "{name} is required (LEGNAV_REQUIRE_KUBE) but missing");
+    assert!(
+        std::env::var_os("LEGNAV_REQUIRE_KUBE").is_none(),
+        "{name} is required (LEGNAV_REQUIRE_KUBE) but missing"
+    );
     eprintln!("SKIPPED: {name} not found (set {env} or install it; CI sets LEGNAV_REQUIRE_KUBE)");
     None
 }
@@ -105,12 +109,16 @@ fn every_flag_in_the_manifests_exists_on_its_role() {
     let mut seen = 0;
     for file in files {
         for (role, flags) in container_args(&std::fs::read_to_string(&file).unwrap()) {
-            let help = Command::new(env!("CARGO_BIN_EXE_legnav")).args([role.as_str(), "--help"]).output().unwrap();
+            let help =
+                Command::new(env!("CARGO_BIN_EXE_legnav")).args([role.as_str(), "--help"]).output().unwrap();
             assert!(help.status.success(), "{}: `legnav {role}` is no command", file.display());
             let help = String::from_utf8_lossy(&help.stdout);
             for flag in flags {
-                assert!(help.contains(&format!("{flag} ")) || help.contains(&format!("{flag}\n")),
-                    "{}: `legnav {role}` has no {flag}", file.display());
+                assert!(
+                    help.contains(&format!("{flag} ")) || help.contains(&format!("{flag}\n")),
+                    "{}: `legnav {role}` has no {flag}",
+                    file.display()
+                );
                 seen += 1;
             }
         }
@@ -120,11 +128,13 @@ fn every_flag_in_the_manifests_exists_on_its_role() {
 
 #[test]
 fn the_mounted_presets_are_the_built_in_ones() {
-    for (copy, builtin) in
-        [("deploy/kubernetes/base/preset.toml", "sac"), ("deploy/kubernetes/overlays/local-kind/preset.toml", "smoke")]
-    {
+    for (copy, builtin) in [
+        ("deploy/kubernetes/base/preset.toml", "sac"),
+        ("deploy/kubernetes/overlays/local-kind/preset.toml", "smoke"),
+    ] {
         let copy_text = std::fs::read_to_string(repo().join(copy)).unwrap();
-        let original = std::fs::read_to_string(repo().join(format!("policy/presets/{builtin}.toml"))).unwrap();
+        let original =
+            std::fs::read_to_string(repo().join(format!("policy/presets/{builtin}.toml"))).unwrap();
         assert_eq!(copy_text, original, "{copy} drifted from policy/presets/{builtin}.toml");
     }
 }

@@ -46,7 +46,8 @@ impl Hosts {
             let _ = ip(&["netns", "del", &hub]);
             return None;
         }
-        let hosts = Self { hub: hub.clone(), actors: (1..=actors).map(|k| format!("lna{k}x{tag}")).collect() };
+        let hosts =
+            Self { hub: hub.clone(), actors: (1..=actors).map(|k| format!("lna{k}x{tag}")).collect() };
         ok(&["-n", &hub, "link", "set", "lo", "up"]);
         for (k, ns) in hosts.actors.iter().enumerate() {
             let k = k + 1;

@@ -504,7 +504,8 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
     let latest: Arc<Mutex<pb::LearnerStats>> = Arc::default();
     let weights: NewestWeights = Arc::default();
     if let Some(addr) = opts.metrics_addr {
-        let bound = crate::telemetry::serve(addr, Some(crate::dashboard::router(dashboard.clone())), serving())?;
+        let bound =
+            crate::telemetry::serve(addr, Some(crate::dashboard::router(dashboard.clone())), serving())?;
         legnav_orchestrator::describe_metrics();
         legnav_policy::checkpoint::write_atomically(
             &opts.run_dir.join(METRICS_ADDR_FILE),
