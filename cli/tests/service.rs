@@ -272,6 +272,9 @@ fn supervisor_restarts_a_killed_actor() {
     });
     let lag = u(&s["actors"][0], "policy_lag");
     assert!(lag <= 20, "the rejoined actor runs old weights (lag {lag})");
+    // Nothing the learner accepted was lost: every inserted transition is in replay (the
+    // smoke replay holds 20 000, far more than this run makes).
+    assert_eq!(u(&s, "replay_size"), u(&s, "env_steps"), "accepted transitions went missing: {s}");
     // The supervisor's own /metrics counted the restart.
     let supervisor_metrics = wait_file(&run.join("supervisor-metrics.addr"), 10);
     let text = common::http_get(&supervisor_metrics, "/metrics").unwrap();

@@ -72,6 +72,32 @@ impl StandIn {
         Self { service, shared, registered, inserted }
     }
 
+    /// Serves this stand-in on both data planes: gRPC on a free port of 127.0.0.1 (spawned on
+    /// `rt`) and iceoryx2 under `prefix`. Returns the gRPC URL and the shared-memory server.
+    pub fn serve_both(
+        &self,
+        rt: &tokio::runtime::Runtime,
+        prefix: &str,
+    ) -> Result<(String, legnav_transport::shm::ShmServer), legnav_transport::TransportError> {
+        let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).map_err(|e| {
+            legnav_transport::TransportError::Disconnected(format!("binding 127.0.0.1:0: {e}"))
+        })?;
+        let addr = listener
+            .local_addr()
+            .map_err(|e| legnav_transport::TransportError::Disconnected(e.to_string()))?;
+        let max = legnav_proto::MAX_MESSAGE_BYTES;
+        let grpc = pb::learner_server::LearnerServer::new(self.service.clone())
+            .max_decoding_message_size(max)
+            .max_encoding_message_size(max);
+        rt.spawn(
+            tonic::transport::Server::builder()
+                .add_service(grpc)
+                .serve_with_incoming(legnav_transport::grpc::incoming(listener)),
+        );
+        let shm = legnav_transport::shm::ShmServer::spawn(prefix, self.service.clone(), rt.handle().clone())?;
+        Ok((format!("http://{addr}"), shm))
+    }
+
     pub fn register(&self, actor: u32) {
         self.registered.lock().unwrap_or_else(|p| p.into_inner()).insert(actor);
     }

@@ -40,19 +40,8 @@ impl Harness {
         let dir = tempfile::tempdir().unwrap();
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
         let stand_in = StandIn::new(EXPECT);
-        let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).unwrap();
-        let grpc_addr = format!("http://{}", listener.local_addr().unwrap());
-        let max = legnav_proto::MAX_MESSAGE_BYTES;
-        let grpc = pb::learner_server::LearnerServer::new(stand_in.service.clone())
-            .max_decoding_message_size(max)
-            .max_encoding_message_size(max);
-        rt.spawn(
-            tonic::transport::Server::builder()
-                .add_service(grpc)
-                .serve_with_incoming(legnav_transport::grpc::incoming(listener)),
-        );
         let prefix = service_prefix("conformance", dir.path());
-        let shm = ShmServer::spawn(&prefix, stand_in.service.clone(), rt.handle().clone()).unwrap();
+        let (grpc_addr, shm) = stand_in.serve_both(&rt, &prefix).unwrap();
         Self { rt, stand_in, grpc_addr, prefix, shm: Some(shm), _dir: dir }
     }
 
@@ -192,18 +181,22 @@ fn weights_newest_only_and_a_late_client_gets_them_at_once() {
         assert_eq!(w.version, 1);
         assert_eq!(&w.policy[..], b"policy file of version 1");
     }
-    h.publish(2);
-    std::thread::sleep(Duration::from_millis(50));
-    h.publish(3);
+    // Several versions while the clients do not look: one look later brings the newest only
+    // (the shared-memory server republishes within a millisecond or so; 300 ms is ample).
+    for v in 2..=6 {
+        h.publish(v);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    std::thread::sleep(Duration::from_millis(300));
     for c in &mut early {
-        let w = poll_weights(c.as_mut(), 1).unwrap_or_else(|| panic!("{:?}: no new weights", c.kind()));
-        assert_eq!(w.version, 3, "{:?}: only the newest counts", c.kind());
-        assert!(c.newer_weights(3).unwrap().is_none(), "{:?}: up to date", c.kind());
+        let w = c.newer_weights(1).unwrap().unwrap_or_else(|| panic!("{:?}: no new weights", c.kind()));
+        assert_eq!(w.version, 6, "{:?}: only the newest counts", c.kind());
+        assert!(c.newer_weights(6).unwrap().is_none(), "{:?}: up to date", c.kind());
     }
     for kind in KINDS {
         let mut late = h.client(kind, 4);
         let w = poll_weights(late.as_mut(), 0).unwrap_or_else(|| panic!("{kind:?}: late client saw nothing"));
-        assert_eq!(w.version, 3, "{kind:?}");
+        assert_eq!(w.version, 6, "{kind:?}");
     }
 }
 

@@ -19,7 +19,7 @@ pub use curriculum::{Curriculum, CurriculumConfig};
 pub const LIVENESS_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// Every reason the orchestrator rejects a message for.
-pub const REJECTION_REASONS: [&str; 4] = ["auth", "version", "unknown_actor", "bad_episode"];
+pub const REJECTION_REASONS: [&str; 5] = ["auth", "version", "unknown_actor", "bad_episode", "rate_limited"];
 
 /// Describes the orchestrator's metrics and sets its rejection counters to zero.
 pub fn describe_metrics() {
@@ -72,7 +72,16 @@ struct ActorEntry {
     env_steps: u64,
     weights_version: u64,
     env_steps_per_s: f64,
+    /// Calls this actor may still make now (a token bucket, refilled over time).
+    allowance: f64,
+    refilled: Instant,
 }
+
+/// An actor's control-plane calls (heartbeats, episode reports): a burst of this many, then
+/// this many per second. An honest actor makes two per chunk, a few to a few hundred per
+/// second even with one-step chunks; a runaway loop is refused without slowing anyone else.
+pub const CALL_BURST: f64 = 1000.0;
+pub const CALLS_PER_SECOND: f64 = 500.0;
 
 /// The last `limit` finished episodes (a sliding window, so rates move smoothly).
 #[derive(Clone, Debug, Default)]
@@ -200,6 +209,8 @@ impl Orchestrator {
             env_steps: 0,
             weights_version: 0,
             env_steps_per_s: 0.0,
+            allowance: CALL_BURST,
+            refilled: Instant::now(),
         };
         let previous = self.actors.insert(id, entry);
         tracing::info!(actor = id, name = %req.name, rejoined = previous.is_some(), "actor registered");
@@ -212,11 +223,20 @@ impl Orchestrator {
     }
 
     fn known(&mut self, actor_id: u32) -> Result<&mut ActorEntry, Status> {
-        if !self.actors.contains_key(&actor_id) {
+        let Some(a) = self.actors.get_mut(&actor_id) else {
             self.reject("unknown_actor");
             tracing::warn!(actor = actor_id, "message from an actor that never registered");
             return Err(Status::permission_denied(format!("actor {actor_id} is not registered")));
+        };
+        let now = Instant::now();
+        a.allowance = (a.allowance + (now - a.refilled).as_secs_f64() * CALLS_PER_SECOND).min(CALL_BURST);
+        a.refilled = now;
+        if a.allowance < 1.0 {
+            self.reject("rate_limited");
+            tracing::warn!(actor = actor_id, "an actor calls faster than {CALLS_PER_SECOND}/s; refused");
+            return Err(Status::resource_exhausted(format!("actor {actor_id}: too many calls")));
         }
+        a.allowance -= 1.0;
         self.actors.get_mut(&actor_id).ok_or_else(|| Status::internal("registry"))
     }
 
@@ -407,6 +427,21 @@ mod tests {
         assert_eq!(s.rejected_by_reason.get("auth"), Some(&1));
         assert_eq!(s.rejected_by_reason.get("unknown_actor"), Some(&1));
         assert_eq!(s.actors.len(), 2);
+    }
+
+    #[test]
+    fn a_runaway_actor_is_refused_and_the_others_are_not() {
+        let mut o = orch(None);
+        let (fast, calm) =
+            (register(&mut o, "", -1).unwrap().actor_id, register(&mut o, "", -1).unwrap().actor_id);
+        let hb = |id| pb::Heartbeat { actor_id: id, ..Default::default() };
+        // The burst is spent in well under a second; the calls beyond it are refused.
+        let refused = (0..(CALL_BURST as usize + 200)).filter(|_| o.heartbeat(&hb(fast)).is_err()).count();
+        assert!(refused >= 100, "only {refused} of a runaway burst refused");
+        assert_eq!(o.heartbeat(&hb(fast)).unwrap_err().code(), tonic::Code::ResourceExhausted);
+        assert!(o.heartbeat(&hb(calm)).is_ok(), "the calm actor paid for the runaway one");
+        let s = o.status(&LearnerSnapshot::default());
+        assert_eq!(s.rejected_by_reason.get("rate_limited"), Some(&(refused as u64 + 1)));
     }
 
     #[test]

@@ -83,19 +83,8 @@ impl Servers {
         let dir = tempfile::tempdir()?;
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
         let stand_in = StandIn::new(Expect { layout: LAYOUT, action_len: 2, max_transitions });
-        let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))?;
-        let grpc_addr = format!("http://{}", listener.local_addr()?);
-        let max = legnav_proto::MAX_MESSAGE_BYTES;
-        let grpc = pb::learner_server::LearnerServer::new(stand_in.service.clone())
-            .max_decoding_message_size(max)
-            .max_encoding_message_size(max);
-        rt.spawn(
-            tonic::transport::Server::builder()
-                .add_service(grpc)
-                .serve_with_incoming(legnav_transport::grpc::incoming(listener)),
-        );
         let prefix = service_prefix("bench-transport", dir.path());
-        let shm = ShmServer::spawn(&prefix, stand_in.service.clone(), rt.handle().clone())?;
+        let (grpc_addr, shm) = stand_in.serve_both(&rt, &prefix)?;
         Ok(Self { rt, stand_in, grpc_addr, prefix, _shm: shm, _dir: dir })
     }
 
