@@ -541,3 +541,50 @@ fn a_separate_orchestrator_runs_the_curriculum_and_survives_a_restart() {
     });
     assert!(u(&s["curriculum"], "version") >= saved_version, "curriculum went back: {s}");
 }
+
+/// A learner serving shared memory killed with SIGKILL leaves its iceoryx2 node behind; the
+/// restarted learner removes it on start, opens the run's services again, and a new actor
+/// trains through them.
+#[test]
+fn a_restarted_learner_removes_what_a_killed_one_left_in_shared_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let learner = |resume: bool, log: &str| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_legnav"));
+        c.args(["learner", "--preset", "smoke", "--run-dir", run_s, "--listen", "127.0.0.1:0"])
+            .args(["--transport", "shm", "--metrics-addr", "off"])
+            .env("RUST_LOG", "info")
+            .env("NO_COLOR", "1")
+            .stdout(std::fs::File::create(dir.path().join(format!("{log}.out"))).unwrap())
+            .stderr(std::fs::File::create(dir.path().join(format!("{log}.err"))).unwrap());
+        if resume {
+            c.arg("--resume");
+        }
+        c.spawn().unwrap()
+    };
+    let actor = |addr: &str| {
+        legnav()
+            .args(["actor", "--learner", addr, "--envs", "4", "--transport", "shm", "--id", "0"])
+            .args(["--connect-timeout", "20", "--metrics-addr", "off"])
+            .spawn()
+            .unwrap()
+    };
+    let mut procs = Killed(vec![learner(false, "first")]);
+    let addr = wait_addr(&run);
+    procs.0.push(actor(&addr));
+    wait_status(&addr, 80, "training over shared memory", |s| u(s, "learner_updates") > 0);
+    for p in procs.0.iter_mut() {
+        let _ = p.kill();
+        let _ = p.wait();
+    }
+    let _ = std::fs::remove_file(run.join("learner.addr"));
+    procs.0 = vec![learner(true, "second")];
+    let addr = wait_addr(&run);
+    let before = u(&status(&addr).unwrap_or(Value::Null), "env_steps");
+    procs.0.push(actor(&addr));
+    wait_status(&addr, 60, "training again after the restart", |s| u(s, "env_steps") > before + 64);
+    let log = std::fs::read_to_string(dir.path().join("second.out")).unwrap()
+        + &std::fs::read_to_string(dir.path().join("second.err")).unwrap();
+    assert!(log.contains("removed shared-memory resources of dead processes"), "no cleanup logged:\n{log}");
+}

@@ -173,6 +173,31 @@ impl Backoff {
     }
 }
 
+/// Removes the nodes (files, segments) of processes that died without cleaning up, as a
+/// learner starting after a SIGKILL finds them; says how many.
+fn remove_dead_nodes() {
+    let mut dead = Vec::new();
+    let listed = Node::<ipc::Service>::list(&config(), |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    });
+    if let Err(e) = listed {
+        tracing::warn!(error = ?e, "could not list shared-memory nodes");
+        return;
+    }
+    let found = dead.len();
+    let removed = dead.into_iter().map(|v| v.try_remove_stale_resources()).filter(Result::is_ok).count();
+    if found > 0 {
+        tracing::info!(
+            removed,
+            failed = found - removed,
+            "removed shared-memory resources of dead processes"
+        );
+    }
+}
+
 /// The learner's shared-memory server thread.
 pub struct ShmServer {
     stop: Arc<AtomicBool>,
@@ -248,15 +273,8 @@ type Active = iceoryx2::active_request::ActiveRequest<ipc::Service, [u8], (), [u
 
 impl ServerPorts {
     fn open(prefix: &str) -> Result<Self, TransportError> {
+        remove_dead_nodes();
         let node = node(&format!("legnav-learner-{}", std::process::id()))?;
-        let cleaned = node.try_cleanup_dead_nodes();
-        if cleaned.cleanups > 0 || cleaned.failed_cleanups > 0 {
-            tracing::info!(
-                removed = cleaned.cleanups,
-                failed = cleaned.failed_cleanups,
-                "removed shared-memory resources of dead processes"
-            );
-        }
         let chunks = chunk_service(&node, prefix)?;
         let weights = weights_service(&node, prefix)?;
         let server = chunks
