@@ -219,6 +219,8 @@ enum Command {
         /// (`legnav orchestrator`); without it the orchestrator is embedded.
         #[arg(long, value_name = "URL")]
         orchestrator: Option<String>,
+        #[command(flatten)]
+        tls: service::TlsArgs,
         /// Prometheus `/metrics` (port 0: any free port, written to DIR/metrics.addr; `off`).
         #[arg(long, default_value = "127.0.0.1:0")]
         metrics_addr: String,
@@ -248,6 +250,8 @@ enum Command {
         /// Prometheus `/metrics` and the dashboard (port 0: any free port; `off`).
         #[arg(long, default_value = "127.0.0.1:0")]
         metrics_addr: String,
+        #[command(flatten)]
+        tls: service::TlsArgs,
     },
     /// The actor role: steps B environments and streams trajectories to the learner.
     Actor {
@@ -274,6 +278,8 @@ enum Command {
         /// Data plane: `grpc` (any host) or `shm` (iceoryx2, on the learner's host).
         #[arg(long, default_value = "grpc")]
         transport: TransportKind,
+        #[command(flatten)]
+        tls: service::TlsArgs,
         /// Stop after this many env steps (0: until the learner goes away).
         #[arg(long, default_value_t = 0)]
         max_steps: u64,
@@ -304,6 +310,8 @@ enum Command {
         /// File holding the run's token (else $LEGNAV_TOKEN).
         #[arg(long, value_name = "FILE")]
         token_file: Option<PathBuf>,
+        #[command(flatten)]
+        tls: service::TlsArgs,
     },
     /// Networks.
     Model {
@@ -657,9 +665,11 @@ fn run(cli: Cli) -> Result<()> {
             token_file,
             transport,
             orchestrator,
+            tls,
             metrics_addr,
             supervisor_pid,
         } => {
+            let tls = tls.apply()?;
             let preset = if resume && config.is_none() && preset.is_none() {
                 let path = run_dir.join("config.toml");
                 let text =
@@ -679,9 +689,11 @@ fn run(cli: Cli) -> Result<()> {
                 supervisor_pid,
                 transport,
                 orchestrator,
+                tls,
             })
         }
-        Command::Orchestrator { preset, config, run_dir, listen, learner, token_file, metrics_addr } => {
+        Command::Orchestrator { preset, config, run_dir, listen, learner, token_file, metrics_addr, tls } => {
+            let tls = tls.apply()?;
             let preset = match (&preset, &config) {
                 (None, None) if run_dir.join("config.toml").exists() => service::run_preset(&run_dir)?,
                 _ => service::load_preset(preset.as_deref(), config.as_deref())?,
@@ -693,6 +705,7 @@ fn run(cli: Cli) -> Result<()> {
                 learner,
                 token: legnav_transport::auth::load_token(token_file.as_deref())?,
                 metrics_addr: legnav::telemetry::parse_addr(&metrics_addr)?,
+                tls,
             })
         }
         Command::Actor {
@@ -705,6 +718,7 @@ fn run(cli: Cli) -> Result<()> {
             profile,
             token_file,
             transport,
+            tls,
             max_steps,
             connect_timeout,
             metrics_addr,
@@ -713,6 +727,8 @@ fn run(cli: Cli) -> Result<()> {
             if envs == 0 || chunk_steps == 0 {
                 anyhow::bail!("--envs and --chunk-steps must be at least 1");
             }
+            // An actor only dials out: the client side of its TLS.
+            tls.apply()?;
             if let Some(addr) = legnav::telemetry::parse_addr(&metrics_addr)? {
                 legnav::telemetry::serve(addr, None, std::sync::Arc::new(legnav_actor::is_ready))?;
             }
@@ -759,7 +775,8 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", out.display());
             Ok(())
         }
-        Command::Status { addr, json, token_file } => {
+        Command::Status { addr, json, token_file, tls } => {
+            tls.apply()?;
             let token = legnav_transport::auth::load_token(token_file.as_deref())?;
             service::status(&addr, json, token.as_deref())
         }

@@ -588,3 +588,139 @@ fn a_restarted_learner_removes_what_a_killed_one_left_in_shared_memory() {
         + &std::fs::read_to_string(dir.path().join("second.err")).unwrap();
     assert!(log.contains("removed shared-memory resources of dead processes"), "no cleanup logged:\n{log}");
 }
+
+/// `openssl` runs, or the test skips (it is on every Debian machine this project uses).
+fn openssl(dir: &Path, args: &[&str]) -> bool {
+    Command::new("openssl")
+        .args(args)
+        .current_dir(dir)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// A CA, a certificate for 127.0.0.1 and one for an actor, made with the openssl CLI.
+fn test_pki(dir: &Path) -> bool {
+    let ext = dir.join("san.ext");
+    std::fs::write(&ext, "subjectAltName=IP:127.0.0.1,DNS:localhost\n").unwrap();
+    openssl(
+        dir,
+        &[
+            "req",
+            "-x509",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:P-256",
+            "-nodes",
+            "-keyout",
+            "ca.key",
+            "-out",
+            "ca.pem",
+            "-days",
+            "2",
+            "-subj",
+            "/CN=legnav test CA",
+        ],
+    ) && ["server", "actor"].iter().all(|name| {
+        openssl(
+            dir,
+            &[
+                "req",
+                "-newkey",
+                "ec",
+                "-pkeyopt",
+                "ec_paramgen_curve:P-256",
+                "-nodes",
+                "-keyout",
+                &format!("{name}.key"),
+                "-out",
+                &format!("{name}.csr"),
+                "-subj",
+                &format!("/CN={name}"),
+            ],
+        ) && openssl(
+            dir,
+            &[
+                "x509",
+                "-req",
+                "-in",
+                &format!("{name}.csr"),
+                "-CA",
+                "ca.pem",
+                "-CAkey",
+                "ca.key",
+                "-CAcreateserial",
+                "-out",
+                &format!("{name}.pem"),
+                "-days",
+                "2",
+                "-extfile",
+                "san.ext",
+            ],
+        )
+    })
+}
+
+/// Mutual TLS: a learner with a certificate and the CA requires client certificates; an
+/// actor with its own certificate trains over `https://`, one without is refused, and so is a
+/// plain-text client.
+#[test]
+fn mutual_tls_admits_certified_actors_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let pki = dir.path();
+    if !test_pki(pki) {
+        eprintln!("SKIPPED: openssl could not make test certificates");
+        return;
+    }
+    let p = |f: &str| pki.join(f).to_str().unwrap().to_string();
+    let run = dir.path().join("run");
+    let learner = legnav()
+        .args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
+        .args(["--transport", "grpc", "--tls-ca", &p("ca.pem"), "--tls-cert", &p("server.pem")])
+        .args(["--tls-key", &p("server.key")])
+        .spawn()
+        .unwrap();
+    let mut procs = Killed(vec![learner]);
+    let port = wait_file(&run.join("learner.addr"), 60).rsplit(':').next().unwrap().to_string();
+    let url = format!("https://127.0.0.1:{port}");
+    let tls_status = |cert: bool| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_legnav"));
+        c.args(["status", "--addr", &url, "--json", "--tls-ca", &p("ca.pem")]);
+        if cert {
+            c.args(["--tls-cert", &p("actor.pem"), "--tls-key", &p("actor.key")]);
+        }
+        c.output().unwrap()
+    };
+    // Without a client certificate the handshake fails; plain text fails too.
+    assert!(!tls_status(false).status.success(), "a client without a certificate got in");
+    let plain = Command::new(env!("CARGO_BIN_EXE_legnav"))
+        .args(["status", "--addr", &format!("http://127.0.0.1:{port}"), "--json"])
+        .output()
+        .unwrap();
+    assert!(!plain.status.success(), "a plain-text client got in");
+    let uncertified = legnav()
+        .args(["actor", "--learner", &url, "--envs", "1", "--connect-timeout", "3", "--tls-ca", &p("ca.pem")])
+        .status()
+        .unwrap();
+    assert!(!uncertified.success(), "an actor without a certificate got in");
+    let actor = legnav()
+        .args(["actor", "--learner", &url, "--envs", "4", "--transport", "grpc", "--tls-ca", &p("ca.pem")])
+        .args(["--tls-cert", &p("actor.pem"), "--tls-key", &p("actor.key")])
+        .spawn()
+        .unwrap();
+    procs.0.push(actor);
+    let start = Instant::now();
+    loop {
+        let out = tls_status(true);
+        if out.status.success() {
+            let s: Value = serde_json::from_slice(&out.stdout).unwrap();
+            if u(&s, "learner_updates") > 0 && u(&s["actors"][0], "weights_version") >= 1 {
+                break;
+            }
+        }
+        assert!(start.elapsed() < Duration::from_secs(90), "no training over mutual TLS");
+        std::thread::sleep(Duration::from_millis(300));
+    }
+}

@@ -2,12 +2,14 @@
 //! chunk, one chunk in flight), weights by a unary call. Keepalive detects a dead peer on an
 //! idle connection; connecting retries with exponential backoff up to a deadline.
 
+use std::path::PathBuf;
+use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use legnav_proto::v1 as pb;
 use legnav_proto::v1::learner_client::LearnerClient;
 use tokio::runtime::Handle;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity, ServerTlsConfig};
 
 use crate::auth::Credentials;
 use crate::{DataPlane, TransportError, TransportKind, verify_weights};
@@ -15,17 +17,101 @@ use crate::{DataPlane, TransportError, TransportKind, verify_weights};
 /// A client channel that presents the run's token on every call.
 pub type AuthChannel = tonic::service::interceptor::InterceptedService<Channel, Credentials>;
 
-/// Connects to `addr` (`http://host:port`), retrying with backoff (0.1 s doubling to 2 s)
-/// until `timeout` has passed.
+/// A process's TLS material: its own certificate and key (PEM), and the CA (PEM) its peers'
+/// certificates must be signed by. A server with a CA requires client certificates (mutual
+/// TLS); a client uses the CA to check the server and presents its own certificate.
+#[derive(Clone, Debug, Default)]
+pub struct TlsFiles {
+    pub ca: Option<PathBuf>,
+    pub cert: Option<PathBuf>,
+    pub key: Option<PathBuf>,
+}
+
+fn read_pem(path: &PathBuf, what: &str) -> Result<Vec<u8>, TransportError> {
+    let bytes = std::fs::read(path)
+        .map_err(|e| TransportError::Tls(format!("reading the {what} {}: {e}", path.display())))?;
+    if !bytes.starts_with(b"-----BEGIN") {
+        return Err(TransportError::Tls(format!("{} is not a PEM file ({what})", path.display())));
+    }
+    Ok(bytes)
+}
+
+impl TlsFiles {
+    pub fn is_empty(&self) -> bool {
+        self.ca.is_none() && self.cert.is_none() && self.key.is_none()
+    }
+
+    fn identity(&self) -> Result<Option<Identity>, TransportError> {
+        match (&self.cert, &self.key) {
+            (Some(c), Some(k)) => {
+                Ok(Some(Identity::from_pem(read_pem(c, "certificate")?, read_pem(k, "private key")?)))
+            }
+            (None, None) => Ok(None),
+            _ => Err(TransportError::Tls("--tls-cert and --tls-key go together".into())),
+        }
+    }
+
+    /// The server side, if any TLS is configured: needs a certificate and key; with a CA,
+    /// clients must present a certificate it signed.
+    pub fn server(&self) -> Result<Option<ServerTlsConfig>, TransportError> {
+        if self.is_empty() {
+            return Ok(None);
+        }
+        let identity = self
+            .identity()?
+            .ok_or_else(|| TransportError::Tls("a TLS server needs --tls-cert and --tls-key".into()))?;
+        let mut cfg = ServerTlsConfig::new().identity(identity);
+        if let Some(ca) = &self.ca {
+            cfg = cfg.client_ca_root(Certificate::from_pem(read_pem(ca, "CA certificate")?));
+        }
+        Ok(Some(cfg))
+    }
+
+    /// The client side, if any TLS is configured: needs the CA; presents the certificate if
+    /// one is given.
+    pub fn client(&self) -> Result<Option<ClientTlsConfig>, TransportError> {
+        if self.is_empty() {
+            return Ok(None);
+        }
+        let ca = self
+            .ca
+            .as_ref()
+            .ok_or_else(|| TransportError::Tls("a TLS client needs --tls-ca to check the server".into()))?;
+        let mut cfg =
+            ClientTlsConfig::new().ca_certificate(Certificate::from_pem(read_pem(ca, "CA certificate")?));
+        if let Some(identity) = self.identity()? {
+            cfg = cfg.identity(identity);
+        }
+        Ok(Some(cfg))
+    }
+}
+
+static CLIENT_TLS: OnceLock<ClientTlsConfig> = OnceLock::new();
+
+/// Sets the TLS every `https://` connection of this process uses (once, at start-up: a
+/// process has one identity, whichever role it calls).
+pub fn use_client_tls(cfg: ClientTlsConfig) {
+    let _ = CLIENT_TLS.set(cfg);
+}
+
+/// Connects to `addr` (`http://host:port`, or `https://` with [`use_client_tls`]), retrying
+/// with backoff (0.1 s doubling to 2 s) until `timeout` has passed.
 pub async fn connect_channel(addr: &str, timeout: Duration) -> Result<Channel, TransportError> {
     let start = Instant::now();
     let mut backoff = Duration::from_millis(100);
-    let endpoint = Endpoint::from_shared(addr.to_string())
+    let mut endpoint = Endpoint::from_shared(addr.to_string())
         .map_err(|e| TransportError::Disconnected(format!("{addr} is not a valid address: {e}")))?
         .connect_timeout(Duration::from_secs(5))
         .http2_keep_alive_interval(Duration::from_secs(10))
         .keep_alive_timeout(Duration::from_secs(20))
         .keep_alive_while_idle(true);
+    if addr.starts_with("https://") {
+        let tls = CLIENT_TLS
+            .get()
+            .cloned()
+            .ok_or_else(|| TransportError::Tls(format!("{addr} is https but no --tls-ca was given")))?;
+        endpoint = endpoint.tls_config(tls).map_err(|e| TransportError::Tls(e.to_string()))?;
+    }
     loop {
         match endpoint.connect().await {
             Ok(c) => return Ok(c),

@@ -64,6 +64,9 @@ pub enum TransportError {
     /// Shared-memory setup failed (names, segments, permissions).
     #[error("shared memory: {0}")]
     Shm(String),
+    /// Certificates or keys that cannot be read or used.
+    #[error("TLS: {0}")]
+    Tls(String),
     #[error("{0}")]
     Rpc(#[from] tonic::Status),
 }

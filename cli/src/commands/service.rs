@@ -37,6 +37,8 @@ pub struct LearnerOptions {
     pub transport: TransportKind,
     /// `http://host:port` of an orchestrator in another process (`None`: embedded).
     pub orchestrator: Option<String>,
+    /// TLS of the gRPC server (`None`: plain TCP).
+    pub tls: Option<tonic::transport::ServerTlsConfig>,
 }
 
 /// Directory of the run's TensorBoard event files (`tensorboard --logdir RUN_DIR/tensorboard`).
@@ -264,7 +266,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
             }
         };
         let auth = server_auth(opts.token.as_deref(), &shared);
-        let mut router = grpc_server().add_service(tonic::service::interceptor::InterceptedService::new(
+        let mut router = grpc_server(opts.tls)?.add_service(tonic::service::interceptor::InterceptedService::new(
             pb::learner_server::LearnerServer::new(learner_service)
                 .max_decoding_message_size(max)
                 .max_encoding_message_size(max),
@@ -312,11 +314,50 @@ type StatsSource = Arc<dyn Fn() -> pb::LearnerStats + Send + Sync>;
 type NewestWeights = Arc<Mutex<Option<(u64, Vec<u8>)>>>;
 
 /// The gRPC server both roles run: keepalive, and a bound on the streams of one connection.
-fn grpc_server() -> tonic::transport::Server {
-    tonic::transport::Server::builder()
+fn grpc_server(tls: Option<tonic::transport::ServerTlsConfig>) -> Result<tonic::transport::Server> {
+    let server = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
         .http2_keepalive_timeout(Some(Duration::from_secs(20)))
-        .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
+        .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION));
+    Ok(match tls {
+        Some(cfg) => server.tls_config(cfg).context("the TLS certificate or key")?,
+        None => server,
+    })
+}
+
+/// TLS for a role: its certificate and key, and the CA of its peers. With all three, every
+/// connection is mutual TLS; addresses of peers then start with `https://`.
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct TlsArgs {
+    /// PEM CA certificate that peers' certificates must be signed by (a server with it
+    /// requires client certificates: mutual TLS).
+    #[arg(long, value_name = "FILE")]
+    pub tls_ca: Option<PathBuf>,
+    /// PEM certificate of this process (server certificate, and client certificate for mTLS).
+    #[arg(long, value_name = "FILE")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of `--tls-cert`.
+    #[arg(long, value_name = "FILE")]
+    pub tls_key: Option<PathBuf>,
+}
+
+impl TlsArgs {
+    pub fn files(&self) -> legnav_transport::grpc::TlsFiles {
+        legnav_transport::grpc::TlsFiles {
+            ca: self.tls_ca.clone(),
+            cert: self.tls_cert.clone(),
+            key: self.tls_key.clone(),
+        }
+    }
+
+    /// Installs the client side for this process; returns the server side.
+    pub fn apply(&self) -> Result<Option<tonic::transport::ServerTlsConfig>> {
+        let files = self.files();
+        if let Some(client) = files.client()? {
+            legnav_transport::grpc::use_client_tls(client);
+        }
+        Ok(files.server()?)
+    }
 }
 
 /// The token check of a server whose refusals count in `shared`.
@@ -473,6 +514,8 @@ pub struct OrchestratorOptions {
     pub learner: String,
     pub token: Option<String>,
     pub metrics_addr: Option<std::net::SocketAddr>,
+    /// TLS of the gRPC server (`None`: plain TCP).
+    pub tls: Option<tonic::transport::ServerTlsConfig>,
 }
 
 /// The orchestrator as a process of its own (clusters): the curriculum, the actor registry,
@@ -569,7 +612,7 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
         let learner: Arc<dyn Fn() -> LearnerSnapshot + Send + Sync> =
             Arc::new(move || LearnerSnapshot::from_stats(&stats()));
         let service = OrchestratorService { state: orchestrator, learner };
-        grpc_server()
+        grpc_server(opts.tls)?
             .add_service(tonic::service::interceptor::InterceptedService::new(
                 pb::orchestrator_server::OrchestratorServer::new(service),
                 server_auth(opts.token.as_deref(), &shared),
@@ -648,9 +691,7 @@ async fn stop_learner(addr: &str, token: Option<&str>) {
 pub fn fetch_status(addr: &str, token: Option<&str>) -> Result<pb::RunStatus> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     rt.block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(addr.to_string())
-            .with_context(|| format!("{addr} is not an address"))?
-            .connect()
+        let channel = legnav_transport::grpc::connect_channel(addr, Duration::from_secs(3))
             .await
             .with_context(|| format!("connecting to {addr}"))?;
         let mut c = pb::orchestrator_client::OrchestratorClient::with_interceptor(
