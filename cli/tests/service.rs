@@ -132,6 +132,17 @@ fn two_process_smoke_over_shared_memory_and_resume() {
     two_process_smoke_and_resume("shm");
 }
 
+/// A trajectory stream to the learner: where chunks go in, and the acks.
+async fn open_stream(
+    client: &mut pb::learner_client::LearnerClient<tonic::transport::Channel>,
+    depth: usize,
+) -> (tokio::sync::mpsc::Sender<pb::TrajectoryChunk>, tonic::Streaming<pb::ChunkAck>) {
+    let (tx, rx) = tokio::sync::mpsc::channel(depth);
+    let acks =
+        client.push_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    (tx, acks)
+}
+
 /// Malformed, wrong-shape, NaN, oversize, wrong-version chunks and an unregistered actor are
 /// rejected with a reason and counted; the learner keeps serving.
 #[test]
@@ -174,12 +185,7 @@ fn bad_messages_are_rejected_and_counted() {
             good.clone(),
         ];
         let mut client = pb::learner_client::LearnerClient::connect(addr.clone()).await.unwrap();
-        let (tx, rx) = tokio::sync::mpsc::channel(8);
-        let mut acks = client
-            .push_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
-            .await
-            .unwrap()
-            .into_inner();
+        let (tx, mut acks) = open_stream(&mut client, 8).await;
         let mut accepted = Vec::new();
         for c in bad {
             tx.send(c).await.unwrap();
@@ -200,12 +206,7 @@ fn bad_messages_are_rejected_and_counted() {
         let hb = orch.send_heartbeat(pb::Heartbeat { actor_id: 4242, ..Default::default() }).await;
         assert_eq!(hb.unwrap_err().code(), tonic::Code::PermissionDenied);
         // A stream of nothing but bad chunks is closed after MAX_STRIKES; others are untouched.
-        let (tx, rx) = tokio::sync::mpsc::channel(16);
-        let mut acks = client
-            .push_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
-            .await
-            .unwrap()
-            .into_inner();
+        let (tx, mut acks) = open_stream(&mut client, 16).await;
         let bad = pb::TrajectoryChunk { protocol_version: 7, ..good.clone() };
         let mut replies = 0;
         let ended = loop {
@@ -220,12 +221,7 @@ fn bad_messages_are_rejected_and_counted() {
         let status = ended.expect("the stream ended without an error");
         assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
         assert_eq!(replies, legnav_learner::service::MAX_STRIKES, "acks before the cut");
-        let (tx, rx) = tokio::sync::mpsc::channel(2);
-        let mut acks = client
-            .push_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
-            .await
-            .unwrap()
-            .into_inner();
+        let (tx, mut acks) = open_stream(&mut client, 2).await;
         tx.send(pb::TrajectoryChunk { seq: 1, ..good.clone() }).await.unwrap();
         assert!(acks.message().await.unwrap().unwrap().accepted, "a fresh stream is served");
     });
