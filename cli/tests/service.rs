@@ -720,3 +720,24 @@ fn mutual_tls_admits_certified_actors_only() {
         std::thread::sleep(Duration::from_millis(300));
     }
 }
+
+/// An actor asking for shared memory from a learner that serves gRPC only is told what to do.
+#[test]
+fn shared_memory_from_a_grpc_only_learner_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let learner = legnav()
+        .args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
+        .args(["--transport", "grpc", "--metrics-addr", "off"])
+        .spawn()
+        .unwrap();
+    let _procs = Killed(vec![learner]);
+    let addr = wait_addr(&run);
+    let out = Command::new(env!("CARGO_BIN_EXE_legnav"))
+        .args(["actor", "--learner", &addr, "--envs", "1", "--transport", "shm", "--metrics-addr", "off"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no shared-memory data plane") && err.contains("--transport grpc"), "{err}");
+}
