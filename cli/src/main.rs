@@ -265,12 +265,19 @@ enum Command {
         id: Option<u32>,
         #[arg(long, default_value = "actor")]
         name: String,
-        #[arg(long, default_value_t = 16)]
-        envs: usize,
-        #[arg(long, default_value_t = 16)]
-        chunk_steps: usize,
-        #[arg(long, default_value = "paper")]
-        profile: String,
+        /// The run's preset (TOML): its envs per actor, chunk steps and simulator profile are
+        /// this actor's defaults (the flags below override them).
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+        /// Environments (default: the preset's envs per actor, else 16).
+        #[arg(long)]
+        envs: Option<usize>,
+        /// Steps per chunk (default: the preset's, else 16).
+        #[arg(long)]
+        chunk_steps: Option<usize>,
+        /// Simulator profile (default: the preset's, else `paper`).
+        #[arg(long)]
+        profile: Option<String>,
         /// File holding the run's shared token (else $LEGNAV_TOKEN; never a command-line
         /// value, which every user can read in the process list).
         #[arg(long, value_name = "FILE")]
@@ -713,6 +720,7 @@ fn run(cli: Cli) -> Result<()> {
             orchestrator,
             id,
             name,
+            config,
             envs,
             chunk_steps,
             profile,
@@ -724,6 +732,10 @@ fn run(cli: Cli) -> Result<()> {
             metrics_addr,
             supervisor_pid,
         } => {
+            let preset = config.as_deref().map(|c| service::load_preset(None, Some(c))).transpose()?;
+            let envs = envs.or(preset.as_ref().map(|p| p.service.envs_per_actor)).unwrap_or(16);
+            let chunk_steps = chunk_steps.or(preset.as_ref().map(|p| p.service.chunk_steps)).unwrap_or(16);
+            let profile = profile.or(preset.map(|p| p.sim.profile)).unwrap_or_else(|| "paper".into());
             if envs == 0 || chunk_steps == 0 {
                 anyhow::bail!("--envs and --chunk-steps must be at least 1");
             }

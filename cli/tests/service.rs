@@ -697,3 +697,31 @@ fn shared_memory_from_a_grpc_only_learner_is_a_clear_error() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("no shared-memory data plane") && err.contains("--transport grpc"), "{err}");
 }
+
+/// `legnav actor --config PRESET` takes the preset's envs per actor and chunk steps (clusters
+/// mount one preset into every role).
+#[test]
+fn an_actor_takes_its_batch_from_the_preset() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let learner = legnav()
+        .args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
+        .args(["--transport", "grpc", "--metrics-addr", "off"])
+        .spawn()
+        .unwrap();
+    let _procs = Killed(vec![learner]);
+    let addr = wait_addr(&run);
+    let mut preset = legnav_policy::preset::TrainPreset::builtin("smoke").unwrap();
+    (preset.service.envs_per_actor, preset.service.chunk_steps) = (3, 8);
+    let config = dir.path().join("preset.toml");
+    std::fs::write(&config, preset.to_toml()).unwrap();
+    // 48 steps are exactly two chunks of 3 envs × 8 steps; the default 16 × 16 would overshoot.
+    let status = legnav()
+        .args(["actor", "--learner", &addr, "--config", config.to_str().unwrap(), "--max-steps", "48"])
+        .args(["--transport", "grpc", "--metrics-addr", "off"])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let s = wait_status(&addr, 10, "the actor's steps", |s| u(s, "env_steps") > 0);
+    assert_eq!(u(&s, "env_steps"), 48, "{s}");
+}

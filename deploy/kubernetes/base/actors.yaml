@@ -1,4 +1,5 @@
-# Actors: B envs each, batched CPU inference, chunks to the learner over gRPC. Scale with
+# Actors: the preset's envs per actor and chunk steps (256 × 16 for `sac`), batched CPU
+# inference, chunks to the learner over gRPC. Scale with
 # `kubectl scale deployment/legnav-actor --replicas=N`; each new actor registers, gets an id
 # and the newest weights, and the learner's rate limiter keeps the samples-per-insert ratio
 # (more actors wait longer for their acks instead of changing what is learned).
@@ -40,9 +41,7 @@ spec:
             - actor
             - --learner=http://legnav-learner:50051
             - --orchestrator=http://legnav-orchestrator:50052
-            - --envs=256
-            - --chunk-steps=16
-            - --profile=paper
+            - --config=/etc/legnav/preset.toml
             - --transport=grpc
             - --connect-timeout=600
             - --metrics-addr=0.0.0.0:9300
@@ -75,10 +74,16 @@ spec:
               cpu: "2"
               memory: 2Gi
           volumeMounts:
+            - name: preset
+              mountPath: /etc/legnav
+              readOnly: true
             - name: token
               mountPath: /etc/legnav-token
               readOnly: true
       volumes:
+        - name: preset
+          configMap:
+            name: legnav-preset
         - name: token
           secret:
             secretName: legnav-token

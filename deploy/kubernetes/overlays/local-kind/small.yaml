@@ -8,17 +8,6 @@ spec:
       containers:
         - name: actor
           imagePullPolicy: IfNotPresent
-          args:
-            - actor
-            - --learner=http://legnav-learner:50051
-            - --orchestrator=http://legnav-orchestrator:50052
-            - --envs=4
-            - --chunk-steps=16
-            - --profile=paper
-            - --transport=grpc
-            - --connect-timeout=600
-            - --metrics-addr=0.0.0.0:9300
-            - --token-file=/etc/legnav-token/token
           resources:
             requests:
               cpu: 500m
