@@ -147,10 +147,7 @@ pub fn learner_client(channel: Channel, token: Option<&str>) -> LearnerClient<Au
 
 pub struct GrpcDataPlane {
     runtime: Handle,
-    addr: String,
-    connect_timeout: Duration,
     actor_id: u32,
-    token: Option<String>,
     client: LearnerClient<AuthChannel>,
     stream: Option<(tokio::sync::mpsc::Sender<pb::TrajectoryChunk>, tonic::Streaming<pb::ChunkAck>)>,
 }
@@ -166,15 +163,7 @@ impl GrpcDataPlane {
         connect_timeout: Duration,
     ) -> Result<Self, TransportError> {
         let channel = runtime.block_on(connect_channel(addr, connect_timeout))?;
-        Ok(Self {
-            runtime,
-            addr: addr.to_string(),
-            connect_timeout,
-            actor_id,
-            token: token.map(str::to_string),
-            client: learner_client(channel, token),
-            stream: None,
-        })
+        Ok(Self { runtime, actor_id, client: learner_client(channel, token), stream: None })
     }
 
     fn open_stream(&mut self) -> Result<(), TransportError> {
@@ -230,13 +219,6 @@ impl DataPlane for GrpcDataPlane {
         }
         verify_weights(&w)?;
         Ok(Some(w))
-    }
-
-    fn reconnect(&mut self) -> Result<(), TransportError> {
-        self.stream = None;
-        let channel = self.runtime.block_on(connect_channel(&self.addr, self.connect_timeout))?;
-        self.client = learner_client(channel, self.token.as_deref());
-        Ok(())
     }
 
     fn kind(&self) -> TransportKind {

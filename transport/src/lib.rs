@@ -79,8 +79,6 @@ pub trait DataPlane {
     fn push(&mut self, chunk: &pb::TrajectoryChunk) -> Result<pb::ChunkAck, TransportError>;
     /// The newest weights if they are newer than `have` (checksum verified).
     fn newer_weights(&mut self, have: u64) -> Result<Option<pb::Weights>, TransportError>;
-    /// Drops the connection and opens a new one (after the learner restarted).
-    fn reconnect(&mut self) -> Result<(), TransportError>;
     fn kind(&self) -> TransportKind;
 }
 

@@ -534,12 +534,6 @@ impl DataPlane for ShmDataPlane {
         Ok(newest)
     }
 
-    fn reconnect(&mut self) -> Result<(), TransportError> {
-        self.ports = None;
-        self.ports()?;
-        Ok(())
-    }
-
     fn kind(&self) -> TransportKind {
         TransportKind::Shm
     }
