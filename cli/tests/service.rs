@@ -17,6 +17,15 @@ fn wait_addr(dir: &Path) -> String {
     format!("http://{}", wait_file(&dir.join("learner.addr"), 60))
 }
 
+/// `legnav learner --preset smoke` in `run` on a free port of 127.0.0.1, plus `extra`.
+fn smoke_learner(run: &Path, extra: &[&str]) -> Child {
+    legnav()
+        .args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
+        .args(extra)
+        .spawn()
+        .unwrap()
+}
+
 fn status(addr: &str) -> Option<Value> {
     let out = Command::new(env!("CARGO_BIN_EXE_legnav"))
         .args(["status", "--addr", addr, "--json"])
@@ -77,11 +86,7 @@ fn two_process_smoke_and_resume(transport: &str) {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let run_s = run.to_str().unwrap();
-    let learner = legnav()
-        .args(["learner", "--preset", "smoke", "--run-dir", run_s, "--listen", "127.0.0.1:0"])
-        .args(["--transport", transport])
-        .spawn()
-        .unwrap();
+    let learner = smoke_learner(&run, &["--transport", transport]);
     let mut procs = Killed(vec![learner]);
     let addr = wait_addr(&run);
     let actor = legnav()
@@ -149,10 +154,7 @@ async fn open_stream(
 fn bad_messages_are_rejected_and_counted() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let learner = legnav()
-        .args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
-        .spawn()
-        .unwrap();
+    let learner = smoke_learner(&run, &[]);
     let _procs = Killed(vec![learner]);
     let addr = wait_addr(&run);
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
@@ -628,12 +630,11 @@ fn mutual_tls_admits_certified_actors_only() {
     }
     let p = |f: &str| pki.join(f).to_str().unwrap().to_string();
     let run = dir.path().join("run");
-    let learner = legnav()
-        .args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
-        .args(["--transport", "grpc", "--tls-ca", &p("ca.pem"), "--tls-cert", &p("server.pem")])
-        .args(["--tls-key", &p("server.key")])
-        .spawn()
-        .unwrap();
+    let (ca, cert, key) = (p("ca.pem"), p("server.pem"), p("server.key"));
+    let learner = smoke_learner(
+        &run,
+        &["--transport", "grpc", "--tls-ca", &ca, "--tls-cert", &cert, "--tls-key", &key],
+    );
     let mut procs = Killed(vec![learner]);
     let port = wait_file(&run.join("learner.addr"), 60).rsplit(':').next().unwrap().to_string();
     let url = format!("https://127.0.0.1:{port}");
@@ -682,11 +683,7 @@ fn mutual_tls_admits_certified_actors_only() {
 fn shared_memory_from_a_grpc_only_learner_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let learner = legnav()
-        .args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
-        .args(["--transport", "grpc", "--metrics-addr", "off"])
-        .spawn()
-        .unwrap();
+    let learner = smoke_learner(&run, &["--transport", "grpc", "--metrics-addr", "off"]);
     let _procs = Killed(vec![learner]);
     let addr = wait_addr(&run);
     let out = Command::new(env!("CARGO_BIN_EXE_legnav"))
@@ -704,11 +701,7 @@ fn shared_memory_from_a_grpc_only_learner_is_a_clear_error() {
 fn an_actor_takes_its_batch_from_the_preset() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let learner = legnav()
-        .args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
-        .args(["--transport", "grpc", "--metrics-addr", "off"])
-        .spawn()
-        .unwrap();
+    let learner = smoke_learner(&run, &["--transport", "grpc", "--metrics-addr", "off"]);
     let _procs = Killed(vec![learner]);
     let addr = wait_addr(&run);
     let mut preset = legnav_policy::preset::TrainPreset::builtin("smoke").unwrap();
