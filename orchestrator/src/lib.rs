@@ -140,7 +140,9 @@ impl Orchestrator {
         }
     }
 
-    fn reject(&mut self, reason: &str) {
+    /// Counts a refused message (also one refused before it reached the orchestrator, such as
+    /// a call without the run token).
+    pub fn reject(&mut self, reason: &str) {
         *self.rejected.entry(reason.to_string()).or_default() += 1;
         metrics::counter!(
             "legnav_rejected_messages_total",

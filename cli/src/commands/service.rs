@@ -542,7 +542,6 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
         orchestrator.curriculum = c;
     }
     let orchestrator = Arc::new(Mutex::new(orchestrator));
-    let shared = Arc::new(Mutex::new(Shared::default()));
     let dashboard = crate::dashboard::DashboardState::new();
     let latest: Arc<Mutex<pb::LearnerStats>> = Arc::default();
     let weights: NewestWeights = Arc::default();
@@ -611,11 +610,15 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
         };
         let learner: Arc<dyn Fn() -> LearnerSnapshot + Send + Sync> =
             Arc::new(move || LearnerSnapshot::from_stats(&stats()));
+        // Refusals count with the orchestrator's own rejections (its status and /metrics).
+        let o = orchestrator.clone();
+        let auth =
+            legnav_transport::auth::require(opts.token.as_deref(), Arc::new(move || lock(&o).reject("auth")));
         let service = OrchestratorService { state: orchestrator, learner };
         grpc_server(opts.tls)?
             .add_service(tonic::service::interceptor::InterceptedService::new(
                 pb::orchestrator_server::OrchestratorServer::new(service),
-                server_auth(opts.token.as_deref(), &shared),
+                auth,
             ))
             .serve_with_incoming_shutdown(legnav_transport::grpc::incoming(listener), shutdown)
             .await
