@@ -157,13 +157,15 @@ impl LearnerCore {
     }
 
     /// Continues from `run_dir/checkpoint`; returns the orchestrator state it saved.
+    /// The networks go to `device` (a run may resume on another backend than it started on).
     pub fn resume(
         settings: LearnerSettings,
+        device: legnav_policy::device::Device,
         shared: Arc<Mutex<Shared>>,
         run_state: Arc<dyn Fn() -> String + Send + Sync>,
     ) -> Result<(Self, String), CheckpointError> {
         let (learner, mut state): (OffPolicy, LearnerState) =
-            OffPolicy::load_trainer(&checkpoint_dir(&settings.run_dir))?;
+            OffPolicy::load_trainer_on(&checkpoint_dir(&settings.run_dir), device)?;
         // The limiter's slack is a setting, not state.
         state.limiter.tolerance = settings.tolerance_updates;
         let saved = std::mem::take(&mut state.run_state);

@@ -449,8 +449,17 @@ impl OffPolicy {
         Ok(())
     }
 
-    /// Restores a learner and the driver's state from a trainer checkpoint.
+    /// Restores a learner and the driver's state from a trainer checkpoint, on the CPU device.
     pub fn load_trainer<S: serde::de::DeserializeOwned>(dir: &Path) -> Result<(Self, S), CheckpointError> {
+        Self::load_trainer_on(dir, crate::cpu_device())
+    }
+
+    /// The same onto `device`: the checkpoint holds plain little-endian tensors, so a run may
+    /// resume on another backend than the one that wrote it.
+    pub fn load_trainer_on<S: serde::de::DeserializeOwned>(
+        dir: &Path,
+        device: burn::prelude::Device,
+    ) -> Result<(Self, S), CheckpointError> {
         let what = dir.display().to_string();
         let state_path = dir.join("state.postcard");
         let bytes = std::fs::read(&state_path).map_err(io(&state_path))?;
@@ -461,7 +470,7 @@ impl OffPolicy {
         }
         let config: OffPolicyConfig = serde_json::from_str(&state.config_json)
             .map_err(|e| CheckpointError::State(what.clone(), format!("config: {e}")))?;
-        let mut learner = OffPolicy::new(config, state.observation_len, state.action_len, 0)
+        let mut learner = OffPolicy::new_on(config, state.observation_len, state.action_len, 0, device)
             .map_err(|e| CheckpointError::Mismatch(what.clone(), e))?;
         let nets_path = dir.join("networks.safetensors");
         let bytes = std::fs::read(&nets_path).map_err(io(&nets_path))?;
@@ -585,5 +594,50 @@ mod tests {
         let leftovers: Vec<_> =
             std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(leftovers.len(), 1, "temporary directories are cleaned up: {leftovers:?}");
+    }
+
+    /// A trainer moved to LibTorch through its checkpoint computes the updates flex computes
+    /// (up to the kernels' summation order), and a LibTorch trainer resumes on flex.
+    #[cfg(feature = "tch")]
+    #[test]
+    fn a_trainer_moves_between_flex_and_libtorch() {
+        use crate::replay::Batch;
+        let dir = tempfile::tempdir().unwrap();
+        let target = dir.path().join("ckpt");
+        let mut flex = small_calf_learner(4);
+        flex.save_trainer(&target, &0u32, 0, None).unwrap();
+        let device = crate::device::ComputeDevice::Libtorch.device().unwrap();
+        let (mut torch, _): (OffPolicy, u32) = OffPolicy::load_trainer_on(&target, device).unwrap();
+        let mut rng = Pcg64Mcg::seed_from_u64(8);
+        let mut values =
+            |n: usize| (0..n).map(|_| rand::RngExt::random_range(&mut rng, -1.0f32..1.0)).collect::<Vec<_>>();
+        let batch = Batch {
+            size: 8,
+            obs: values(8 * 77),
+            next_obs: values(8 * 77),
+            actions: values(16),
+            rewards: values(8),
+            terminated: vec![0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+        };
+        let close = |a: f32, b: f32| (a - b).abs() <= 1e-4 * (1.0 + a.abs().max(b.abs()));
+        for step in 0..3 {
+            let (a, b) = (flex.update(&batch), torch.update(&batch));
+            for (name, x, y) in
+                [("critic", a.critic, b.critic), ("actor", a.actor, b.actor), ("alpha", a.alpha, b.alpha)]
+            {
+                assert!(close(x, y), "update {step}: {name} loss flex {x} libtorch {y}");
+            }
+        }
+        let x = obs(6);
+        let act = |l: &mut OffPolicy| {
+            l.policy().act(&x, 6, ActMode::Deterministic, &mut Pcg64Mcg::seed_from_u64(0))
+        };
+        let (on_flex, on_torch) = (act(&mut flex), act(&mut torch));
+        assert!(on_flex.iter().zip(&on_torch).all(|(a, b)| close(*a, *b)), "{on_flex:?} vs {on_torch:?}");
+        // Back to flex: the weights bit for bit what the LibTorch trainer had.
+        torch.save_trainer(&target, &1u32, torch.updates(), None).unwrap();
+        let (mut back, extra): (OffPolicy, u32) = OffPolicy::load_trainer(&target).unwrap();
+        assert_eq!((extra, back.updates()), (1, 3));
+        assert_eq!(back.policy_bytes(0, None).unwrap(), torch.policy_bytes(0, None).unwrap());
     }
 }

@@ -8,6 +8,7 @@
 //! - [`acting`]: the inference copy of a policy, batched, with CALF's per-frame token cache.
 //! - [`replay`]: a uniform replay buffer that stores each LiDAR frame once.
 //! - [`offpolicy`]: SAC with automatic entropy tuning and TQC, as pure update functions.
+//! - [`device`]: which burn backend a learner runs on (`flex`, or LibTorch / CUDA behind features).
 //! - [`checkpoint`]: policy files (safetensors + header) and exact-resume trainer checkpoints.
 //! - [`ppo`]: PPO (GAE, clipped surrogate, global gradient-norm clipping) on any encoder.
 //! - [`train`]: the single-process off-policy loop over any [`legnav_sim::batch::BatchEnv`].
@@ -15,6 +16,7 @@
 pub mod acting;
 pub mod calf;
 pub mod checkpoint;
+pub mod device;
 pub mod encoder;
 pub mod nets;
 pub mod offpolicy;

@@ -289,10 +289,23 @@ fn scale_gradient(y: Tensor<2>, scale: f32) -> Tensor<2> {
 }
 
 impl OffPolicy {
-    /// A learner for `obs_len`-dimensional observations and `action_len` actions in [−1, 1].
+    /// A learner for `obs_len`-dimensional observations and `action_len` actions in [−1, 1],
+    /// on the CPU device.
     pub fn new(cfg: OffPolicyConfig, obs_len: usize, action_len: usize, seed: u64) -> Result<Self, String> {
+        Self::new_on(cfg, obs_len, action_len, seed, crate::cpu_device())
+    }
+
+    /// The same learner on `plain` (a device without autodiff; see [`crate::device`]). The
+    /// initial weights depend on the backend's generator, so a seed gives the same network only
+    /// on the same backend; the update noise is ours and the same everywhere.
+    pub fn new_on(
+        cfg: OffPolicyConfig,
+        obs_len: usize,
+        action_len: usize,
+        seed: u64,
+        plain: Device,
+    ) -> Result<Self, String> {
         cfg.validate(obs_len)?;
-        let plain = crate::cpu_device();
         plain.seed(seed);
         let device = plain.clone().autodiff();
         let (n_critics, outputs) = match cfg.critic {

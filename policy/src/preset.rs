@@ -92,6 +92,10 @@ pub struct RunSection {
     pub replay_capacity: usize,
     pub checkpoint_every_env_steps: usize,
     pub log_every_env_steps: usize,
+    /// Where the learner's networks run (`flex`, `libtorch`, `cuda:N`; see
+    /// [`crate::device`]). Actors always act on `flex`.
+    #[serde(default)]
+    pub device: crate::device::ComputeDevice,
 }
 
 const BUILTIN: [(&str, &str); 6] = [

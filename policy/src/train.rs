@@ -198,7 +198,12 @@ impl OffPolicyTrainer {
 
     /// Continues from a trainer checkpoint; call [`OffPolicyTrainer::begin`] next.
     pub fn resume(dir: &Path) -> Result<Self, CheckpointError> {
-        let (learner, mut state): (OffPolicy, LoopState) = OffPolicy::load_trainer(dir)?;
+        Self::resume_on(dir, crate::cpu_device())
+    }
+
+    /// The same with the learner on `device`.
+    pub fn resume_on(dir: &Path, device: crate::device::Device) -> Result<Self, CheckpointError> {
+        let (learner, mut state): (OffPolicy, LoopState) = OffPolicy::load_trainer_on(dir, device)?;
         if state.buffer.layout().observation_len() != learner.observation_len() {
             return Err(CheckpointError::Mismatch(
                 dir.display().to_string(),
