@@ -174,6 +174,10 @@ enum Command {
         /// Single-process: override the number of environments.
         #[arg(long)]
         envs: Option<usize>,
+        /// Where the learner's networks run: `flex` (pure-Rust CPU), or with the `tch` / `cuda`
+        /// cargo features `libtorch` and `cuda:N` (default: the preset's `run.device`).
+        #[arg(long, value_name = "DEVICE")]
+        device: Option<legnav_policy::device::ComputeDevice>,
         /// Service: number of actor processes.
         #[arg(long)]
         actors: Option<usize>,
@@ -207,6 +211,10 @@ enum Command {
         /// Continue from DIR/checkpoint.
         #[arg(long)]
         resume: bool,
+        /// Where the learner's networks run: `flex` (pure-Rust CPU), or with the `tch` / `cuda`
+        /// cargo features `libtorch` and `cuda:N` (default: the preset's `run.device`).
+        #[arg(long, value_name = "DEVICE")]
+        device: Option<legnav_policy::device::ComputeDevice>,
         /// File holding the run's shared token (else $LEGNAV_TOKEN; never a command-line
         /// value, which every user can read in the process list).
         #[arg(long, value_name = "FILE")]
@@ -399,6 +407,9 @@ enum BenchCommand {
         /// Seconds timed per measurement.
         #[arg(long, default_value_t = 5.0)]
         seconds: f64,
+        /// The learner's device: `flex`, or with the `tch` / `cuda` features `libtorch`, `cuda:N`.
+        #[arg(long, default_value = "flex")]
+        device: legnav_policy::device::ComputeDevice,
         #[command(flatten)]
         config: ConfigArgs,
         #[arg(long)]
@@ -600,6 +611,7 @@ fn run(cli: Cli) -> Result<()> {
             steps,
             seed,
             envs,
+            device,
             actors,
             envs_per_actor,
             transport,
@@ -615,6 +627,7 @@ fn run(cli: Cli) -> Result<()> {
                     steps,
                     seed,
                     envs,
+                    device,
                 });
             }
             let (mut p, run_dir, resume) = match &resume {
@@ -652,6 +665,9 @@ fn run(cli: Cli) -> Result<()> {
             if let Some(s) = seed {
                 p.seed = s;
             }
+            if let Some(d) = device {
+                p.run.device = d;
+            }
             p.validate().map_err(anyhow::Error::msg)?;
             let metrics_addr = legnav::telemetry::parse_addr(&metrics_addr)?;
             service::run_train(service::TrainServiceOptions {
@@ -669,6 +685,7 @@ fn run(cli: Cli) -> Result<()> {
             run_dir,
             listen,
             resume,
+            device,
             token_file,
             transport,
             orchestrator,
@@ -677,7 +694,7 @@ fn run(cli: Cli) -> Result<()> {
             supervisor_pid,
         } => {
             let tls = tls.apply()?;
-            let preset = if resume && config.is_none() && preset.is_none() {
+            let mut preset = if resume && config.is_none() && preset.is_none() {
                 let path = run_dir.join("config.toml");
                 let text =
                     std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
@@ -685,6 +702,9 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 service::load_preset(preset.as_deref(), config.as_deref())?
             };
+            if let Some(d) = device {
+                preset.run.device = d;
+            }
             let metrics_addr = legnav::telemetry::parse_addr(&metrics_addr)?;
             service::run_learner(service::LearnerOptions {
                 preset,
@@ -811,9 +831,9 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench {
-            what: BenchCommand::Learner { model, algo, batch, act_batch, seconds, config, json },
+            what: BenchCommand::Learner { model, algo, batch, act_batch, seconds, device, config, json },
         } => {
-            let r = learner::bench(model, &algo, &batch, &act_batch, seconds, &config.load()?)?;
+            let r = learner::bench(model, &algo, &batch, &act_batch, seconds, device, &config.load()?)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {

@@ -317,6 +317,58 @@ fn bench_learner_prints_the_documented_json() {
     assert!(r[1..].iter().all(|x| x["act_batch"] == 2 && x["obs_per_s"].as_f64().unwrap() > 0.0));
 }
 
+/// The learner's device is a runtime choice: a name that is no device, or a backend this
+/// binary was built without, is an error that says what to do; LibTorch runs where built in.
+#[test]
+fn learner_devices_are_checked_and_run() {
+    let bench = |device: &str| {
+        legnav(&[
+            "bench",
+            "learner",
+            "--device",
+            device,
+            "--batch",
+            "8",
+            "--act-batch",
+            "2",
+            "--seconds",
+            "0.05",
+            "--json",
+        ])
+    };
+    let out = bench("gpu");
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("unknown device \"gpu\""), "{}", stderr(&out));
+    if cfg!(feature = "tch") {
+        let out = bench("libtorch");
+        assert!(out.status.success(), "{}", stderr(&out));
+        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["backend"], "libtorch");
+        assert!(v["results"][0]["grad_steps_per_s"].as_f64().unwrap() > 0.0);
+    } else {
+        for device in ["libtorch", "cuda:0"] {
+            let out = bench(device);
+            assert!(!out.status.success());
+            let feature = if device == "libtorch" { "tch" } else { "cuda" };
+            assert!(stderr(&out).contains(&format!("--features {feature}")), "{}", stderr(&out));
+        }
+    }
+    let out = bench("cubecl-cuda:0");
+    assert!(!out.status.success(), "no CubeCL CUDA build or GPU here");
+    // A training on a GPU this machine lacks stops before it writes anything.
+    if Path::new("/dev/nvidia0").exists() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let args = ["train", "--single-process", "--preset", "smoke", "--steps", "8", "--device", "cuda:0"];
+    let out = legnav(&[&args[..], &["--run-dir", run.to_str().unwrap()]].concat());
+    assert!(!out.status.success());
+    let why = if cfg!(feature = "tch") { "sees 0 CUDA device" } else { "--features cuda" };
+    assert!(stderr(&out).contains(why), "{}", stderr(&out));
+    assert!(!run.exists(), "nothing was written");
+}
+
 /// A tiny CALF + SAC run: progress lines, checkpoint, policy file, resolved config; resuming
 /// continues the step and update counters; a typo in the preset is a named error.
 #[test]

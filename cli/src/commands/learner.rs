@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Result, bail};
 use legnav_policy::acting::{ActMode, TokenCache};
 use legnav_policy::calf::{CalfConfig, ScanPadding};
+use legnav_policy::device::ComputeDevice;
 use legnav_policy::encoder::EncoderSpec;
 use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
 use legnav_policy::ppo::{Ppo, PpoConfig};
@@ -161,7 +162,7 @@ pub enum LearnerResult {
 #[derive(Debug, Serialize)]
 pub struct LearnerBench {
     pub bench: &'static str,
-    pub backend: &'static str,
+    pub backend: String,
     pub threads: usize,
     pub results: Vec<LearnerResult>,
 }
@@ -206,8 +207,10 @@ pub fn bench(
     batches: &[usize],
     act_batches: &[usize],
     seconds: f64,
+    device: ComputeDevice,
     sim: &SimConfig,
 ) -> Result<LearnerBench> {
+    let on = device.device()?;
     if batches.is_empty() && act_batches.is_empty() {
         bail!("nothing to time: give --batch and/or --act-batch sizes");
     }
@@ -219,7 +222,8 @@ pub fn bench(
             let cfg =
                 OffPolicyConfig { batch_size: b, ..learner_config(model, algo, sim, ScanPadding::Zero) };
             let buffer = fill_replay(sim, &cfg, 4096, 1)?;
-            let mut learner = OffPolicy::new(cfg, obs_len, 2, 1).map_err(anyhow::Error::msg)?;
+            let mut learner =
+                OffPolicy::new_on(cfg, obs_len, 2, 1, on.clone()).map_err(anyhow::Error::msg)?;
             let mut rng = Pcg64Mcg::seed_from_u64(2);
             let mut batch = Batch::default();
             let (rate, n) = time(seconds, 3, || {
@@ -242,7 +246,7 @@ pub fn bench(
     if !act_batches.is_empty() {
         let cfg = learner_config(model, RlAlgo::Sac, sim, ScanPadding::Zero);
         let buffer = fill_replay(sim, &cfg, 512, 3)?;
-        let mut learner = OffPolicy::new(cfg, obs_len, 2, 1).map_err(anyhow::Error::msg)?;
+        let mut learner = OffPolicy::new_on(cfg, obs_len, 2, 1, on.clone()).map_err(anyhow::Error::msg)?;
         let policy = learner.policy().clone();
         let mut rng = Pcg64Mcg::seed_from_u64(4);
         for &rows in act_batches {
@@ -279,5 +283,5 @@ pub fn bench(
             }
         }
     }
-    Ok(LearnerBench { bench: "learner", backend: "flex", threads: rayon::current_num_threads(), results })
+    Ok(LearnerBench { bench: "learner", backend: device.to_string(), threads: device.threads(), results })
 }

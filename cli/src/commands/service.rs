@@ -140,8 +140,10 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         token: opts.token.clone(),
     };
     let has_checkpoint = legnav_learner::checkpoint_dir(&opts.run_dir).join("state.postcard").exists();
+    let device = preset.run.device.device()?;
+    info!(device = %preset.run.device, "learner networks on this device");
     let core = if opts.resume && has_checkpoint {
-        let (core, saved) = LearnerCore::resume(settings, shared.clone(), run_state)
+        let (core, saved) = LearnerCore::resume(settings, device, shared.clone(), run_state)
             .with_context(|| format!("resuming the learner from {}", opts.run_dir.display()))?;
         if let (Some(o), Ok(c)) = (&embedded, serde_json::from_str::<Curriculum>(&saved)) {
             lock(o).curriculum = c;
@@ -151,8 +153,9 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         if has_checkpoint {
             bail!("{} already holds a checkpoint; pass --resume to continue it", opts.run_dir.display());
         }
-        let learner = OffPolicy::new(preset.learner.clone(), sim.observation_len(), 2, preset.seed)
-            .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
+        let learner =
+            OffPolicy::new_on(preset.learner.clone(), sim.observation_len(), 2, preset.seed, device)
+                .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
         LearnerCore::new(learner, settings, shared.clone(), run_state)
     };
     let layout = core.learner.config().replay_layout(sim.observation_len());

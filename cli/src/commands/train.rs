@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
+use legnav_policy::device::ComputeDevice;
 use legnav_policy::offpolicy::OffPolicy;
 use legnav_policy::preset::TrainPreset;
 use legnav_policy::train::OffPolicyTrainer;
@@ -26,6 +27,8 @@ pub struct TrainOptions {
     pub steps: Option<usize>,
     pub seed: Option<u64>,
     pub envs: Option<usize>,
+    /// Overrides the preset's `run.device`.
+    pub device: Option<ComputeDevice>,
 }
 
 /// Outcome counts of the episodes that ended since the last log line.
@@ -88,6 +91,9 @@ fn load_preset(opts: &TrainOptions) -> Result<TrainPreset> {
     if let Some(envs) = opts.envs {
         preset.sim.envs = envs;
     }
+    if let Some(device) = opts.device {
+        preset.run.device = device;
+    }
     preset.validate().map_err(anyhow::Error::msg)?;
     Ok(preset)
 }
@@ -104,7 +110,10 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
             if let Some(steps) = opts.steps {
                 preset.run.total_env_steps = steps;
             }
-            let trainer = OffPolicyTrainer::resume(&dir.join("checkpoint"))
+            if let Some(device) = opts.device {
+                preset.run.device = device;
+            }
+            let trainer = OffPolicyTrainer::resume_on(&dir.join("checkpoint"), preset.run.device.device()?)
                 .with_context(|| format!("resuming from {}", dir.display()))?;
             info!(dir = %dir.display(), env_steps = trainer.progress().env_steps, updates = trainer.progress().updates, "resumed");
             (preset, dir.clone(), trainer)
@@ -119,8 +128,10 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
                 );
             }
             let sim = SimConfig::profile(&preset.sim.profile)?;
-            let learner = OffPolicy::new(preset.learner.clone(), sim.observation_len(), 2, preset.seed)
-                .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
+            let device = preset.run.device.device()?;
+            let learner =
+                OffPolicy::new_on(preset.learner.clone(), sim.observation_len(), 2, preset.seed, device)
+                    .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
             let cap = preset.run.replay_capacity;
             (preset.clone(), dir, OffPolicyTrainer::like_service(learner, preset.seed, cap))
         }
@@ -150,6 +161,7 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
         run_dir = %run_dir.display(),
         envs = preset.sim.envs,
         steps = preset.run.total_env_steps,
+        device = %preset.run.device,
         "training single-process"
     );
     let mut progress_file = std::fs::OpenOptions::new()
