@@ -636,7 +636,7 @@ mod tests {
         assert!(on_flex.iter().zip(&on_torch).all(|(a, b)| close(*a, *b)), "{on_flex:?} vs {on_torch:?}");
         // Back to flex: the weights bit for bit what the LibTorch trainer had.
         torch.save_trainer(&target, &1u32, torch.updates(), None).unwrap();
-        let (mut back, extra): (OffPolicy, u32) = OffPolicy::load_trainer(&target).unwrap();
+        let (back, extra): (OffPolicy, u32) = OffPolicy::load_trainer(&target).unwrap();
         assert_eq!((extra, back.updates()), (1, 3));
         assert_eq!(back.policy_bytes(0, None).unwrap(), torch.policy_bytes(0, None).unwrap());
     }
