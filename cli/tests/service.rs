@@ -137,6 +137,27 @@ fn two_process_smoke_over_shared_memory_and_resume() {
     two_process_smoke_and_resume("shm");
 }
 
+/// The learner on LibTorch, the actor on flex: the weights cross backends as policy files, and
+/// the run's resolved config names the device.
+#[cfg(feature = "tch")]
+#[test]
+fn a_libtorch_learner_trains_a_flex_actor() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let learner = smoke_learner(&run, &["--device", "libtorch", "--transport", "grpc"]);
+    let mut procs = Killed(vec![learner]);
+    let addr = wait_addr(&run);
+    let actor =
+        legnav().args(["actor", "--learner", &addr, "--envs", "4", "--chunk-steps", "16"]).spawn().unwrap();
+    procs.0.push(actor);
+    let s = wait_status(&addr, 120, "updates and weights at the actor", |s| {
+        u(s, "learner_updates") > 0 && u(&s["actors"][0], "weights_version") >= 1
+    });
+    assert_eq!(s["rejected_messages"], 0, "{s}");
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(config.contains("device = \"libtorch\""), "{config}");
+}
+
 /// A trajectory stream to the learner: where chunks go in, and the acks.
 async fn open_stream(
     client: &mut pb::learner_client::LearnerClient<tonic::transport::Channel>,
