@@ -26,9 +26,9 @@ pub mod replay;
 pub mod tagd;
 pub mod train;
 
-/// The CPU device every learner uses: burn's pure-Rust `flex` backend (chosen by measurement,
-/// see `burn-notes.md`: fastest pure-Rust backend at batch 1 and within 0.5–0.65× of PyTorch
-/// at batch 256).
+/// The default device, and the one every acting copy and policy file uses: burn's pure-Rust
+/// `flex` backend (chosen by measurement, see `burn-notes.md`: fastest pure-Rust backend, and
+/// the fastest of all at batch 1). Learners may run elsewhere: see [`device`].
 pub fn cpu_device() -> burn::prelude::Device {
     burn::prelude::Device::flex()
 }
