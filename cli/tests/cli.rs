@@ -290,13 +290,15 @@ fn model_summary_counts_match_the_public_code() {
     assert_eq!(v["total"], 236_096 + 260 + 8_321);
 }
 
-#[test]
-fn bench_learner_prints_the_documented_json() {
-    let out = legnav(&[
+/// `legnav bench learner` on DEVICE with a batch of 8, acting batch 2, 50 ms per figure.
+fn tiny_bench_learner(device: &str) -> Output {
+    legnav(&[
         "bench",
         "learner",
         "--algo",
         "sac",
+        "--device",
+        device,
         "--batch",
         "8",
         "--act-batch",
@@ -304,7 +306,12 @@ fn bench_learner_prints_the_documented_json() {
         "--seconds",
         "0.05",
         "--json",
-    ]);
+    ])
+}
+
+#[test]
+fn bench_learner_prints_the_documented_json() {
+    let out = tiny_bench_learner("flex");
     assert!(out.status.success(), "{}", stderr(&out));
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["bench"], "learner");
@@ -321,21 +328,7 @@ fn bench_learner_prints_the_documented_json() {
 /// binary was built without, is an error that says what to do; LibTorch runs where built in.
 #[test]
 fn learner_devices_are_checked_and_run() {
-    let bench = |device: &str| {
-        legnav(&[
-            "bench",
-            "learner",
-            "--device",
-            device,
-            "--batch",
-            "8",
-            "--act-batch",
-            "2",
-            "--seconds",
-            "0.05",
-            "--json",
-        ])
-    };
+    let bench = tiny_bench_learner;
     let out = bench("gpu");
     assert!(!out.status.success());
     assert!(stderr(&out).contains("unknown device \"gpu\""), "{}", stderr(&out));
