@@ -32,9 +32,10 @@ pub enum DeviceError {
     Unknown(String),
     #[error(
         "device {device} needs the `{feature}` cargo feature, which this legnav was built without \
-         (rebuild with `cargo build --release --features {feature}`; the README says what it needs)"
+         (its devices: {available}; rebuild with `cargo build --release --features {feature}`, \
+         the README says what it needs)"
     )]
-    NotCompiled { device: ComputeDevice, feature: &'static str },
+    NotCompiled { device: ComputeDevice, feature: &'static str, available: String },
     #[error("device {device} is not available: {why}")]
     Unavailable { device: ComputeDevice, why: String },
 }
@@ -50,26 +51,9 @@ impl ComputeDevice {
         }
     }
 
-    /// Whether this binary has the backend compiled in.
-    pub fn is_compiled(self) -> bool {
-        match self {
-            Self::Flex => true,
-            Self::Libtorch | Self::LibtorchCuda(_) => cfg!(feature = "tch"),
-            Self::CubeclCuda(_) => cfg!(feature = "cubecl-cuda"),
-        }
-    }
-
     /// The burn device, after checking that the backend is compiled in and, for LibTorch's CUDA,
     /// that libtorch sees that GPU (burn would otherwise panic on the first tensor).
     pub fn device(self) -> Result<Device, DeviceError> {
-        if !self.is_compiled() {
-            let feature = self.feature().unwrap_or("flex");
-            return Err(DeviceError::NotCompiled { device: self, feature });
-        }
-        self.compiled_device()
-    }
-
-    fn compiled_device(self) -> Result<Device, DeviceError> {
         match self {
             Self::Flex => Ok(Device::flex()),
             #[cfg(feature = "tch")]
@@ -80,8 +64,13 @@ impl ComputeDevice {
             }
             #[cfg(feature = "cubecl-cuda")]
             Self::CubeclCuda(index) => Ok(Device::cuda(index)),
-            #[allow(unreachable_patterns)] // every arm above exists only with its feature
-            _ => Err(DeviceError::NotCompiled { device: self, feature: self.feature().unwrap_or("flex") }),
+            // Only the devices whose backend is compiled in have an arm above.
+            #[allow(unreachable_patterns)]
+            _ => Err(DeviceError::NotCompiled {
+                device: self,
+                feature: self.feature().unwrap_or("flex"),
+                available: Self::compiled_names().join(", "),
+            }),
         }
     }
 
@@ -95,7 +84,7 @@ impl ComputeDevice {
         }
     }
 
-    /// Every device name this binary can run, for `--help` texts and errors.
+    /// Every device name this binary can run, as the errors list them.
     pub fn compiled_names() -> Vec<&'static str> {
         let mut names = vec!["flex"];
         if cfg!(feature = "tch") {
