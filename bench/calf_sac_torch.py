@@ -6,12 +6,15 @@ residual + LayerNorm, MLP 256-128; actor mu/log-sigma heads on the embedding; tw
 loss trains critics + encoder, actor on the detached embedding, alpha, polyak on critics and
 encoder. CPU, 2 threads by default.
 
-    python bench/calf_sac_torch.py --batch 256 512 --seconds 5 --threads 2
+    python bench/calf_sac_torch.py --batch 256 512 --seconds 5 --threads 2 [--rounds 5]
+
+`bench/vs-pytorch.sh` alternates this script with `legnav bench learner` and prints the ratio.
 """
 import argparse
 import copy
 import json
 import math
+import statistics
 import time
 
 import torch
@@ -89,6 +92,7 @@ def main():
     p.add_argument("--batch", type=int, nargs="+", default=[256])
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--rounds", type=int, default=1, help="timed windows; the reported rate is their median")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -133,11 +137,15 @@ def main():
                         pt.mul_(0.995).add_(ps, alpha=0.005)
 
         step()
-        n, start = 0, time.perf_counter()
-        while n < 3 or time.perf_counter() - start < a.seconds:
-            step()
-            n += 1
-        results.append({"algo": "sac", "batch": b, "grad_steps_per_s": n / (time.perf_counter() - start), "timed": n})
+        rounds, timed = [], 0
+        for _ in range(max(a.rounds, 1)):
+            n, start = 0, time.perf_counter()
+            while n < 3 or time.perf_counter() - start < a.seconds:
+                step()
+                n += 1
+            rounds.append(n / (time.perf_counter() - start))
+            timed += n
+        results.append({"algo": "sac", "batch": b, "grad_steps_per_s": statistics.median(rounds), "rounds": rounds, "timed": timed})
     print(json.dumps({"bench": "learner-torch", "torch": torch.__version__, "threads": a.threads, "results": results}))
 
 

@@ -404,9 +404,12 @@ enum BenchCommand {
         /// Comma-separated acting batch sizes (timed with and without the token cache).
         #[arg(long, value_delimiter = ',', default_value = "1,256")]
         act_batch: Vec<usize>,
-        /// Seconds timed per measurement.
+        /// Seconds timed per measurement window.
         #[arg(long, default_value_t = 5.0)]
         seconds: f64,
+        /// Timed windows per measurement; the reported rate is their median (all are in `rounds`).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+        rounds: u32,
         /// The learner's device: `flex`, or with the `tch` / `cuda` features `libtorch`, `cuda:N`.
         #[arg(long, default_value = "flex")]
         device: legnav_policy::device::ComputeDevice,
@@ -831,9 +834,18 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench {
-            what: BenchCommand::Learner { model, algo, batch, act_batch, seconds, device, config, json },
+            what:
+                BenchCommand::Learner { model, algo, batch, act_batch, seconds, rounds, device, config, json },
         } => {
-            let r = learner::bench(model, &algo, &batch, &act_batch, seconds, device, &config.load()?)?;
+            let r = learner::bench(
+                model,
+                &algo,
+                &batch,
+                &act_batch,
+                learner::Windows { seconds, rounds: rounds as usize },
+                device,
+                &config.load()?,
+            )?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {

@@ -305,6 +305,8 @@ fn tiny_bench_learner(device: &str) -> Output {
         "2",
         "--seconds",
         "0.05",
+        "--rounds",
+        "3",
         "--json",
     ])
 }
@@ -319,6 +321,15 @@ fn bench_learner_prints_the_documented_json() {
     assert_eq!(r[0]["algo"], "sac");
     assert_eq!(r[0]["batch"], 8);
     assert!(r[0]["grad_steps_per_s"].as_f64().unwrap() > 0.0);
+    // Every measurement reports its three windows and their median.
+    for x in r {
+        let mut rounds: Vec<f64> =
+            x["rounds"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        assert_eq!(rounds.len(), 3, "{x}");
+        rounds.sort_by(f64::total_cmp);
+        let rate = x.get("grad_steps_per_s").or(x.get("obs_per_s")).and_then(Value::as_f64).unwrap();
+        assert_eq!(rate, rounds[1], "{x}");
+    }
     let cached: Vec<bool> = r[1..].iter().map(|x| x["token_cache"].as_bool().unwrap()).collect();
     assert_eq!(cached, vec![false, true]);
     assert!(r[1..].iter().all(|x| x["act_batch"] == 2 && x["obs_per_s"].as_f64().unwrap() > 0.0));

@@ -155,8 +155,17 @@ pub fn summary(model: ModelKind, algo: super::bench::RlBenchAlgo, sim: &SimConfi
 #[derive(Debug, Serialize)]
 #[serde(untagged)]
 pub enum LearnerResult {
-    Update { algo: &'static str, model: &'static str, batch: usize, grad_steps_per_s: f64, timed: u64 },
-    Act { act_batch: usize, token_cache: bool, obs_per_s: f64, timed: u64 },
+    /// `grad_steps_per_s` is the median of `rounds` (one rate per timed window).
+    Update {
+        algo: &'static str,
+        model: &'static str,
+        batch: usize,
+        grad_steps_per_s: f64,
+        rounds: Vec<f64>,
+        timed: u64,
+    },
+    /// `obs_per_s` is the median of `rounds`.
+    Act { act_batch: usize, token_cache: bool, obs_per_s: f64, rounds: Vec<f64>, timed: u64 },
 }
 
 #[derive(Debug, Serialize)]
@@ -189,16 +198,49 @@ fn fill_replay(
     Ok(trainer.state.buffer)
 }
 
-fn time<F: FnMut() -> Result<()>>(seconds: f64, min_iterations: u64, mut f: F) -> Result<(f64, u64)> {
-    f()?; // warm-up: first-use initialisation and allocator growth are not timed
-    let start = Instant::now();
-    let budget = Duration::from_secs_f64(seconds);
-    let mut n = 0;
-    while n < min_iterations || start.elapsed() < budget {
-        f()?;
-        n += 1;
+/// Rates of `rounds` back-to-back windows of `seconds` each (after one untimed warm-up call:
+/// first-use initialisation and allocator growth), with their median: on a shared machine one
+/// window can land in a burst of someone else's load, the median of several rarely does.
+pub struct Timing {
+    pub median: f64,
+    pub per_round: Vec<f64>,
+    pub iterations: u64,
+}
+
+/// How long each measurement is timed: `rounds` windows of `seconds`.
+#[derive(Debug, Clone, Copy)]
+pub struct Windows {
+    pub seconds: f64,
+    pub rounds: usize,
+}
+
+fn time<F: FnMut() -> Result<()>>(windows: Windows, min_iterations: u64, mut f: F) -> Result<Timing> {
+    f()?;
+    let budget = Duration::from_secs_f64(windows.seconds);
+    let mut per_round = Vec::with_capacity(windows.rounds.max(1));
+    let mut iterations = 0;
+    for _ in 0..windows.rounds.max(1) {
+        let start = Instant::now();
+        let mut n = 0;
+        while n < min_iterations || start.elapsed() < budget {
+            f()?;
+            n += 1;
+        }
+        per_round.push(n as f64 / start.elapsed().as_secs_f64());
+        iterations += n;
     }
-    Ok((n as f64 / start.elapsed().as_secs_f64(), n))
+    Ok(Timing { median: median(&per_round), per_round, iterations })
+}
+
+/// The middle value (the mean of the two middle ones for an even count); 0 for none.
+pub fn median(values: &[f64]) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => 0.0,
+        n if n % 2 == 1 => v[n / 2],
+        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
+    }
 }
 
 pub fn bench(
@@ -206,7 +248,7 @@ pub fn bench(
     algos: &[RlAlgo],
     batches: &[usize],
     act_batches: &[usize],
-    seconds: f64,
+    windows: Windows,
     device: ComputeDevice,
     sim: &SimConfig,
 ) -> Result<LearnerBench> {
@@ -226,7 +268,7 @@ pub fn bench(
                 OffPolicy::new_on(cfg, obs_len, 2, 1, on.clone()).map_err(anyhow::Error::msg)?;
             let mut rng = Pcg64Mcg::seed_from_u64(2);
             let mut batch = Batch::default();
-            let (rate, n) = time(seconds, 3, || {
+            let timing = time(windows, 3, || {
                 buffer.sample(b, &mut rng, &mut batch);
                 let losses = learner.update(&batch);
                 if !losses.critic.is_finite() {
@@ -238,8 +280,9 @@ pub fn bench(
                 algo: algo.name(),
                 model: model_name,
                 batch: b,
-                grad_steps_per_s: rate,
-                timed: n,
+                grad_steps_per_s: timing.median,
+                rounds: timing.per_round,
+                timed: timing.iterations,
             });
         }
     }
@@ -260,7 +303,7 @@ pub fn bench(
                 let mut cache = TokenCache::default();
                 let starts = vec![false; rows];
                 let mut first = true;
-                let (rate, n) = time(seconds, 3, || {
+                let timing = time(windows, 3, || {
                     let a = if use_cache {
                         // The first call fills the cache; the timed ones encode one frame per row.
                         let s = if first { vec![true; rows] } else { starts.clone() };
@@ -277,11 +320,25 @@ pub fn bench(
                 results.push(LearnerResult::Act {
                     act_batch: rows,
                     token_cache: use_cache,
-                    obs_per_s: rate * rows as f64,
-                    timed: n,
+                    obs_per_s: timing.median * rows as f64,
+                    rounds: timing.per_round.iter().map(|r| r * rows as f64).collect(),
+                    timed: timing.iterations,
                 });
             }
         }
     }
     Ok(LearnerBench { bench: "learner", backend: device.to_string(), threads: device.threads(), results })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::median;
+
+    #[test]
+    fn median_by_hand() {
+        assert_eq!(median(&[]), 0.0);
+        assert_eq!(median(&[7.0]), 7.0);
+        assert_eq!(median(&[5.0, 1.0, 3.0]), 3.0);
+        assert_eq!(median(&[4.0, 1.0, 3.0, 10.0]), 3.5);
+    }
 }

@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# The CALF-SAC update in LegNav and in PyTorch, alternated ROUNDS times (one timed window each,
+# so slow swings in a shared machine's load hit both sides alike), with medians and their ratio.
+#
+#   bench/vs-pytorch.sh [ROUNDS] [DEVICE] [BATCH] [SECONDS]      e.g. bench/vs-pytorch.sh 7 libtorch 256 5
+#
+# Needs a release `legnav` (LEGNAV, default target/release/legnav; a `--features tch` build for
+# DEVICE=libtorch) and a python with torch (PYTHON, default python3).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+rounds="${1:-5}" device="${2:-flex}" batch="${3:-256}" seconds="${4:-5}"
+legnav="${LEGNAV:-target/release/legnav}" python="${PYTHON:-python3}"
+ours=() theirs=()
+for _ in $(seq "$rounds"); do
+  ours+=("$("$legnav" bench learner --device "$device" --algo sac --batch "$batch" --act-batch 1 \
+    --seconds "$seconds" --json | "$python" -c 'import json, sys; print(json.load(sys.stdin)["results"][0]["grad_steps_per_s"])')")
+  theirs+=("$("$python" bench/calf_sac_torch.py --batch "$batch" --seconds "$seconds" --threads 2 \
+    | "$python" -c 'import json, sys; print(json.load(sys.stdin)["results"][0]["grad_steps_per_s"])')")
+done
+"$python" - "$device" "$batch" "${ours[*]}" "${theirs[*]}" <<'PY'
+import json, statistics, sys
+device, batch, ours, theirs = sys.argv[1], int(sys.argv[2]), [float(x) for x in sys.argv[3].split()], [float(x) for x in sys.argv[4].split()]
+m, t = statistics.median(ours), statistics.median(theirs)
+print(json.dumps({"bench": "vs-pytorch", "device": device, "batch": batch, "legnav": ours, "pytorch": theirs,
+                  "legnav_median": m, "pytorch_median": t, "ratio": m / t}))
+PY
