@@ -198,13 +198,11 @@ fn fill_replay(
     Ok(trainer.state.buffer)
 }
 
-/// Rates of `rounds` back-to-back windows of `seconds` each (after one untimed warm-up call:
-/// first-use initialisation and allocator growth), with their median: on a shared machine one
-/// window can land in a burst of someone else's load, the median of several rarely does.
-pub struct Timing {
-    pub median: f64,
-    pub per_round: Vec<f64>,
-    pub iterations: u64,
+/// One measurement: the rate of each window, their median, the calls timed in all.
+struct Timing {
+    median: f64,
+    per_round: Vec<f64>,
+    iterations: u64,
 }
 
 /// How long each measurement is timed: `rounds` windows of `seconds`.
@@ -214,12 +212,16 @@ pub struct Windows {
     pub rounds: usize,
 }
 
+/// Rates of back-to-back windows (after one untimed warm-up call: first-use initialisation and
+/// allocator growth), with their median: on a shared machine one window can land in a burst of
+/// someone else's load, the median of several rarely does.
 fn time<F: FnMut() -> Result<()>>(windows: Windows, min_iterations: u64, mut f: F) -> Result<Timing> {
     f()?;
     let budget = Duration::from_secs_f64(windows.seconds);
-    let mut per_round = Vec::with_capacity(windows.rounds.max(1));
+    let rounds = windows.rounds.max(1);
+    let mut per_round = Vec::with_capacity(rounds);
     let mut iterations = 0;
-    for _ in 0..windows.rounds.max(1) {
+    for _ in 0..rounds {
         let start = Instant::now();
         let mut n = 0;
         while n < min_iterations || start.elapsed() < budget {
