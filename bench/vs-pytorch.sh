@@ -10,12 +10,13 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 rounds="${1:-5}" device="${2:-flex}" batch="${3:-256}" seconds="${4:-5}"
 legnav="${LEGNAV:-target/release/legnav}" python="${PYTHON:-python3}"
+# Both benchmarks print JSON whose first result is the update's rate.
+first_rate() { "$python" -c 'import json, sys; print(json.load(sys.stdin)["results"][0]["grad_steps_per_s"])'; }
 ours=() theirs=()
 for _ in $(seq "$rounds"); do
   ours+=("$("$legnav" bench learner --device "$device" --algo sac --batch "$batch" --act-batch 1 \
-    --seconds "$seconds" --json | "$python" -c 'import json, sys; print(json.load(sys.stdin)["results"][0]["grad_steps_per_s"])')")
-  theirs+=("$("$python" bench/calf_sac_torch.py --batch "$batch" --seconds "$seconds" --threads 2 \
-    | "$python" -c 'import json, sys; print(json.load(sys.stdin)["results"][0]["grad_steps_per_s"])')")
+    --seconds "$seconds" --json | first_rate)")
+  theirs+=("$("$python" bench/calf_sac_torch.py --batch "$batch" --seconds "$seconds" --threads 2 | first_rate)")
 done
 "$python" - "$device" "$batch" "${ours[*]}" "${theirs[*]}" <<'PY'
 import json, statistics, sys

@@ -290,7 +290,7 @@ fn model_summary_counts_match_the_public_code() {
     assert_eq!(v["total"], 236_096 + 260 + 8_321);
 }
 
-/// `legnav bench learner` on DEVICE with a batch of 8, acting batch 2, 50 ms per figure.
+/// `legnav bench learner` on DEVICE with a batch of 8, acting batch 2, three 50 ms windows per figure.
 fn tiny_bench_learner(device: &str) -> Output {
     legnav(&[
         "bench",
