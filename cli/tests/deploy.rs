@@ -4,11 +4,13 @@
 //! mount are the built-in ones.
 #![allow(clippy::unwrap_used)]
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Command, Stdio};
 
+mod common;
+
 fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    common::manifest_dir().parent().unwrap().to_path_buf()
 }
 
 const OVERLAYS: [&str; 2] = ["local-kind", "gpu-cluster"];

@@ -92,11 +92,8 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
 
     // Every metric the Grafana dashboard in deploy/ queries is one the processes export.
     let dashboard: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../deploy/grafana/legnav-training.json"
-        ))
-        .unwrap(),
+        &std::fs::read_to_string(common::manifest_dir().join("../deploy/grafana/legnav-training.json"))
+            .unwrap(),
     )
     .unwrap();
     let exprs: Vec<String> = dashboard["panels"]
@@ -262,11 +259,8 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
     // And the scrape configuration shipped in deploy/ is one it accepts.
     let promtool = which("promtool").expect("Debian's prometheus package ships promtool");
     let checked = Command::new(promtool)
-        .args([
-            "check",
-            "config",
-            concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/prometheus/prometheus.yml"),
-        ])
+        .args(["check", "config"])
+        .arg(common::manifest_dir().join("../deploy/prometheus/prometheus.yml"))
         .output()
         .unwrap();
     assert!(checked.status.success(), "{}", String::from_utf8_lossy(&checked.stdout));

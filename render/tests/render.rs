@@ -28,14 +28,14 @@ fn frame_snapshot() {
     let mut r = Renderer::new(360, 240).unwrap();
     r.draw(&Snapshot::from_env(&env, &RewardParts::default()));
     let got = format!("{:016x}\n", fingerprint(r.pixmap()));
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/snapshots/random_seed1_step10.fnv");
+    // The crate's directory at run time: `env!` would bake in the checkout that compiled the
+    // test, and CI shares one target directory between checkouts.
+    let dir = std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")), std::path::PathBuf::from);
+    let path = dir.join("tests/snapshots/random_seed1_step10.fnv");
     if std::env::var_os("LEGNAV_UPDATE_SNAPSHOTS").is_some() {
-        std::fs::write(path, &got).unwrap();
-        std::fs::write(
-            concat!(env!("CARGO_MANIFEST_DIR"), "/tests/snapshots/random_seed1_step10.png"),
-            r.png().unwrap(),
-        )
-        .unwrap();
+        std::fs::write(&path, &got).unwrap();
+        std::fs::write(dir.join("tests/snapshots/random_seed1_step10.png"), r.png().unwrap()).unwrap();
     }
     let want = std::fs::read_to_string(path).expect("committed snapshot");
     assert_eq!(got, want, "the frame changed; look at it, then update the snapshot");

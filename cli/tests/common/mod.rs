@@ -2,18 +2,25 @@
 #![allow(dead_code, clippy::unwrap_used)]
 
 use std::io::{Read, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
+
+/// The `cli/` directory, as the running test sees it. Read at run time: `env!` would bake in the
+/// checkout that compiled the test, and CI shares one target directory between checkouts.
+pub fn manifest_dir() -> PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
+}
 
 /// Every scalar series of a TensorBoard log directory, read back by the `tensorboard` Python
 /// package (`LEGNAV_PYTHON`, default `python3`); None when the package is missing, unless
 /// `LEGNAV_REQUIRE_TENSORBOARD` is set (CI sets it).
 pub fn read_tensorboard(dir: &Path) -> Option<Value> {
     let python = std::env::var("LEGNAV_PYTHON").unwrap_or_else(|_| "python3".into());
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/read_tensorboard.py");
+    let script = manifest_dir().join("tests/read_tensorboard.py");
     let out = Command::new(&python).arg(script).arg(dir).output();
     match out {
         Ok(o) if o.status.success() => Some(serde_json::from_slice(&o.stdout).unwrap()),
