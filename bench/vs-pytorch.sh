@@ -14,7 +14,7 @@ legnav="${LEGNAV:-target/release/legnav}" python="${PYTHON:-python3}"
 first_rate() { "$python" -c 'import json, sys; print(json.load(sys.stdin)["results"][0]["grad_steps_per_s"])'; }
 ours=() theirs=()
 for _ in $(seq "$rounds"); do
-  ours+=("$("$legnav" bench learner --device "$device" --algo sac --batch "$batch" --act-batch 1 \
+  ours+=("$("$legnav" bench learner --device "$device" --algo sac --batch "$batch" --no-acting \
     --seconds "$seconds" --json | first_rate)")
   theirs+=("$("$python" bench/calf_sac_torch.py --batch "$batch" --seconds "$seconds" --threads 2 | first_rate)")
 done

@@ -404,6 +404,9 @@ enum BenchCommand {
         /// Comma-separated acting batch sizes (timed with and without the token cache).
         #[arg(long, value_delimiter = ',', default_value = "1,256")]
         act_batch: Vec<usize>,
+        /// Time the gradient steps only, without the acting windows.
+        #[arg(long, conflicts_with = "act_batch")]
+        no_acting: bool,
         /// Seconds timed per measurement window.
         #[arg(long, default_value_t = 5.0)]
         seconds: f64,
@@ -835,13 +838,24 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Bench {
             what:
-                BenchCommand::Learner { model, algo, batch, act_batch, seconds, rounds, device, config, json },
+                BenchCommand::Learner {
+                    model,
+                    algo,
+                    batch,
+                    act_batch,
+                    no_acting,
+                    seconds,
+                    rounds,
+                    device,
+                    config,
+                    json,
+                },
         } => {
             let r = learner::bench(
                 model,
                 &algo,
                 &batch,
-                &act_batch,
+                if no_acting { &[] } else { &act_batch },
                 learner::Windows { seconds, rounds: rounds as usize },
                 device,
                 &config.load()?,

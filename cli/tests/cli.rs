@@ -335,6 +335,21 @@ fn bench_learner_prints_the_documented_json() {
     assert!(r[1..].iter().all(|x| x["act_batch"] == 2 && x["obs_per_s"].as_f64().unwrap() > 0.0));
 }
 
+/// `--no-acting` times the gradient steps alone; it cannot be combined with acting sizes.
+#[test]
+fn bench_learner_without_acting_times_updates_only() {
+    let base = ["bench", "learner", "--algo", "sac", "--batch", "8", "--seconds", "0.05", "--no-acting"];
+    let out = legnav(&[&base[..], &["--json"]].concat());
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let r = v["results"].as_array().unwrap();
+    assert_eq!(r.len(), 1, "{v}");
+    assert_eq!(r[0]["batch"], 8);
+    let out = legnav(&[&base[..], &["--act-batch", "2"]].concat());
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("--act-batch"), "{}", stderr(&out));
+}
+
 /// The learner's device is a runtime choice: a name that is no device, or a backend this
 /// binary was built without, is an error that says what to do; LibTorch runs where built in.
 #[test]
