@@ -12,6 +12,7 @@ use burn::prelude::*;
 use burn::tensor::activation::{relu, softmax};
 use serde::{Deserialize, Serialize};
 
+use crate::frame_tokens::frame_tokens;
 use crate::nets::Mlp;
 
 /// How the convolutions see past the ends of the scan.
@@ -216,16 +217,13 @@ impl Calf {
 
     /// The per-frame token of each scan: [M, R] → [M, token].
     pub fn frame_tokens(&self, scans: Tensor<2>) -> Tensor<2> {
-        let [m, r] = scans.dims();
-        let mut x = scans.reshape([m, 1, r]);
-        for (i, conv) in self.convs.iter().enumerate() {
-            if let Some(&(low, high)) = self.circular.get(i) {
-                x = wrap(x, low, high);
-            }
-            x = relu(conv.forward(x));
-        }
-        let [_, c, l] = x.dims();
-        relu(self.token.forward(x.reshape([m, c * l])))
+        frame_tokens(&self.convs, &self.circular, &self.token, scans)
+    }
+
+    /// The per-frame stack's layers: convolutions, wrap-around pads, token projection.
+    #[cfg(all(test, feature = "tch"))]
+    pub(crate) fn frame_stack(&self) -> (&[Conv1d], &[(usize, usize)], &Linear) {
+        (&self.convs, &self.circular, &self.token)
     }
 
     /// The embedding from the frame tokens [B, N, token] (oldest first) and the global state.
@@ -247,23 +245,10 @@ impl Calf {
     }
 }
 
-/// Pads [M, C, L] with `low` values from the end and `high` values from the start.
-fn wrap(x: Tensor<3>, low: usize, high: usize) -> Tensor<3> {
-    let l = x.dims()[2];
-    let mut parts = Vec::with_capacity(3);
-    if low > 0 {
-        parts.push(x.clone().narrow(2, l - low, low));
-    }
-    parts.push(x.clone());
-    if high > 0 {
-        parts.push(x.narrow(2, 0, high));
-    }
-    Tensor::cat(parts, 2)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::frame_tokens::wrap;
 
     fn values(t: Tensor<2>) -> Vec<f32> {
         t.into_data().try_to_vec::<f32>().unwrap()

@@ -18,6 +18,7 @@ pub mod calf;
 pub mod checkpoint;
 pub mod device;
 pub mod encoder;
+pub mod frame_tokens;
 pub mod nets;
 pub mod offpolicy;
 pub mod ppo;

@@ -1,0 +1,482 @@
+//! CALF's per-frame stack, scan → convolutions → token, and on LibTorch its gradient from
+//! torch's own autograd.
+//!
+//! burn's autodiff takes a convolution's weight gradient as a second, dilated convolution with the
+//! batch and channel axes swapped. On LibTorch's CPU kernels that cost CALF's three layers about
+//! 33 ms per backward pass at batch 256, where PyTorch's oneDNN convolution backward takes 9 ms
+//! (README, learner section), and tch binds neither `convolution_backward` nor oneDNN's backward.
+//! So on LibTorch the whole stack is one backend operation: its forward pass records a torch
+//! autograd graph and burn's backward step runs that graph. One operation for the stack rather
+//! than one per layer, because torch's autograd starts from a scalar: the step differentiates
+//! ⟨tokens, ∂L/∂tokens⟩, a product over the 64-wide tokens, not over every layer's feature maps.
+//! Every other backend runs burn's layers.
+
+use burn::nn::conv::Conv1d;
+use burn::nn::{Linear, PaddingConfig1d};
+use burn::prelude::*;
+use burn::tensor::activation::relu;
+
+/// One convolution as torch runs it: its shape, its stride, and `(low, high)` padding, of zeros
+/// or (`circular`) wrapped from the other end of the scan.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvGeometry {
+    pub channels_in: usize,
+    pub channels_out: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub low: usize,
+    pub high: usize,
+    pub circular: bool,
+}
+
+/// The per-frame token of each scan: [M, R] → [M, token], `relu(token(flatten(relu(conv_L(…
+/// relu(conv_1(pad(x))))))))`. `circular[i]` is layer i's wrap-around padding (valid convolutions
+/// then); an empty `circular` means the convolutions' own zero padding.
+pub fn frame_tokens(
+    convs: &[Conv1d],
+    circular: &[(usize, usize)],
+    token: &Linear,
+    scans: Tensor<2>,
+) -> Tensor<2> {
+    #[cfg(feature = "tch")]
+    if let Some(tokens) = torch::frame_tokens(convs, circular, token, &scans) {
+        return tokens;
+    }
+    let [m, r] = scans.dims();
+    let mut x = scans.reshape([m, 1, r]);
+    for (i, conv) in convs.iter().enumerate() {
+        if let Some(&(low, high)) = circular.get(i) {
+            x = wrap(x, low, high);
+        }
+        x = relu(conv.forward(x));
+    }
+    let [_, c, l] = x.dims();
+    relu(token.forward(x.reshape([m, c * l])))
+}
+
+/// Pads [M, C, L] with `low` values from the end and `high` values from the start.
+pub fn wrap(x: Tensor<3>, low: usize, high: usize) -> Tensor<3> {
+    let l = x.dims()[2];
+    let mut parts = Vec::with_capacity(3);
+    if low > 0 {
+        parts.push(x.clone().narrow(2, l - low, low));
+    }
+    parts.push(x.clone());
+    if high > 0 {
+        parts.push(x.narrow(2, 0, high));
+    }
+    Tensor::cat(parts, 2)
+}
+
+/// Each layer's geometry, if torch can run every one of them as burn would: a bias, unit
+/// dilation, one group, and explicit or valid padding.
+#[cfg_attr(not(feature = "tch"), allow(dead_code))]
+fn geometry(convs: &[Conv1d], circular: &[(usize, usize)]) -> Option<Vec<ConvGeometry>> {
+    convs
+        .iter()
+        .enumerate()
+        .map(|(i, conv)| {
+            let (low, high) = match (circular.get(i), &conv.padding) {
+                (Some(&wrapped), PaddingConfig1d::Valid) => wrapped,
+                (None, PaddingConfig1d::Valid) => (0, 0),
+                (None, PaddingConfig1d::Explicit(low, high)) => (*low, *high),
+                _ => return None,
+            };
+            let plain = conv.bias.is_some() && conv.dilation == 1 && conv.groups == 1;
+            let [channels_out, channels_in, kernel] = conv.weight.dims();
+            plain.then_some(ConvGeometry {
+                channels_in,
+                channels_out,
+                kernel,
+                stride: conv.stride,
+                low,
+                high,
+                circular: circular.get(i).is_some(),
+            })
+        })
+        .collect()
+}
+
+#[cfg(feature = "tch")]
+#[allow(deprecated)] // burn marks its LibTorch backend deprecated; it is the GPU route that builds here
+mod torch {
+    use burn::backend::autodiff::checkpoint::base::Checkpointer;
+    use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+    use burn::backend::autodiff::grads::Gradients;
+    use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+    use burn::backend::libtorch::TchTensor;
+    use burn::backend::tensor::FloatTensor;
+    use burn::backend::{Autodiff, Backend, Dispatch, DispatchDevice, LibTorch, backend_extension};
+    use burn::nn::Linear;
+    use burn::nn::conv::Conv1d;
+    use burn::prelude::*;
+
+    use super::ConvGeometry;
+
+    /// The stack's shape: its convolutions, then the token projection's input and output widths.
+    #[derive(Clone, Debug, PartialEq, Eq)]
+    pub struct StackShape {
+        pub layers: Vec<ConvGeometry>,
+        pub token_in: usize,
+        pub token_out: usize,
+    }
+
+    impl StackShape {
+        /// The parameters in the order `params` packs them: each layer's weight [out, in, k] and
+        /// bias [out], then the projection's weight [in, out] (burn's layout) and bias [out].
+        fn shapes(&self) -> Vec<Vec<i64>> {
+            let mut shapes = Vec::with_capacity(2 * self.layers.len() + 2);
+            for l in &self.layers {
+                shapes.push(vec![l.channels_out as i64, l.channels_in as i64, l.kernel as i64]);
+                shapes.push(vec![l.channels_out as i64]);
+            }
+            shapes.push(vec![self.token_in as i64, self.token_out as i64]);
+            shapes.push(vec![self.token_out as i64]);
+            shapes
+        }
+    }
+
+    /// The stack as a backend operation on the scans and every parameter packed into one vector.
+    /// One vector, because extension operations take a fixed number of tensors; burn's `cat`
+    /// before it routes each parameter's gradient back out of the vector's.
+    #[backend_extension(LibTorch, Autodiff)]
+    pub trait TorchFrameTokens: Backend {
+        fn frame_tokens(
+            scans: FloatTensor<Self>,
+            params: FloatTensor<Self>,
+            shape: StackShape,
+        ) -> FloatTensor<Self>;
+    }
+
+    pub(super) fn frame_tokens(
+        convs: &[Conv1d],
+        circular: &[(usize, usize)],
+        token: &Linear,
+        scans: &Tensor<2>,
+    ) -> Option<Tensor<2>> {
+        if !matches!(scans.device().as_dispatch().clone().inner(), DispatchDevice::LibTorch(_)) {
+            return None;
+        }
+        let layers = super::geometry(convs, circular)?;
+        let token_bias = token.bias.as_ref()?;
+        let [token_in, token_out] = token.weight.dims();
+        let mut params = Vec::with_capacity(2 * convs.len() + 2);
+        for conv in convs {
+            params.push(conv.weight.val().flatten::<1>(0, 2));
+            params.push(conv.bias.as_ref()?.val());
+        }
+        params.push(token.weight.val().flatten::<1>(0, 1));
+        params.push(token_bias.val());
+        let shape = StackShape { layers, token_in, token_out };
+        Some(Tensor::from_dispatch(<Dispatch as TorchFrameTokens>::frame_tokens(
+            scans.clone().into_dispatch(),
+            Tensor::cat(params, 0).into_dispatch(),
+            shape,
+        )))
+    }
+
+    /// The stack in torch's operations, as burn's layers compute it. torch's convolution pads
+    /// symmetrically only, so uneven zero padding is an explicit pad first, as PyTorch users
+    /// write SAME padding.
+    fn tokens(scans: &tch::Tensor, params: &tch::Tensor, shape: &StackShape) -> tch::Tensor {
+        let shapes = shape.shapes();
+        let sizes: Vec<i64> = shapes.iter().map(|s| s.iter().product()).collect();
+        let params: Vec<tch::Tensor> = params
+            .split_with_sizes(&sizes, 0)
+            .iter()
+            .zip(&shapes)
+            .map(|(p, s)| p.view(s.as_slice()))
+            .collect();
+        let rows = scans.size()[0];
+        let mut x = scans.reshape([rows, 1, -1]);
+        for (layer, conv) in shape.layers.iter().zip(params.chunks_exact(2)) {
+            let length = x.size()[2];
+            let (low, high) = (layer.low as i64, layer.high as i64);
+            let (input, padding) = if layer.circular {
+                let parts = [x.narrow(2, length - low, low), x.shallow_clone(), x.narrow(2, 0, high)];
+                (tch::Tensor::cat(&parts, 2), 0)
+            } else if low == high {
+                (x, low)
+            } else {
+                (x.constant_pad_nd([low, high]), 0)
+            };
+            x = input.conv1d(&conv[0], Some(&conv[1]), [layer.stride as i64], [padding], [1], 1);
+            // In place: a convolution's backward needs its input and weight, not its output.
+            let _ = x.relu_();
+        }
+        let projection = &params[2 * shape.layers.len()..];
+        let mut y = projection[1].addmm(&x.reshape([rows, -1]), &projection[0]);
+        let _ = y.relu_();
+        y
+    }
+
+    impl TorchFrameTokens for LibTorch {
+        fn frame_tokens(scans: TchTensor, params: TchTensor, shape: StackShape) -> TchTensor {
+            TchTensor::new(tch::no_grad(|| tokens(&scans.tensor, &params.tensor, &shape)))
+        }
+    }
+
+    /// The torch graph of one forward pass: its two leaves (scans and parameters, sharing the
+    /// inputs' storage) and its output.
+    ///
+    /// Holding the leaves and the output as `TchTensor`s keeps burn's count of each storage above
+    /// one, so burn never reuses a buffer in place while torch's graph still reads it.
+    #[derive(Debug, Clone)]
+    struct TorchGraph {
+        leaves: [TchTensor; 2],
+        output: TchTensor,
+    }
+
+    #[derive(Debug)]
+    struct TorchAutogradBackward;
+
+    impl Backward<LibTorch, 2> for TorchAutogradBackward {
+        type State = TorchGraph;
+
+        fn backward(self, ops: Ops<TorchGraph, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+            let grad = grads.consume::<LibTorch>(&ops.node);
+            let TorchGraph { leaves, output } = ops.state;
+            let wanted: Vec<_> = ops
+                .parents
+                .into_iter()
+                .zip(leaves)
+                .filter_map(|(parent, leaf)| parent.map(|parent| (parent.id, leaf)))
+                .collect();
+            if wanted.is_empty() {
+                return;
+            }
+            // torch differentiates a scalar: ⟨y, ∂L/∂y⟩ has the gradient ∂L/∂y at y, so its
+            // gradients at the leaves are the stack's vector-Jacobian products. Asking for the
+            // tracked leaves only lets torch skip the gradient of the scans.
+            let root = output.tensor.reshape([-1]).dot(&grad.tensor.reshape([-1]));
+            let inputs: Vec<&tch::Tensor> = wanted.iter().map(|(_, leaf)| &leaf.tensor).collect();
+            let input_grads = tch::Tensor::f_run_backward(&[root], &inputs, false, false)
+                .unwrap_or_else(|error| panic!("torch autograd failed on CALF's frame stack: {error}"));
+            for ((id, _), input_grad) in wanted.iter().zip(input_grads) {
+                grads.register::<LibTorch>(*id, TchTensor::new(input_grad));
+            }
+        }
+    }
+
+    /// A torch leaf on the same storage as `tensor`, with gradients recorded from here on.
+    fn leaf(tensor: &TchTensor) -> TchTensor {
+        TchTensor::from_existing(tensor.tensor.detach().set_requires_grad(true), tensor.storage.clone())
+    }
+
+    impl<C: CheckpointStrategy> TorchFrameTokens for Autodiff<LibTorch, C> {
+        fn frame_tokens(
+            scans: FloatTensor<Self>,
+            params: FloatTensor<Self>,
+            shape: StackShape,
+        ) -> FloatTensor<Self> {
+            match TorchAutogradBackward.prepare::<C>([scans.node(), params.node()]).compute_bound().stateful()
+            {
+                OpsKind::Tracked(prep) => {
+                    let leaves = [leaf(scans.primitive()), leaf(params.primitive())];
+                    let y = tch::with_grad(|| tokens(&leaves[0].tensor, &leaves[1].tensor, &shape));
+                    let output = TchTensor::new(y);
+                    let detached = TchTensor::from_existing(output.tensor.detach(), output.storage.clone());
+                    prep.finish(TorchGraph { leaves, output }, detached)
+                }
+                OpsKind::UnTracked(prep) => prep.finish(LibTorch::frame_tokens(
+                    scans.into_primitive(),
+                    params.into_primitive(),
+                    shape,
+                )),
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[cfg(feature = "tch")]
+    use crate::calf::{CalfConfig, ScanPadding};
+    use burn::module::Param;
+    use burn::nn::conv::Conv1dConfig;
+
+    fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().unwrap_or_default()
+    }
+
+    fn tensor<const D: usize>(data: &[f32], shape: [usize; D], device: &Device) -> Tensor<D> {
+        Tensor::<1>::from_floats(data, device).reshape(shape)
+    }
+
+    /// The stack's output and the gradients of `Σ tokens ⊙ probe` at the scans, then at each
+    /// parameter (layer by layer, then the projection).
+    fn gradients(
+        convs: &[Conv1d],
+        circular: &[(usize, usize)],
+        token: &Linear,
+        scans: Tensor<2>,
+        probe: Tensor<2>,
+    ) -> Vec<Vec<f32>> {
+        let scans = scans.require_grad();
+        let y = frame_tokens(convs, circular, token, scans.clone());
+        let mut out = vec![values(y.clone())];
+        let grads = (y * probe).sum().backward();
+        out.push(scans.grad(&grads).map(values).unwrap_or_default());
+        let grad = |p: Option<Vec<f32>>| p.unwrap_or_default();
+        for conv in convs {
+            out.push(grad(conv.weight.val().grad(&grads).map(values)));
+            out.push(grad(conv.bias.as_ref().and_then(|b| b.val().grad(&grads)).map(values)));
+        }
+        out.push(grad(token.weight.val().grad(&grads).map(values)));
+        out.push(grad(token.bias.as_ref().and_then(|b| b.val().grad(&grads)).map(values)));
+        out
+    }
+
+    /// The devices this build runs the stack on: flex (burn's layers), and LibTorch's CPU (torch's
+    /// graph) where it is compiled in.
+    fn devices() -> Vec<Device> {
+        #[cfg_attr(not(feature = "tch"), allow(unused_mut))]
+        let mut devices = vec![crate::cpu_device().autodiff()];
+        #[cfg(feature = "tch")]
+        match crate::device::ComputeDevice::Libtorch.device() {
+            Ok(device) => devices.push(device.autodiff()),
+            Err(error) => panic!("libtorch device: {error}"),
+        }
+        devices
+    }
+
+    /// The stack by hand, one layer: scan [1, −2, 3, 4, −5], kernel [1, 1, 1], bias −1, stride 2,
+    /// SAME padding (1, 1): windows [0, 1, −2], [−2, 3, 4], [4, −5, 0] → relu([−2, 4, −2]) =
+    /// [0, 4, 0]; projection [2, 3, 5], bias 1 → token relu(12 + 1) = 13. With ∂L/∂token = 1:
+    /// ∂/∂projection = [0, 4, 0], ∂/∂its bias = 1; the feature map's gradient [2, 3, 5] passes
+    /// the middle window only: ∂/∂kernel = 3·[−2, 3, 4], ∂/∂bias = 3, ∂/∂scan = [0, 3, 3, 3, 0].
+    #[test]
+    fn stack_by_hand() {
+        for device in devices() {
+            let conv =
+                Conv1dConfig::new(1, 1, 3).with_stride(2).with_padding(PaddingConfig1d::Explicit(1, 1));
+            let conv = Conv1d {
+                weight: Param::from_tensor(tensor(&[1.0, 1.0, 1.0], [1, 1, 3], &device)),
+                bias: Some(Param::from_tensor(tensor(&[-1.0], [1], &device))),
+                ..conv.init(&device)
+            };
+            let token = Linear {
+                weight: Param::from_tensor(tensor(&[2.0, 3.0, 5.0], [3, 1], &device)),
+                bias: Some(Param::from_tensor(tensor(&[1.0], [1], &device))),
+            };
+            let scans = tensor(&[1.0, -2.0, 3.0, 4.0, -5.0], [1, 5], &device);
+            let probe = tensor(&[1.0], [1, 1], &device);
+            let got = gradients(&[conv], &[], &token, scans, probe);
+            let expected: [&[f32]; 6] =
+                [&[13.0], &[0.0, 3.0, 3.0, 3.0, 0.0], &[-6.0, 9.0, 12.0], &[3.0], &[0.0, 4.0, 0.0], &[1.0]];
+            assert_eq!(got.len(), expected.len());
+            for (i, (g, e)) in got.iter().zip(expected).enumerate() {
+                assert_eq!(g.as_slice(), e, "{device:?}: value {i}");
+            }
+        }
+    }
+
+    /// On LibTorch the stack is torch's graph; its tokens and every gradient must equal burn's
+    /// layers on flex, for CALF's SAME zero padding and for circular padding.
+    #[cfg(feature = "tch")]
+    #[test]
+    fn libtorch_autograd_matches_burns_layers() {
+        use rand::{RngExt, SeedableRng};
+        let flex = crate::cpu_device().autodiff();
+        let Ok(torch) = crate::device::ComputeDevice::Libtorch.device().map(|d| d.autodiff()) else {
+            panic!("no libtorch device")
+        };
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(9);
+        let mut random = |shape: [usize; 2]| {
+            let data: Vec<f32> = (0..shape[0] * shape[1]).map(|_| rng.random_range(-1.0..1.0)).collect();
+            tensor(&data, shape, &flex)
+        };
+        for padding in [ScanPadding::Zero, ScanPadding::Circular] {
+            let cfg = CalfConfig { padding, ..CalfConfig::paper(40, 1, 0) };
+            let (convs, circular, token) = stack(&cfg, &flex);
+            let scans = random([6, 40]);
+            let probe = random([6, cfg.token]);
+            let on_flex = gradients(&convs, &circular, &token, scans.clone(), probe.clone());
+            let convs_torch: Vec<Conv1d> = convs.iter().map(|c| c.clone().fork(&torch)).collect();
+            let token_torch = token.clone().fork(&torch);
+            let on_torch = gradients(
+                &convs_torch,
+                &circular,
+                &token_torch,
+                scans.to_device(&torch),
+                probe.to_device(&torch),
+            );
+            assert_eq!(on_flex.len(), on_torch.len());
+            for (i, (expected, got)) in on_flex.iter().zip(&on_torch).enumerate() {
+                assert_eq!(expected.len(), got.len(), "{padding:?} value {i}: lengths");
+                assert!(!expected.is_empty(), "{padding:?} value {i}: empty");
+                for (j, (e, g)) in expected.iter().zip(got).enumerate() {
+                    assert!(
+                        (e - g).abs() <= 1e-4 * (1.0 + e.abs()),
+                        "{padding:?} value {i}[{j}]: flex {e}, torch {g}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// Without a tracked input (a target network's or an actor's pass) torch runs the stack
+    /// without a graph and gives burn's tokens.
+    #[cfg(feature = "tch")]
+    #[test]
+    fn libtorch_inference_matches_burns_layers() {
+        let flex = crate::cpu_device();
+        let Ok(torch) = crate::device::ComputeDevice::Libtorch.device() else { panic!("no libtorch device") };
+        let cfg = CalfConfig::paper(216, 1, 0);
+        let (convs, circular, token) = stack(&cfg, &flex);
+        let data: Vec<f32> = (0..4 * 216).map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0).collect();
+        let scans = tensor(&data, [4, 216], &flex);
+        let expected = values(frame_tokens(&convs, &circular, &token, scans.clone()));
+        let convs: Vec<Conv1d> = convs.into_iter().map(|c| c.fork(&torch)).collect();
+        let got = values(frame_tokens(&convs, &circular, &token.fork(&torch), scans.to_device(&torch)));
+        assert_eq!(expected.len(), got.len());
+        for (e, g) in expected.iter().zip(&got) {
+            assert!((e - g).abs() <= 1e-5 * (1.0 + e.abs()), "flex {e}, torch {g}");
+        }
+    }
+
+    /// CALF's convolutions, wrap pads and token projection for `cfg`, as `Calf::new` builds them.
+    #[cfg(feature = "tch")]
+    fn stack(cfg: &CalfConfig, device: &Device) -> (Vec<Conv1d>, Vec<(usize, usize)>, Linear) {
+        let calf = crate::calf::Calf::new(cfg, device);
+        let (convs, circular, token) = calf.frame_stack();
+        (convs.to_vec(), circular.to_vec(), token.clone())
+    }
+
+    #[test]
+    fn only_plain_convolutions_run_in_torch() {
+        let device = crate::cpu_device();
+        let conv = |padding| Conv1dConfig::new(2, 3, 3).with_stride(2).with_padding(padding).init(&device);
+        let zero = conv(PaddingConfig1d::Explicit(1, 2));
+        assert_eq!(
+            geometry(std::slice::from_ref(&zero), &[]),
+            Some(vec![ConvGeometry {
+                channels_in: 2,
+                channels_out: 3,
+                kernel: 3,
+                stride: 2,
+                low: 1,
+                high: 2,
+                circular: false
+            }])
+        );
+        let valid = conv(PaddingConfig1d::Valid);
+        assert_eq!(
+            geometry(std::slice::from_ref(&valid), &[(3, 1)]),
+            Some(vec![ConvGeometry {
+                channels_in: 2,
+                channels_out: 3,
+                kernel: 3,
+                stride: 2,
+                low: 3,
+                high: 1,
+                circular: true
+            }])
+        );
+        // Wrapped padding on top of the convolution's own zeros, and no bias, stay with burn.
+        assert_eq!(geometry(std::slice::from_ref(&zero), &[(1, 1)]), None);
+        let unbiased = Conv1d { bias: None, ..valid };
+        assert_eq!(geometry(&[unbiased], &[]), None);
+    }
+}
