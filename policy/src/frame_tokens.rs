@@ -347,7 +347,7 @@ mod tests {
     /// ∂/∂projection = [0, 4, 0], ∂/∂its bias = 1; the feature map's gradient [2, 3, 5] passes
     /// the middle window only: ∂/∂kernel = 3·[−2, 3, 4], ∂/∂bias = 3, ∂/∂scan = [0, 3, 3, 3, 0].
     #[test]
-    fn stack_by_hand() {
+    fn stack_by_hand_on_every_device() {
         for device in devices() {
             let conv =
                 Conv1dConfig::new(1, 1, 3).with_stride(2).with_padding(PaddingConfig1d::Explicit(1, 1));
