@@ -404,14 +404,7 @@ mod tests {
             );
             assert_eq!(on_flex.len(), on_torch.len());
             for (i, (expected, got)) in on_flex.iter().zip(&on_torch).enumerate() {
-                assert_eq!(expected.len(), got.len(), "{padding:?} value {i}: lengths");
-                assert!(!expected.is_empty(), "{padding:?} value {i}: empty");
-                for (j, (e, g)) in expected.iter().zip(got).enumerate() {
-                    assert!(
-                        (e - g).abs() <= 1e-4 * (1.0 + e.abs()),
-                        "{padding:?} value {i}[{j}]: flex {e}, torch {g}"
-                    );
-                }
+                assert_close(expected, got, 1e-4, &format!("{padding:?} value {i}"));
             }
         }
     }
@@ -430,9 +423,16 @@ mod tests {
         let expected = values(frame_tokens(&convs, &circular, &token, scans.clone()));
         let convs: Vec<Conv1d> = convs.into_iter().map(|c| c.fork(&torch)).collect();
         let got = values(frame_tokens(&convs, &circular, &token.fork(&torch), scans.to_device(&torch)));
-        assert_eq!(expected.len(), got.len());
-        for (e, g) in expected.iter().zip(&got) {
-            assert!((e - g).abs() <= 1e-5 * (1.0 + e.abs()), "flex {e}, torch {g}");
+        assert_close(&expected, &got, 1e-5, "tokens");
+    }
+
+    /// `got` (torch) equals `expected` (flex) value by value, to `tolerance` relative to 1 + |e|.
+    #[cfg(feature = "tch")]
+    fn assert_close(expected: &[f32], got: &[f32], tolerance: f32, what: &str) {
+        assert_eq!(expected.len(), got.len(), "{what}: lengths");
+        assert!(!expected.is_empty(), "{what}: empty");
+        for (j, (e, g)) in expected.iter().zip(got).enumerate() {
+            assert!((e - g).abs() <= tolerance * (1.0 + e.abs()), "{what}[{j}]: flex {e}, torch {g}");
         }
     }
 
