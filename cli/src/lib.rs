@@ -6,3 +6,6 @@ pub mod dashboard;
 pub mod profile;
 pub mod progress;
 pub mod telemetry;
+#[cfg(all(feature = "tch", target_os = "linux", target_env = "gnu"))]
+#[allow(unsafe_code)] // two libc calls: glibc's allocator settings for LibTorch's tensors
+pub mod torch_malloc;

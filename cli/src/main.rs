@@ -8,7 +8,7 @@ use legnav_transport::TransportKind;
 
 // burn's CPU backend allocates and frees large tensors on every operation; glibc hands them
 // back to the kernel each time (munmap + TLB shootdowns cost a quarter of a CALF update).
-// mimalloc keeps them.
+// mimalloc keeps them. (LibTorch's tensors bypass it: `torch_malloc.rs`.)
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -493,6 +493,12 @@ fn run(cli: Cli) -> Result<()> {
     match cli.log_format {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().init(),
+    }
+    #[cfg(all(feature = "tch", target_os = "linux", target_env = "gnu"))]
+    match legnav::torch_malloc::keep_freed_memory() {
+        None => tracing::debug!("GLIBC_TUNABLES sets glibc's allocator; LibTorch's heap left as set"),
+        Some(refused) if refused.is_empty() => {}
+        Some(refused) => tracing::warn!(?refused, "glibc refused heap settings for LibTorch's tensors"),
     }
     if let Some(n) = cli.threads {
         rayon::ThreadPoolBuilder::new()
