@@ -132,6 +132,17 @@ impl FrameAttention {
         }
     }
 
+    /// The query, key, value and output projections.
+    pub fn projections(&self) -> [&Linear; 4] {
+        [&self.query, &self.key, &self.value, &self.output]
+    }
+    pub fn norm(&self) -> &LayerNorm {
+        &self.norm
+    }
+    pub fn heads(&self) -> usize {
+        self.heads
+    }
+
     /// [B, N, W] → [B, N, W].
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let [b, n, w] = x.dims();
@@ -159,6 +170,9 @@ pub struct Calf {
     token_len: usize,
     /// (low, high) wrap-around pad per convolution; empty for zero padding.
     circular: Vec<(usize, usize)>,
+    /// The LayerNorms' ε, for the LibTorch encoder (burn's LayerNorm keeps its own private).
+    #[module(skip)]
+    layer_norm_epsilon: f64,
 }
 
 impl Calf {
@@ -199,6 +213,7 @@ impl Calf {
                 ScanPadding::Zero => Vec::new(),
                 ScanPadding::Circular => geometry.iter().map(|&(_, low, high)| (low, high)).collect(),
             },
+            layer_norm_epsilon: cfg.layer_norm_epsilon,
         }
     }
 
@@ -221,9 +236,21 @@ impl Calf {
     }
 
     /// The per-frame stack's layers: convolutions, wrap-around pads, token projection.
-    #[cfg(all(test, feature = "tch"))]
-    pub(crate) fn frame_stack(&self) -> (&[Conv1d], &[(usize, usize)], &Linear) {
+    pub fn frame_stack(&self) -> (&[Conv1d], &[(usize, usize)], &Linear) {
         (&self.convs, &self.circular, &self.token)
+    }
+
+    pub fn token_norm(&self) -> &LayerNorm {
+        &self.token_norm
+    }
+    pub fn attention(&self) -> &FrameAttention {
+        &self.attention
+    }
+    pub fn fusion(&self) -> &Mlp {
+        &self.fusion
+    }
+    pub fn layer_norm_epsilon(&self) -> f64 {
+        self.layer_norm_epsilon
     }
 
     /// The embedding from the frame tokens [B, N, token] (oldest first) and the global state.
@@ -236,6 +263,10 @@ impl Calf {
 
     /// The full forward pass on observations [B, g + N·R].
     pub fn forward(&self, obs: Tensor<2>) -> Tensor<2> {
+        #[cfg(feature = "tch")]
+        if let Some(embedding) = crate::torch_calf::embedding(self, &obs) {
+            return embedding;
+        }
         let [b, _] = obs.dims();
         let global = obs.clone().narrow(1, 0, self.global_len);
         let scans =

@@ -1,15 +1,5 @@
-//! CALF's per-frame stack, scan → convolutions → token, and on LibTorch its gradient from
-//! torch's own autograd.
-//!
-//! burn's autodiff takes a convolution's weight gradient as a second, dilated convolution with the
-//! batch and channel axes swapped. On LibTorch's CPU kernels that cost CALF's three layers about
-//! 33 ms per backward pass at batch 256, where PyTorch's oneDNN convolution backward takes 9 ms
-//! (README, learner section), and tch binds neither `convolution_backward` nor oneDNN's backward.
-//! So on LibTorch the whole stack is one backend operation: its forward pass records a torch
-//! autograd graph and burn's backward step runs that graph. One operation for the stack rather
-//! than one per layer, because torch's autograd starts from a scalar: the step differentiates
-//! ⟨tokens, ∂L/∂tokens⟩, a product over the 64-wide tokens, not over every layer's feature maps.
-//! Every other backend runs burn's layers.
+//! CALF's per-frame stack, scan → convolutions → token: burn's layers, or on a LibTorch device
+//! one operation whose gradient comes from torch's own autograd (`torch_calf.rs`, which says why).
 
 use burn::nn::conv::Conv1d;
 use burn::nn::{Linear, PaddingConfig1d};
@@ -39,7 +29,7 @@ pub fn frame_tokens(
     scans: Tensor<2>,
 ) -> Tensor<2> {
     #[cfg(feature = "tch")]
-    if let Some(tokens) = torch::frame_tokens(convs, circular, token, &scans) {
+    if let Some(tokens) = crate::torch_calf::frame_tokens(convs, circular, token, &scans) {
         return tokens;
     }
     let [m, r] = scans.dims();
@@ -71,7 +61,7 @@ pub fn wrap(x: Tensor<3>, low: usize, high: usize) -> Tensor<3> {
 /// Each layer's geometry, if torch can run every one of them as burn would: a bias, unit
 /// dilation, one group, and explicit or valid padding.
 #[cfg_attr(not(feature = "tch"), allow(dead_code))]
-fn geometry(convs: &[Conv1d], circular: &[(usize, usize)]) -> Option<Vec<ConvGeometry>> {
+pub(crate) fn geometry(convs: &[Conv1d], circular: &[(usize, usize)]) -> Option<Vec<ConvGeometry>> {
     convs
         .iter()
         .enumerate()
@@ -97,202 +87,13 @@ fn geometry(convs: &[Conv1d], circular: &[(usize, usize)]) -> Option<Vec<ConvGeo
         .collect()
 }
 
-#[cfg(feature = "tch")]
-#[allow(deprecated)] // burn marks its LibTorch backend deprecated; it is the GPU route that builds here
-mod torch {
-    use burn::backend::autodiff::checkpoint::base::Checkpointer;
-    use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
-    use burn::backend::autodiff::grads::Gradients;
-    use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
-    use burn::backend::libtorch::TchTensor;
-    use burn::backend::tensor::FloatTensor;
-    use burn::backend::{Autodiff, Backend, Dispatch, DispatchDevice, LibTorch, backend_extension};
-    use burn::nn::Linear;
-    use burn::nn::conv::Conv1d;
-    use burn::prelude::*;
-
-    use super::ConvGeometry;
-
-    /// The stack's shape: its convolutions, then the token projection's input and output widths.
-    #[derive(Clone, Debug, PartialEq, Eq)]
-    pub struct StackShape {
-        pub layers: Vec<ConvGeometry>,
-        pub token_in: usize,
-        pub token_out: usize,
-    }
-
-    impl StackShape {
-        /// The parameters in the order `params` packs them: each layer's weight [out, in, k] and
-        /// bias [out], then the projection's weight [in, out] (burn's layout) and bias [out].
-        fn shapes(&self) -> Vec<Vec<i64>> {
-            let mut shapes = Vec::with_capacity(2 * self.layers.len() + 2);
-            for l in &self.layers {
-                shapes.push(vec![l.channels_out as i64, l.channels_in as i64, l.kernel as i64]);
-                shapes.push(vec![l.channels_out as i64]);
-            }
-            shapes.push(vec![self.token_in as i64, self.token_out as i64]);
-            shapes.push(vec![self.token_out as i64]);
-            shapes
-        }
-    }
-
-    /// The stack as a backend operation on the scans and every parameter packed into one vector.
-    /// One vector, because extension operations take a fixed number of tensors; burn's `cat`
-    /// before it routes each parameter's gradient back out of the vector's.
-    #[backend_extension(LibTorch, Autodiff)]
-    pub trait TorchFrameTokens: Backend {
-        fn frame_tokens(
-            scans: FloatTensor<Self>,
-            params: FloatTensor<Self>,
-            shape: StackShape,
-        ) -> FloatTensor<Self>;
-    }
-
-    pub(super) fn frame_tokens(
-        convs: &[Conv1d],
-        circular: &[(usize, usize)],
-        token: &Linear,
-        scans: &Tensor<2>,
-    ) -> Option<Tensor<2>> {
-        if !matches!(scans.device().as_dispatch().clone().inner(), DispatchDevice::LibTorch(_)) {
-            return None;
-        }
-        let layers = super::geometry(convs, circular)?;
-        let token_bias = token.bias.as_ref()?;
-        let [token_in, token_out] = token.weight.dims();
-        let mut params = Vec::with_capacity(2 * convs.len() + 2);
-        for conv in convs {
-            params.push(conv.weight.val().flatten::<1>(0, 2));
-            params.push(conv.bias.as_ref()?.val());
-        }
-        params.push(token.weight.val().flatten::<1>(0, 1));
-        params.push(token_bias.val());
-        let shape = StackShape { layers, token_in, token_out };
-        Some(Tensor::from_dispatch(<Dispatch as TorchFrameTokens>::frame_tokens(
-            scans.clone().into_dispatch(),
-            Tensor::cat(params, 0).into_dispatch(),
-            shape,
-        )))
-    }
-
-    /// The stack in torch's operations, as burn's layers compute it. torch's convolution pads
-    /// symmetrically only, so uneven zero padding is an explicit pad first, as PyTorch users
-    /// write SAME padding.
-    fn tokens(scans: &tch::Tensor, params: &tch::Tensor, shape: &StackShape) -> tch::Tensor {
-        let shapes = shape.shapes();
-        let sizes: Vec<i64> = shapes.iter().map(|s| s.iter().product()).collect();
-        let params: Vec<tch::Tensor> = params
-            .split_with_sizes(&sizes, 0)
-            .iter()
-            .zip(&shapes)
-            .map(|(p, s)| p.view(s.as_slice()))
-            .collect();
-        let rows = scans.size()[0];
-        let mut x = scans.reshape([rows, 1, -1]);
-        for (layer, conv) in shape.layers.iter().zip(params.chunks_exact(2)) {
-            let length = x.size()[2];
-            let (low, high) = (layer.low as i64, layer.high as i64);
-            let (input, padding) = if layer.circular {
-                let parts = [x.narrow(2, length - low, low), x.shallow_clone(), x.narrow(2, 0, high)];
-                (tch::Tensor::cat(&parts, 2), 0)
-            } else if low == high {
-                (x, low)
-            } else {
-                (x.constant_pad_nd([low, high]), 0)
-            };
-            x = input.conv1d(&conv[0], Some(&conv[1]), [layer.stride as i64], [padding], [1], 1);
-            // In place: a convolution's backward needs its input and weight, not its output.
-            let _ = x.relu_();
-        }
-        let projection = &params[2 * shape.layers.len()..];
-        let mut y = projection[1].addmm(&x.reshape([rows, -1]), &projection[0]);
-        let _ = y.relu_();
-        y
-    }
-
-    impl TorchFrameTokens for LibTorch {
-        fn frame_tokens(scans: TchTensor, params: TchTensor, shape: StackShape) -> TchTensor {
-            TchTensor::new(tch::no_grad(|| tokens(&scans.tensor, &params.tensor, &shape)))
-        }
-    }
-
-    /// The torch graph of one forward pass: its two leaves (scans and parameters, sharing the
-    /// inputs' storage) and its output.
-    ///
-    /// Holding the leaves and the output as `TchTensor`s keeps burn's count of each storage above
-    /// one, so burn never reuses a buffer in place while torch's graph still reads it.
-    #[derive(Debug, Clone)]
-    struct TorchGraph {
-        leaves: [TchTensor; 2],
-        output: TchTensor,
-    }
-
-    #[derive(Debug)]
-    struct TorchAutogradBackward;
-
-    impl Backward<LibTorch, 2> for TorchAutogradBackward {
-        type State = TorchGraph;
-
-        fn backward(self, ops: Ops<TorchGraph, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
-            let grad = grads.consume::<LibTorch>(&ops.node);
-            let TorchGraph { leaves, output } = ops.state;
-            let wanted: Vec<_> = ops
-                .parents
-                .into_iter()
-                .zip(leaves)
-                .filter_map(|(parent, leaf)| parent.map(|parent| (parent.id, leaf)))
-                .collect();
-            if wanted.is_empty() {
-                return;
-            }
-            // torch differentiates a scalar: ⟨y, ∂L/∂y⟩ has the gradient ∂L/∂y at y, so its
-            // gradients at the leaves are the stack's vector-Jacobian products. Asking for the
-            // tracked leaves only lets torch skip the gradient of the scans.
-            let root = output.tensor.reshape([-1]).dot(&grad.tensor.reshape([-1]));
-            let inputs: Vec<&tch::Tensor> = wanted.iter().map(|(_, leaf)| &leaf.tensor).collect();
-            let input_grads = tch::Tensor::f_run_backward(&[root], &inputs, false, false)
-                .unwrap_or_else(|error| panic!("torch autograd failed on CALF's frame stack: {error}"));
-            for ((id, _), input_grad) in wanted.iter().zip(input_grads) {
-                grads.register::<LibTorch>(*id, TchTensor::new(input_grad));
-            }
-        }
-    }
-
-    /// A torch leaf on the same storage as `tensor`, with gradients recorded from here on.
-    fn leaf(tensor: &TchTensor) -> TchTensor {
-        TchTensor::from_existing(tensor.tensor.detach().set_requires_grad(true), tensor.storage.clone())
-    }
-
-    impl<C: CheckpointStrategy> TorchFrameTokens for Autodiff<LibTorch, C> {
-        fn frame_tokens(
-            scans: FloatTensor<Self>,
-            params: FloatTensor<Self>,
-            shape: StackShape,
-        ) -> FloatTensor<Self> {
-            match TorchAutogradBackward.prepare::<C>([scans.node(), params.node()]).compute_bound().stateful()
-            {
-                OpsKind::Tracked(prep) => {
-                    let leaves = [leaf(scans.primitive()), leaf(params.primitive())];
-                    let y = tch::with_grad(|| tokens(&leaves[0].tensor, &leaves[1].tensor, &shape));
-                    let output = TchTensor::new(y);
-                    let detached = TchTensor::from_existing(output.tensor.detach(), output.storage.clone());
-                    prep.finish(TorchGraph { leaves, output }, detached)
-                }
-                OpsKind::UnTracked(prep) => prep.finish(LibTorch::frame_tokens(
-                    scans.into_primitive(),
-                    params.into_primitive(),
-                    shape,
-                )),
-            }
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     #[cfg(feature = "tch")]
     use crate::calf::{CalfConfig, ScanPadding};
+    #[cfg(feature = "tch")]
+    use crate::torch_calf::tests::assert_close;
     use burn::module::Param;
     use burn::nn::conv::Conv1dConfig;
 
@@ -424,16 +225,6 @@ mod tests {
         let convs: Vec<Conv1d> = convs.into_iter().map(|c| c.fork(&torch)).collect();
         let got = values(frame_tokens(&convs, &circular, &token.fork(&torch), scans.to_device(&torch)));
         assert_close(&expected, &got, 1e-5, "tokens");
-    }
-
-    /// `got` (torch) equals `expected` (flex) value by value, to `tolerance` relative to 1 + |e|.
-    #[cfg(feature = "tch")]
-    fn assert_close(expected: &[f32], got: &[f32], tolerance: f32, what: &str) {
-        assert_eq!(expected.len(), got.len(), "{what}: lengths");
-        assert!(!expected.is_empty(), "{what}: empty");
-        for (j, (e, g)) in expected.iter().zip(got).enumerate() {
-            assert!((e - g).abs() <= tolerance * (1.0 + e.abs()), "{what}[{j}]: flex {e}, torch {g}");
-        }
     }
 
     /// CALF's convolutions, wrap pads and token projection for `cfg`, as `Calf::new` builds them.

@@ -25,6 +25,8 @@ pub mod ppo;
 pub mod preset;
 pub mod replay;
 pub mod tagd;
+#[cfg(feature = "tch")]
+mod torch_calf;
 pub mod train;
 
 /// The default device, and the one every acting copy and policy file uses: burn's pure-Rust

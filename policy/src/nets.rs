@@ -75,6 +75,10 @@ impl Mlp {
         self.activation
     }
 
+    pub fn layers(&self) -> &[Linear] {
+        &self.layers
+    }
+
     /// With no layers (sizes = [input]) this is the identity.
     pub fn forward(&self, mut x: Tensor<2>) -> Tensor<2> {
         let last = self.layers.len().saturating_sub(1);
