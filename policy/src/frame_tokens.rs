@@ -93,7 +93,7 @@ mod tests {
     #[cfg(feature = "tch")]
     use crate::calf::{CalfConfig, ScanPadding};
     #[cfg(feature = "tch")]
-    use crate::torch_calf::tests::assert_close;
+    use crate::torch_calf::tests::{assert_close, libtorch};
     use burn::module::Param;
     use burn::nn::conv::Conv1dConfig;
 
@@ -135,10 +135,7 @@ mod tests {
         #[cfg_attr(not(feature = "tch"), allow(unused_mut))]
         let mut devices = vec![crate::cpu_device().autodiff()];
         #[cfg(feature = "tch")]
-        match crate::device::ComputeDevice::Libtorch.device() {
-            Ok(device) => devices.push(device.autodiff()),
-            Err(error) => panic!("libtorch device: {error}"),
-        }
+        devices.push(libtorch().autodiff());
         devices
     }
 
@@ -180,9 +177,7 @@ mod tests {
     fn libtorch_autograd_matches_burns_layers() {
         use rand::{RngExt, SeedableRng};
         let flex = crate::cpu_device().autodiff();
-        let Ok(torch) = crate::device::ComputeDevice::Libtorch.device().map(|d| d.autodiff()) else {
-            panic!("no libtorch device")
-        };
+        let torch = libtorch().autodiff();
         let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(9);
         let mut random = |shape: [usize; 2]| {
             let data: Vec<f32> = (0..shape[0] * shape[1]).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -216,7 +211,7 @@ mod tests {
     #[test]
     fn libtorch_inference_matches_burns_layers() {
         let flex = crate::cpu_device();
-        let Ok(torch) = crate::device::ComputeDevice::Libtorch.device() else { panic!("no libtorch device") };
+        let torch = libtorch();
         let cfg = CalfConfig::paper(216, 1, 0);
         let (convs, circular, token) = stack(&cfg, &flex);
         let data: Vec<f32> = (0..4 * 216).map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0).collect();

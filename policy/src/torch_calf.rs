@@ -414,7 +414,8 @@ pub(crate) mod tests {
         out
     }
 
-    fn libtorch() -> Device {
+    /// LibTorch's CPU device; these tests need it, so its absence fails them.
+    pub(crate) fn libtorch() -> Device {
         match crate::device::ComputeDevice::Libtorch.device() {
             Ok(device) => device,
             Err(error) => panic!("libtorch device: {error}"),
