@@ -479,24 +479,46 @@ impl ShmDataPlane {
             let _ = ports.client.update_connections();
             backoff.sleep();
         };
-        let mut backoff = Backoff::new(Duration::from_millis(2));
-        let mut last_check = Instant::now();
-        loop {
-            match pending.receive() {
-                Ok(Some(response)) => return decode_reply(response.payload()),
-                Ok(None) => {}
-                Err(e) => return Err(TransportError::Disconnected(format!("receiving the ack: {e:?}"))),
-            }
-            if !pending.is_connected() {
-                return Err(TransportError::Disconnected("the learner dropped the request".into()));
-            }
-            if last_check.elapsed() > Duration::from_secs(1) {
-                // A learner killed with SIGKILL stays "connected" until its node is cleaned up.
-                let _ = ports.node.try_cleanup_dead_nodes();
-                last_check = Instant::now();
-            }
-            backoff.sleep();
+        let node = &ports.node;
+        let receive = || match pending.receive() {
+            Ok(Some(response)) => Ok(Some(decode_reply(response.payload()))),
+            Ok(None) => Ok(None),
+            Err(e) => Err(TransportError::Disconnected(format!("receiving the ack: {e:?}"))),
+        };
+        let cleanup = || {
+            // A learner killed with SIGKILL stays "connected" until its node is cleaned up.
+            let _ = node.try_cleanup_dead_nodes();
+        };
+        wait_for_reply(|| pending.is_connected(), receive, cleanup)?
+    }
+}
+
+/// Waits for the reply to one request. `connected` says whether the server still holds the
+/// request, `receive` looks for the reply, `maintenance` runs about once a second.
+///
+/// The state is read *before* each look: the server sends its reply and only then lets go of
+/// the request, so a reply can land between a look and a state read. Read in this order,
+/// "not connected" means every reply that will ever come is already there to be found.
+fn wait_for_reply<R>(
+    connected: impl Fn() -> bool,
+    receive: impl Fn() -> Result<Option<R>, TransportError>,
+    maintenance: impl Fn(),
+) -> Result<R, TransportError> {
+    let mut backoff = Backoff::new(Duration::from_millis(2));
+    let mut last_maintenance = Instant::now();
+    loop {
+        let still_connected = connected();
+        if let Some(reply) = receive()? {
+            return Ok(reply);
         }
+        if !still_connected {
+            return Err(TransportError::Disconnected("the learner dropped the request".into()));
+        }
+        if last_maintenance.elapsed() > Duration::from_secs(1) {
+            maintenance();
+            last_maintenance = Instant::now();
+        }
+        backoff.sleep();
     }
 }
 
@@ -536,5 +558,48 @@ impl DataPlane for ShmDataPlane {
 
     fn kind(&self) -> TransportKind {
         TransportKind::Shm
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::cell::Cell;
+
+    use super::*;
+
+    /// A server that answers and lets go of the request while the client is between its look
+    /// for the reply and its read of the connection state: the reply is still taken.
+    #[test]
+    fn a_reply_sent_just_before_the_server_lets_go_is_received() {
+        let looks = Cell::new(0);
+        let answered = Cell::new(false);
+        let receive = || {
+            looks.set(looks.get() + 1);
+            if answered.get() {
+                return Ok(Some("ack"));
+            }
+            // The server answers and finishes right after this (empty) look.
+            answered.set(true);
+            Ok(None)
+        };
+        let reply = wait_for_reply(|| !answered.get(), receive, || {});
+        assert_eq!(reply.ok(), Some("ack"));
+        assert_eq!(looks.get(), 2);
+    }
+
+    /// A server that lets go without answering is a disconnect, not a wait without end.
+    #[test]
+    fn a_request_dropped_without_a_reply_is_a_disconnect() {
+        let looks = Cell::new(0);
+        let receive = || {
+            looks.set(looks.get() + 1);
+            Ok(None::<()>)
+        };
+        let reply = wait_for_reply(|| looks.get() < 3, receive, || {});
+        assert!(
+            matches!(&reply, Err(TransportError::Disconnected(m)) if m.contains("dropped the request")),
+            "{reply:?}"
+        );
+        assert_eq!(looks.get(), 4);
     }
 }
