@@ -493,11 +493,18 @@ fn bench_train_compares_the_service_with_one_process() {
     assert_eq!(modes, [("single-process", None), ("service", Some("shm")), ("service", Some("grpc"))]);
     assert_eq!(r[0]["envs"], r[1]["envs"]);
     for x in r {
-        let (steps, updates) =
+        let (steps, updates) = (x["env_steps"].as_u64().unwrap(), x["grad_steps"].as_u64().unwrap());
+        assert!(steps > 0 && updates > 0, "{x}");
+        let (rate, update_rate) =
             (x["env_steps_per_s"].as_f64().unwrap(), x["grad_steps_per_s"].as_f64().unwrap());
-        assert!(steps > 0.0 && updates > 0.0, "{x}");
-        // smoke: 0.125 gradient steps per transition, held by the limiter in the service.
-        assert!((updates / steps - 0.125).abs() < 0.03, "ratio {} in {x}", updates / steps);
+        // Both rates are their counts over the same window.
+        let (window, update_window) = (steps as f64 / rate, updates as f64 / update_rate);
+        assert!((window - update_window).abs() < 1e-9 * window, "rates and counts disagree in {x}");
+        // smoke: 0.125 gradient steps per transition, held by the limiter in the service. Over
+        // a window the debt it allows moves by at most one chunk's updates (4 envs × 16 steps
+        // × 0.125 = 8) plus twice its tolerance (2), plus one for snapshots of a moving count.
+        let debt_moved = updates as f64 - 0.125 * steps as f64;
+        assert!(debt_moved.abs() <= 8.0 + 2.0 * 2.0 + 1.0, "{debt_moved} updates off the ratio in {x}");
     }
     assert!(r[1]["overhead"].as_f64().is_some() && r[2]["overhead"].as_f64().is_some());
 }

@@ -25,6 +25,11 @@ pub struct TrainBenchResult {
     pub envs: usize,
     pub env_steps_per_s: f64,
     pub grad_steps_per_s: f64,
+    /// Transitions collected and gradient steps taken in the timed window: the counts behind
+    /// the rates (the service's ratio can be off its target by up to one chunk's updates plus
+    /// twice the limiter's tolerance over any window).
+    pub env_steps: u64,
+    pub grad_steps: u64,
     pub seconds: f64,
     /// Service only: 1 − service / single-process env-steps/s at the same env count.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -39,8 +44,21 @@ pub struct TrainBench {
     pub results: Vec<TrainBenchResult>,
 }
 
+/// What one timed window counted.
+struct Window {
+    env_steps: u64,
+    grad_steps: u64,
+    seconds: f64,
+}
+
+impl Window {
+    fn rates(&self) -> (f64, f64) {
+        (self.env_steps as f64 / self.seconds, self.grad_steps as f64 / self.seconds)
+    }
+}
+
 /// The single-process loop with `envs` environments, timed for `seconds` after its warm-up.
-fn single_process(preset: &TrainPreset, envs: usize, seconds: f64) -> Result<(f64, f64)> {
+fn single_process(preset: &TrainPreset, envs: usize, seconds: f64) -> Result<Window> {
     let sim = SimConfig::profile(&preset.sim.profile)?;
     let learner = OffPolicy::new(preset.learner.clone(), sim.observation_len(), 2, preset.seed)
         .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
@@ -62,7 +80,7 @@ fn single_process(preset: &TrainPreset, envs: usize, seconds: f64) -> Result<(f6
     }
     let dt = start.elapsed().as_secs_f64();
     let p = trainer.progress();
-    Ok(((p.env_steps - steps0) as f64 / dt, (p.updates - updates0) as f64 / dt))
+    Ok(Window { env_steps: (p.env_steps - steps0) as u64, grad_steps: p.updates - updates0, seconds: dt })
 }
 
 /// `legnav train` with `actors` actors, timed for `seconds` once the warm-up is over.
@@ -72,7 +90,7 @@ fn service(
     transport: TransportKind,
     seconds: f64,
     dir: &Path,
-) -> Result<(f64, f64)> {
+) -> Result<Window> {
     let run = dir.join(format!("service-{actors}-{}", transport.name()));
     std::fs::create_dir_all(dir)?;
     let config = dir.join(format!("preset-{actors}.toml"));
@@ -90,7 +108,7 @@ fn service(
         .stderr(Stdio::null())
         .spawn()
         .context("starting `legnav train`")?;
-    let measured = (|| -> Result<(f64, f64)> {
+    let measured = (|| -> Result<Window> {
         let started = Instant::now();
         let addr = loop {
             if let Ok(a) = std::fs::read_to_string(run.join(super::service::ADDR_FILE)) {
@@ -119,11 +137,11 @@ fn service(
         let t0 = Instant::now();
         std::thread::sleep(Duration::from_secs_f64(seconds));
         let s = super::service::fetch_status(&addr, None)?;
-        let dt = t0.elapsed().as_secs_f64();
-        Ok((
-            (s.transitions_inserted - warm.transitions_inserted) as f64 / dt,
-            (s.learner_updates - warm.learner_updates) as f64 / dt,
-        ))
+        Ok(Window {
+            env_steps: s.transitions_inserted - warm.transitions_inserted,
+            grad_steps: s.learner_updates - warm.learner_updates,
+            seconds: t0.elapsed().as_secs_f64(),
+        })
     })();
     // SIGTERM: the supervisor asks the learner for its final checkpoint and stops the actors.
     let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::SIGTERM);
@@ -153,7 +171,8 @@ pub fn run(
     let mut results = Vec::new();
     for &actors in actor_counts {
         let envs = actors * preset.service.envs_per_actor;
-        let (single_steps, single_updates) = single_process(&preset, envs, seconds)?;
+        let single = single_process(&preset, envs, seconds)?;
+        let (single_steps, single_updates) = single.rates();
         results.push(TrainBenchResult {
             mode: "single-process",
             actors: 0,
@@ -161,11 +180,14 @@ pub fn run(
             envs,
             env_steps_per_s: single_steps,
             grad_steps_per_s: single_updates,
+            env_steps: single.env_steps,
+            grad_steps: single.grad_steps,
             seconds,
             overhead: None,
         });
         for &transport in transports {
-            let (steps, updates) = service(&preset, actors, transport, seconds, dir.path())?;
+            let window = service(&preset, actors, transport, seconds, dir.path())?;
+            let (steps, updates) = window.rates();
             results.push(TrainBenchResult {
                 mode: "service",
                 actors,
@@ -173,6 +195,8 @@ pub fn run(
                 envs,
                 env_steps_per_s: steps,
                 grad_steps_per_s: updates,
+                env_steps: window.env_steps,
+                grad_steps: window.grad_steps,
                 seconds,
                 overhead: Some(1.0 - steps / single_steps.max(1e-9)),
             });
