@@ -70,18 +70,22 @@ fn outcome_to_proto(o: Outcome) -> pb::Outcome {
     }
 }
 
-async fn orchestrator_client(cfg: &ActorConfig) -> Result<OrchestratorClient<AuthChannel>, ActorError> {
+async fn orchestrator_client(
+    cfg: &ActorConfig,
+    timeout: Duration,
+) -> Result<OrchestratorClient<AuthChannel>, ActorError> {
     let addr = cfg.orchestrator.as_deref().unwrap_or(&cfg.learner);
-    let channel = connect_channel(addr, cfg.connect_timeout).await?;
+    let channel = connect_channel(addr, timeout).await?;
     Ok(OrchestratorClient::with_interceptor(channel, Credentials::new(cfg.token.as_deref())))
 }
 
-/// The data plane the config asks for, as actor `id`.
+/// The data plane the config asks for, as actor `id`, waiting up to `timeout` for the learner.
 fn data_plane(
     cfg: &ActorConfig,
     rt: &tokio::runtime::Runtime,
     id: u32,
     reply: &pb::RegisterReply,
+    timeout: Duration,
 ) -> Result<Box<dyn DataPlane>, ActorError> {
     Ok(match cfg.transport {
         TransportKind::Grpc => Box::new(GrpcDataPlane::connect(
@@ -89,15 +93,137 @@ fn data_plane(
             &cfg.learner,
             id,
             cfg.token.as_deref(),
-            cfg.connect_timeout,
+            timeout,
         )?),
         TransportKind::Shm => {
             if reply.shm_prefix.is_empty() {
                 return Err(ActorError::NoSharedMemory);
             }
-            Box::new(ShmDataPlane::open(&reply.shm_prefix, id, cfg.connect_timeout)?)
+            Box::new(ShmDataPlane::open(&reply.shm_prefix, id, timeout)?)
         }
     })
+}
+
+/// Whether reconnecting and trying again may cure `error`: the learner or the orchestrator
+/// went away (killed, restarted, rescheduled, a link down), forgot this actor
+/// (`PERMISSION_DENIED`: a restarted orchestrator reached over a channel that reconnected by
+/// itself; registering again cures it), or cut it off for a while (`RESOURCE_EXHAUSTED`: its
+/// call rate, or a stream closed after rejected chunks). A refusal (a wrong token, another
+/// protocol version, a bad message) does not go away by trying again.
+fn is_transient(error: &ActorError) -> bool {
+    let code = match error {
+        ActorError::Transport(TransportError::Disconnected(_)) => return true,
+        ActorError::Transport(TransportError::Rpc(status)) | ActorError::Rpc(status) => status.code(),
+        _ => return false,
+    };
+    matches!(
+        code,
+        tonic::Code::Unavailable
+            | tonic::Code::Cancelled
+            | tonic::Code::Unknown
+            | tonic::Code::PermissionDenied
+            | tonic::Code::ResourceExhausted
+    )
+}
+
+/// The actor's connections: the orchestrator's client and the data plane to the learner, both
+/// rebuilt (re-registering under the same id) when either is lost.
+struct Link<'a> {
+    cfg: &'a ActorConfig,
+    rt: &'a tokio::runtime::Runtime,
+    id: u32,
+    orchestrator: OrchestratorClient<AuthChannel>,
+    data: Box<dyn DataPlane>,
+}
+
+impl<'a> Link<'a> {
+    /// Registers (under the requested id, if any) and opens the data plane.
+    fn open(
+        cfg: &'a ActorConfig,
+        rt: &'a tokio::runtime::Runtime,
+    ) -> Result<(Self, pb::RegisterReply), ActorError> {
+        let mut orchestrator = rt.block_on(orchestrator_client(cfg, cfg.connect_timeout))?;
+        let reply = register(rt, cfg, &mut orchestrator, cfg.requested_id)?;
+        let data = data_plane(cfg, rt, reply.actor_id, &reply, cfg.connect_timeout)?;
+        Ok((Self { cfg, rt, id: reply.actor_id, orchestrator, data }, reply))
+    }
+
+    /// Connects, registers under this actor's id and opens the data plane, waiting for the
+    /// learner until `deadline`.
+    fn reconnect(&mut self, deadline: Instant) -> Result<(), ActorError> {
+        let left = || deadline.saturating_duration_since(Instant::now());
+        let mut orchestrator = self.rt.block_on(orchestrator_client(self.cfg, left()))?;
+        let reply = register(self.rt, self.cfg, &mut orchestrator, Some(self.id))?;
+        self.data = data_plane(self.cfg, self.rt, self.id, &reply, left())?;
+        self.orchestrator = orchestrator;
+        Ok(())
+    }
+
+    /// `call` until it succeeds, reconnecting after each failure that reconnecting may cure,
+    /// for as long as the connection timeout allows from the first failure. Whichever call the
+    /// learner's restart interrupts (a push, an episode report, a heartbeat, the registration
+    /// of the reconnection itself), the actor carries on.
+    fn retrying<T>(
+        &mut self,
+        what: &str,
+        mut call: impl FnMut(&mut Self) -> Result<T, ActorError>,
+    ) -> Result<T, ActorError> {
+        // The first failure's time plus the connection timeout.
+        let mut give_up_at: Option<Instant> = None;
+        let mut pause = Duration::from_millis(100);
+        loop {
+            let error = match call(self) {
+                Ok(value) => {
+                    if give_up_at.is_some() {
+                        tracing::info!(actor = self.id, "reconnected");
+                    }
+                    return Ok(value);
+                }
+                Err(e) if is_transient(&e) => e,
+                Err(e) => return Err(e),
+            };
+            let deadline = match give_up_at {
+                Some(deadline) => {
+                    // Failed again on a fresh link (an old learner still shutting down, say).
+                    std::thread::sleep(pause);
+                    pause = (pause * 2).min(Duration::from_secs(2));
+                    deadline
+                }
+                None => *give_up_at.insert(Instant::now() + self.cfg.connect_timeout),
+            };
+            if Instant::now() > deadline {
+                return Err(error);
+            }
+            tracing::warn!(actor = self.id, error = %error, "{what} failed; reconnecting");
+            metrics::counter!("legnav_actor_reconnects_total").increment(1);
+            loop {
+                match self.reconnect(deadline) {
+                    Ok(()) => break,
+                    Err(e) if is_transient(&e) && Instant::now() <= deadline => {
+                        tracing::debug!(actor = self.id, error = %e, "reconnecting failed; trying again");
+                        std::thread::sleep(pause);
+                        pause = (pause * 2).min(Duration::from_secs(2));
+                    }
+                    Err(e) => return Err(e),
+                }
+            }
+        }
+    }
+}
+
+fn register(
+    rt: &tokio::runtime::Runtime,
+    cfg: &ActorConfig,
+    orchestrator: &mut OrchestratorClient<AuthChannel>,
+    id: Option<u32>,
+) -> Result<pb::RegisterReply, ActorError> {
+    let request = pb::RegisterRequest {
+        protocol_version: legnav_proto::PROTOCOL_VERSION,
+        name: cfg.name.clone(),
+        requested_id: id.map_or(-1, i64::from),
+        token: cfg.token.clone().unwrap_or_default(),
+    };
+    Ok(rt.block_on(orchestrator.register(request))?.into_inner())
 }
 
 fn settings_for(model: &SimModel, c: &pb::CurriculumState) -> Result<EpisodeSettings, ActorError> {
@@ -129,24 +255,13 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
     };
     let (o, n) = (layout.observation_len, cfg.envs);
 
-    let mut orchestrator = rt.block_on(orchestrator_client(cfg))?;
-    let register = |c: &mut OrchestratorClient<AuthChannel>, id: Option<u32>| {
-        rt.block_on(c.register(pb::RegisterRequest {
-            protocol_version: legnav_proto::PROTOCOL_VERSION,
-            name: cfg.name.clone(),
-            requested_id: id.map_or(-1, i64::from),
-            token: cfg.token.clone().unwrap_or_default(),
-        }))
-        .map(|r| r.into_inner())
-    };
-    let reply = register(&mut orchestrator, cfg.requested_id)?;
-    let id = reply.actor_id;
-    let mut data = data_plane(cfg, &rt, id, &reply)?;
+    let (mut link, reply) = Link::open(cfg, &rt)?;
+    let id = link.id;
     let mut curriculum = reply.curriculum.unwrap_or_default();
     let (env_seed, act_seed) = legnav_policy::train::actor_seeds(reply.run_seed, id);
     let mut venv = VecEnv::with_model(model.clone(), n, env_seed, settings_for(&model, &curriculum)?)?;
     venv.reset()?;
-    tracing::info!(actor = id, envs = n, transport = data.kind().name(), "actor started");
+    tracing::info!(actor = id, envs = n, transport = link.data.kind().name(), "actor started");
 
     let mut rng = Pcg64Mcg::seed_from_u64(act_seed);
     let mut policy: Option<Policy> = None;
@@ -173,7 +288,7 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
         // shared memory the publication may trail the ack by a moment).
         let deadline = Instant::now() + Duration::from_secs(2);
         loop {
-            match data.newer_weights(weights_version) {
+            match link.data.newer_weights(weights_version) {
                 Ok(Some(w)) => {
                     let (_, p) =
                         legnav_policy::checkpoint::load_policy(&w.policy, &format!("weights v{}", w.version))
@@ -241,18 +356,9 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
         metrics::gauge!("legnav_actor_weights_version").set(weights_version as f64);
         let chunk = builder.finish(id, seq, weights_version, curriculum.version, &env_ids);
         seq += 1;
-        // Send and wait for the ack (one chunk in flight: the learner's back-pressure).
-        let ack = match data.push(&chunk) {
-            Ok(a) => a,
-            Err(e) => {
-                tracing::warn!(actor = id, error = %e, "lost the learner; reconnecting");
-                orchestrator = rt.block_on(orchestrator_client(cfg))?;
-                let reply = register(&mut orchestrator, Some(id))?;
-                data = data_plane(cfg, &rt, id, &reply)?;
-                // Resend the chunk the learner never acknowledged.
-                data.push(&chunk)?
-            }
-        };
+        // Send and wait for the ack (one chunk in flight: the learner's back-pressure); after
+        // a reconnection the chunk the learner never acknowledged is sent again.
+        let ack = link.retrying("sending a chunk", |l| Ok(l.data.push(&chunk)?))?;
         announced = announced.max(ack.weights_version);
         READY.store(true, std::sync::atomic::Ordering::Relaxed);
         if !ack.accepted {
@@ -265,18 +371,11 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
             actor_id: id,
             episodes: std::mem::take(&mut episodes),
         };
-        let state = match rt.block_on(orchestrator.report_episodes(report.clone())) {
-            Ok(s) => s.into_inner(),
-            Err(e) if e.code() == tonic::Code::Unauthenticated => return Err(e.into()),
-            Err(e) => {
-                // An orchestrator of its own may be rescheduled: find it again, rejoin under
-                // the same id, and hand in the episodes once more.
-                tracing::warn!(actor = id, error = %e, "lost the orchestrator; reconnecting");
-                orchestrator = rt.block_on(orchestrator_client(cfg))?;
-                register(&mut orchestrator, Some(id))?;
-                rt.block_on(orchestrator.report_episodes(report))?.into_inner()
-            }
-        };
+        // An orchestrator of its own may be rescheduled: the link finds it again, rejoins
+        // under the same id, and the episodes are handed in once more.
+        let state = link.retrying("reporting episodes", |l| {
+            Ok(rt.block_on(l.orchestrator.report_episodes(report.clone()))?.into_inner())
+        })?;
         let hb = pb::Heartbeat {
             actor_id: id,
             env_steps,
@@ -284,7 +383,7 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
             curriculum_version: state.version,
             env_steps_per_s: rate,
         };
-        rt.block_on(orchestrator.send_heartbeat(hb))?;
+        link.retrying("sending a heartbeat", |l| Ok(rt.block_on(l.orchestrator.send_heartbeat(hb))?))?;
         if state.version != curriculum.version {
             venv.set_settings(settings_for(&model, &state)?);
             tracing::info!(
@@ -298,5 +397,33 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
         if cfg.max_env_steps > 0 && env_steps >= cfg.max_env_steps {
             return Ok(env_steps);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_what_registering_again_can_cure_is_retried() {
+        let rpc = |code| ActorError::Rpc(tonic::Status::new(code, "x"));
+        let data_rpc = |code| ActorError::Transport(TransportError::Rpc(tonic::Status::new(code, "x")));
+        assert!(is_transient(&ActorError::Transport(TransportError::Disconnected("gone".into()))));
+        for code in [
+            tonic::Code::Unavailable,
+            tonic::Code::Cancelled,
+            tonic::Code::Unknown,
+            tonic::Code::PermissionDenied,
+            tonic::Code::ResourceExhausted,
+        ] {
+            assert!(is_transient(&rpc(code)) && is_transient(&data_rpc(code)), "{code:?}");
+        }
+        for code in
+            [tonic::Code::Unauthenticated, tonic::Code::FailedPrecondition, tonic::Code::InvalidArgument]
+        {
+            assert!(!is_transient(&rpc(code)) && !is_transient(&data_rpc(code)), "{code:?}");
+        }
+        assert!(!is_transient(&ActorError::Weights("bad checksum".into())));
+        assert!(!is_transient(&ActorError::Transport(TransportError::BadReply("x".into()))));
     }
 }

@@ -9,6 +9,8 @@
 
 mod common;
 
+use std::fs::OpenOptions;
+use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
@@ -88,6 +90,27 @@ fn legnav_in(ns: &str, token: &str) -> Command {
     c
 }
 
+/// `command` with its log appended to `logs/name.log`, which a failed wait prints.
+fn logged(mut command: Command, logs: &Path, name: &str) -> Command {
+    let file = OpenOptions::new().create(true).append(true).open(logs.join(format!("{name}.log"))).unwrap();
+    command.stderr(file);
+    command
+}
+
+/// The last lines of every log in `logs`, for a failure message.
+fn log_tails(logs: &Path) -> String {
+    let mut names: Vec<_> = std::fs::read_dir(logs).unwrap().map(|e| e.unwrap().path()).collect();
+    names.sort();
+    let mut out = String::new();
+    for path in names {
+        let text = std::fs::read_to_string(&path).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        out += &format!("\n--- {} (last 15 lines)\n", path.display());
+        out += &lines[lines.len().saturating_sub(15)..].join("\n");
+    }
+    out
+}
+
 fn status(hosts: &Hosts) -> Option<Value> {
     let out = legnav_in(&hosts.hub, TOKEN)
         .args(["status", "--addr", "http://127.0.0.1:50051", "--json"])
@@ -97,7 +120,7 @@ fn status(hosts: &Hosts) -> Option<Value> {
     out.status.success().then(|| serde_json::from_slice(&out.stdout).ok()).flatten()
 }
 
-fn wait(hosts: &Hosts, secs: u64, what: &str, done: impl Fn(&Value) -> bool) -> Value {
+fn wait(hosts: &Hosts, logs: &Path, secs: u64, what: &str, done: impl Fn(&Value) -> bool) -> Value {
     let start = Instant::now();
     let mut last = Value::Null;
     while start.elapsed() < Duration::from_secs(secs) {
@@ -109,7 +132,7 @@ fn wait(hosts: &Hosts, secs: u64, what: &str, done: impl Fn(&Value) -> bool) -> 
         }
         std::thread::sleep(Duration::from_millis(300));
     }
-    panic!("{what}: not reached in {secs} s; last status {last}");
+    panic!("{what}: not reached in {secs} s; last status {last}{}", log_tails(logs));
 }
 
 fn actor_steps(s: &Value, id: u64) -> u64 {
@@ -120,8 +143,8 @@ fn actor_steps(s: &Value, id: u64) -> u64 {
         .unwrap_or(0)
 }
 
-fn learner(hosts: &Hosts, run: &std::path::Path, resume: bool) -> Child {
-    let mut c = legnav_in(&hosts.hub, TOKEN);
+fn learner(hosts: &Hosts, run: &Path, logs: &Path, resume: bool) -> Child {
+    let mut c = logged(legnav_in(&hosts.hub, TOKEN), logs, "learner");
     c.args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "0.0.0.0:50051"])
         .args(["--transport", "grpc", "--metrics-addr", "off"]);
     if resume {
@@ -134,17 +157,18 @@ fn learner(hosts: &Hosts, run: &std::path::Path, resume: bool) -> Child {
 fn actors_on_other_hosts_survive_a_cut_link_and_a_learner_restart() {
     let Some(hosts) = Hosts::create(2) else { return };
     let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    let mut procs = Killed(vec![learner(&hosts, &run, false)]);
+    let (run, logs) = (dir.path().join("run"), dir.path().join("logs"));
+    std::fs::create_dir(&logs).unwrap();
+    let mut procs = Killed(vec![learner(&hosts, &run, &logs, false)]);
     for (k, ns) in hosts.actors.iter().enumerate() {
-        let actor = legnav_in(ns, TOKEN)
+        let actor = logged(legnav_in(ns, TOKEN), &logs, &format!("actor-{k}"))
             .args(["actor", "--learner", &format!("http://10.77.{}.1:50051", k + 1), "--id", &k.to_string()])
             .args(["--envs", "4", "--transport", "grpc", "--connect-timeout", "90", "--metrics-addr", "off"])
             .spawn()
             .unwrap();
         procs.0.push(actor);
     }
-    let s = wait(&hosts, 90, "both actors training", |s| {
+    let s = wait(&hosts, &logs, 90, "both actors training", |s| {
         u(s, "learner_updates") > 0 && actor_steps(s, 0) > 0 && actor_steps(s, 1) > 0
     });
     assert_eq!(s["rejected_messages"], 0, "{s}");
@@ -168,7 +192,7 @@ fn actors_on_other_hosts_survive_a_cut_link_and_a_learner_restart() {
     assert!(actor_steps(&during, 0) <= actor_steps(&cut, 0) + 64, "the cut did not cut: {cut} → {during}");
     ok(&["-n", &hosts.actors[0], "link", "set", &link, "up"]);
     let before = actor_steps(&during, 0);
-    let s = wait(&hosts, 60, "actor 0 back after its link returned", |s| actor_steps(s, 0) > before);
+    let s = wait(&hosts, &logs, 60, "actor 0 back after its link returned", |s| actor_steps(s, 0) > before);
     assert!(u(&s["rejected_by_reason"], "auth") >= 1, "the refusal was not counted: {s}");
 
     // Stop the learner (final checkpoint) and restart it: the actors reconnect by themselves.
@@ -177,8 +201,8 @@ fn actors_on_other_hosts_survive_a_cut_link_and_a_learner_restart() {
     let pid = nix::unistd::Pid::from_raw(procs.0[0].id() as i32);
     nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM).unwrap();
     let _ = procs.0[0].wait();
-    procs.0[0] = learner(&hosts, &run, true);
-    let s = wait(&hosts, 90, "both actors back with the restarted learner", |s| {
+    procs.0[0] = learner(&hosts, &run, &logs, true);
+    let s = wait(&hosts, &logs, 90, "both actors back with the restarted learner", |s| {
         u(s, "learner_updates") > updates && actor_steps(s, 0) > 0 && actor_steps(s, 1) > 0
     });
     assert!(u(&s, "weights_version") >= version, "weights version went back: {s}");
