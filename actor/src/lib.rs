@@ -171,6 +171,10 @@ impl<'a> Link<'a> {
         // The first failure's time plus the connection timeout.
         let mut give_up_at: Option<Instant> = None;
         let mut pause = Duration::from_millis(100);
+        let mut back_off = || {
+            std::thread::sleep(pause);
+            pause = (pause * 2).min(Duration::from_secs(2));
+        };
         loop {
             let error = match call(self) {
                 Ok(value) => {
@@ -185,8 +189,7 @@ impl<'a> Link<'a> {
             let deadline = match give_up_at {
                 Some(deadline) => {
                     // Failed again on a fresh link (an old learner still shutting down, say).
-                    std::thread::sleep(pause);
-                    pause = (pause * 2).min(Duration::from_secs(2));
+                    back_off();
                     deadline
                 }
                 None => *give_up_at.insert(Instant::now() + self.cfg.connect_timeout),
@@ -201,8 +204,7 @@ impl<'a> Link<'a> {
                     Ok(()) => break,
                     Err(e) if is_transient(&e) && Instant::now() <= deadline => {
                         tracing::debug!(actor = self.id, error = %e, "reconnecting failed; trying again");
-                        std::thread::sleep(pause);
-                        pause = (pause * 2).min(Duration::from_secs(2));
+                        back_off();
                     }
                     Err(e) => return Err(e),
                 }
