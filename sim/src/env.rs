@@ -6,11 +6,12 @@ use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
 use crate::SimError;
-use crate::config::{ObservationLayout, PedestrianModel, SimConfig};
+use crate::config::{PedestrianModel, SimConfig};
 use crate::crowd::{Crowd, ForceObstacles, ForceScratch, HsfmParams, RobotAgent};
 use crate::gait::{GaitParams, LEFT, RIGHT};
 use crate::geometry::{Circle, OrientedBox, Vec2, wrap_angle};
 use crate::lidar::{Lidar, LidarScene, RayCorruption, apply_noise};
+use crate::observation::{EgoState, FrameStack};
 use crate::reward::{self, Events, Outcome, PedView, RewardInputs, RewardParts};
 use crate::robot::{clip_action, unicycle_step};
 use crate::scenario::{EpisodeSettings, EpisodeSpec, Scenario, builtin_scenarios};
@@ -137,8 +138,7 @@ pub struct Env {
     marks: Vec<RayCorruption>,
     legs: Vec<Circle>,
     peds_view: Vec<PedView>,
-    pose_stack: Vec<f32>,
-    lidar_stack: Vec<f32>,
+    frames: FrameStack,
     info: StepInfo,
 }
 
@@ -147,7 +147,6 @@ impl Env {
     /// [`derive_seed`]. Call [`Env::reset`] before stepping.
     pub fn new(model: Arc<SimModel>, seed: u64, index: u64) -> Self {
         let rays = model.cfg.lidar.rays;
-        let frames = model.cfg.observation.frames;
         Self {
             rng: Pcg64Mcg::seed_from_u64(derive_seed(seed, index)),
             seed,
@@ -167,8 +166,7 @@ impl Env {
             marks: vec![RayCorruption::None; rays],
             legs: Vec::with_capacity(2 * crate::config::MAX_PEDESTRIANS),
             peds_view: Vec::with_capacity(crate::config::MAX_PEDESTRIANS),
-            pose_stack: vec![0.0; 3 * frames],
-            lidar_stack: vec![0.0; rays * frames],
+            frames: FrameStack::new(&model.cfg),
             info: StepInfo::default(),
             model,
         }
@@ -291,16 +289,8 @@ impl Env {
         }
         self.goal_distance = (self.goal() - self.position()).norm();
         self.sense();
-        let frames = cfg.observation.frames;
-        let pose = self.pose_frame();
-        for f in 0..frames {
-            self.pose_stack[3 * f..3 * f + 3].copy_from_slice(&pose);
-        }
-        let rays = cfg.lidar.rays;
-        for f in 0..frames {
-            let (ranges, stack) = (&self.ranges, &mut self.lidar_stack[rays * f..rays * (f + 1)]);
-            normalise_scan(ranges, stack, cfg.lidar.range, cfg.robot.radius);
-        }
+        let ego = self.ego();
+        self.frames.fill(cfg, &ego, &self.ranges);
         self.info = StepInfo { goal_distance: self.goal_distance, ghost: self.ghost, ..StepInfo::default() };
         self.update_pedestrian_view();
         let (gap, closest, bearing) = self.nearest_pedestrian();
@@ -391,7 +381,8 @@ impl Env {
         self.goal_distance = goal_distance;
 
         self.sense();
-        self.push_frame();
+        let ego = self.ego();
+        self.frames.push(cfg, &ego, &self.ranges);
         self.step += 1;
         let (gap, closest, bearing) = self.nearest_pedestrian();
         self.info = StepInfo {
@@ -512,64 +503,22 @@ impl Env {
         }
     }
 
-    /// The goal vector p_t of the configured layout.
-    fn pose_frame(&self) -> [f32; 3] {
-        let cfg = &self.model.cfg.observation;
-        let offset = self.goal() - self.position();
-        let (s, c) = self.robot.theta.sin_cos();
-        let ego = offset.rotate_cs(c, -s) * (1.0 / cfg.distance_scale);
-        let third = match cfg.layout {
-            ObservationLayout::Paper => self.goal_bearing(),
-            ObservationLayout::LegnavSim => self.robot.theta,
-        };
-        [ego.x, ego.y, third / std::f32::consts::PI]
+    /// What the observation says about the robot now.
+    pub fn ego(&self) -> EgoState {
+        let r = &self.robot;
+        EgoState {
+            position: self.position(),
+            theta: r.theta,
+            goal: self.goal(),
+            v: r.v,
+            omega: r.omega,
+            v_max: r.v_max,
+        }
     }
 
-    fn goal_bearing(&self) -> f32 {
-        wrap_angle((self.goal() - self.position()).angle() - self.robot.theta)
-    }
-
-    /// Drops the oldest frame of both stacks and appends the newest.
-    fn push_frame(&mut self) {
-        let cfg = &self.model.cfg;
-        let pose = self.pose_frame();
-        let n = self.pose_stack.len();
-        self.pose_stack.copy_within(3.., 0);
-        self.pose_stack[n - 3..].copy_from_slice(&pose);
-        let rays = cfg.lidar.rays;
-        let n = self.lidar_stack.len();
-        self.lidar_stack.copy_within(rays.., 0);
-        normalise_scan(&self.ranges, &mut self.lidar_stack[n - rays..], cfg.lidar.range, cfg.robot.radius);
-    }
-
-    /// `[p_{t−N+1} … p_t | k_t | l_{t−N+1} … l_t]`, oldest frame first.
+    /// Writes the stacked observation of the current state into `obs`.
     fn write_observation(&self, obs: &mut [f32]) {
-        let cfg = &self.model.cfg;
-        assert_eq!(obs.len(), cfg.observation_len(), "observation buffer length");
-        let o = &cfg.observation;
-        let np = self.pose_stack.len();
-        obs[..np].copy_from_slice(&self.pose_stack);
-        let third = match o.layout {
-            ObservationLayout::Paper => self.robot.theta,
-            ObservationLayout::LegnavSim => self.goal_bearing(),
-        };
-        let kin = [
-            self.robot.v / self.robot.v_max.max(1e-3),
-            self.robot.omega / cfg.robot.omega_max,
-            (self.robot.v_max - o.vmax_offset) / o.vmax_span,
-            self.goal_distance / o.distance_scale,
-            third / std::f32::consts::PI,
-        ];
-        obs[np..np + 5].copy_from_slice(&kin);
-        obs[np + 5..].copy_from_slice(&self.lidar_stack);
-    }
-}
-
-/// inv = clip((d_max − d)/(d_max − r), 0, 1): 1 is near, 0 is far or nothing.
-fn normalise_scan(ranges: &[f32], out: &mut [f32], range: f32, robot_radius: f32) {
-    let k = 1.0 / (range - robot_radius);
-    for (o, d) in out.iter_mut().zip(ranges) {
-        *o = ((range - d) * k).clamp(0.0, 1.0);
+        self.frames.write(&self.model.cfg, &self.ego(), obs);
     }
 }
 

@@ -1,11 +1,113 @@
-//! Reading an observation row back into physical units.
+//! The observation row: writing it ([`FrameStack`]) and reading it back into physical units.
 //!
-//! Classical planners (DWA, MPPI) and deployment code must see exactly what a learned policy
-//! sees and nothing more, so they decode the policy's own observation instead of peeking at the
-//! simulator state.
+//! The simulator and the code that drives a real robot write observations with the same
+//! [`FrameStack`], so a policy sees on the robot what it saw in training. Classical planners
+//! (DWA, MPPI) must see exactly what a learned policy sees and nothing more, so they decode the
+//! policy's own observation instead of peeking at the simulator state.
 
 use crate::SimConfig;
-use crate::geometry::Vec2;
+use crate::config::ObservationLayout;
+use crate::geometry::{Vec2, wrap_angle};
+
+/// What one observation says about the robot itself, in the world (or odometry) frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EgoState {
+    pub position: Vec2,
+    pub theta: f32,
+    /// The current waypoint.
+    pub goal: Vec2,
+    /// The command applied in the last step (after clipping) and the episode's speed limit.
+    pub v: f32,
+    pub omega: f32,
+    pub v_max: f32,
+}
+
+impl EgoState {
+    /// The goal's bearing from the heading, in (−π, π].
+    pub fn goal_bearing(&self) -> f32 {
+        wrap_angle((self.goal - self.position).angle() - self.theta)
+    }
+
+    /// p_t: the goal in the robot frame over the distance scale, and the layout's angle over π.
+    fn goal_frame(&self, cfg: &SimConfig) -> [f32; 3] {
+        let o = &cfg.observation;
+        let (s, c) = self.theta.sin_cos();
+        let ego = (self.goal - self.position).rotate_cs(c, -s) * (1.0 / o.distance_scale);
+        let third = match o.layout {
+            ObservationLayout::Paper => self.goal_bearing(),
+            ObservationLayout::LegnavSim => self.theta,
+        };
+        [ego.x, ego.y, third / std::f32::consts::PI]
+    }
+}
+
+/// The last N frames of the observation: each frame's goal vector p and normalised scan l.
+/// Allocates once, in [`FrameStack::new`].
+#[derive(Clone, Debug)]
+pub struct FrameStack {
+    goals: Vec<f32>,
+    scans: Vec<f32>,
+}
+
+impl FrameStack {
+    pub fn new(cfg: &SimConfig) -> Self {
+        let frames = cfg.observation.frames;
+        Self { goals: vec![0.0; 3 * frames], scans: vec![0.0; frames * cfg.lidar.rays] }
+    }
+
+    /// Fills every frame with this one: the start of an episode has no history.
+    pub fn fill(&mut self, cfg: &SimConfig, ego: &EgoState, ranges: &[f32]) {
+        let goal = ego.goal_frame(cfg);
+        for frame in self.goals.chunks_exact_mut(3) {
+            frame.copy_from_slice(&goal);
+        }
+        for scan in self.scans.chunks_exact_mut(cfg.lidar.rays) {
+            normalise_scan(ranges, scan, cfg.lidar.range, cfg.robot.radius);
+        }
+    }
+
+    /// Drops the oldest frame and appends this one.
+    pub fn push(&mut self, cfg: &SimConfig, ego: &EgoState, ranges: &[f32]) {
+        let goal = ego.goal_frame(cfg);
+        let n = self.goals.len();
+        self.goals.copy_within(3.., 0);
+        self.goals[n - 3..].copy_from_slice(&goal);
+        let rays = cfg.lidar.rays;
+        let n = self.scans.len();
+        self.scans.copy_within(rays.., 0);
+        normalise_scan(ranges, &mut self.scans[n - rays..], cfg.lidar.range, cfg.robot.radius);
+    }
+
+    /// `[p_{t−N+1} … p_t | k_t | l_{t−N+1} … l_t]`, oldest frame first, with the kin vector
+    /// k_t = (v/v_max, ω/ω_max, normalised v_max, goal distance, layout angle) of `ego`.
+    pub fn write(&self, cfg: &SimConfig, ego: &EgoState, obs: &mut [f32]) {
+        assert_eq!(obs.len(), cfg.observation_len(), "observation buffer length");
+        let o = &cfg.observation;
+        let np = self.goals.len();
+        obs[..np].copy_from_slice(&self.goals);
+        let third = match o.layout {
+            ObservationLayout::Paper => ego.theta,
+            ObservationLayout::LegnavSim => ego.goal_bearing(),
+        };
+        let kin = [
+            ego.v / ego.v_max.max(1e-3),
+            ego.omega / cfg.robot.omega_max,
+            (ego.v_max - o.vmax_offset) / o.vmax_span,
+            (ego.goal - ego.position).norm() / o.distance_scale,
+            third / std::f32::consts::PI,
+        ];
+        obs[np..np + 5].copy_from_slice(&kin);
+        obs[np + 5..].copy_from_slice(&self.scans);
+    }
+}
+
+/// inv = clip((d_max − d)/(d_max − r), 0, 1): 1 is near, 0 is far or nothing.
+fn normalise_scan(ranges: &[f32], out: &mut [f32], range: f32, robot_radius: f32) {
+    let k = 1.0 / (range - robot_radius);
+    for (o, d) in out.iter_mut().zip(ranges) {
+        *o = ((range - d) * k).clamp(0.0, 1.0);
+    }
+}
 
 /// The newest frame of one observation, in metres, radians and m/s, robot frame (x ahead, y left).
 #[derive(Clone, Copy, Debug, PartialEq)]
