@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use legnav::commands::{bench, eval, learner, render, scan, scenarios, service, step, train};
+use legnav::commands::{bench, eval, learner, render, robot, scan, scenarios, service, step, train};
 use legnav::profile::{ConfigArgs, ScenarioArgs};
 use legnav_transport::TransportKind;
 
@@ -147,6 +147,12 @@ enum Command {
     Scenarios {
         #[command(subcommand)]
         what: ScenariosCommand,
+    },
+    /// A controller on a ROS 2 robot (`drive`), or a LegNav episode posing as a ROS 2 robot
+    /// (`sim`); DDS through RustDDS, no ROS installation needed. See docs/robot.md.
+    Robot {
+        #[command(subcommand)]
+        what: RobotCommand,
     },
     /// Train a policy: the learner (orchestrator embedded) and N actors as local processes over
     /// gRPC, or `--single-process` for the reference loop in this process.
@@ -349,6 +355,78 @@ enum ScenariosCommand {
 }
 
 #[derive(Subcommand)]
+enum RobotCommand {
+    /// Subscribe to the robot's LaserScan and Odometry, publish Twist (or TwistStamped) from a
+    /// policy or planner every control period. Ctrl-C stops the robot and the node.
+    Drive {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// `zero`, `straight`, `dwa[:FILE.toml]`, `mppi[:FILE.toml]`, a policy file or a run directory.
+        #[arg(long)]
+        policy: String,
+        /// The robot's topics, LiDAR mounting, limits and goals (TOML; see deploy/robot/).
+        #[arg(long, value_name = "FILE")]
+        robot: Option<PathBuf>,
+        /// A waypoint X,Y (metres); repeat for a chain, the last is the goal.
+        #[arg(long = "goal", value_name = "X,Y", value_parser = robot::parse_point)]
+        goals: Vec<[f32; 2]>,
+        /// Waypoints from a JSON file (`legnav robot sim --waypoints-out` writes one).
+        #[arg(long, value_name = "FILE", conflicts_with = "goals")]
+        waypoints: Option<PathBuf>,
+        /// The frame of --goal: `start` (relative to the robot's pose at the first control step) or `odom`.
+        #[arg(long, value_enum)]
+        waypoint_frame: Option<robot::FrameArg>,
+        /// The speed limit the policy is conditioned on, m/s.
+        #[arg(long)]
+        vmax: Option<f32>,
+        /// Act every control period (`timer`) or on every new scan (`scan`).
+        #[arg(long, value_enum)]
+        tick: Option<robot::TickArg>,
+        #[command(flatten)]
+        link: robot::LinkArgs,
+        /// End once the last waypoint is reached.
+        #[arg(long)]
+        exit_on_arrival: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Write one JSON line per control step, and the resolved configs beside it.
+        #[arg(long, value_name = "FILE")]
+        record: Option<PathBuf>,
+    },
+    /// Run one LegNav episode as a ROS 2 robot: publish /scan and /odom, obey /cmd_vel, until
+    /// the episode ends.
+    Sim {
+        #[command(flatten)]
+        config: ConfigArgs,
+        #[command(flatten)]
+        scenario: ScenarioArgs,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Which episode of the seed's stream (as `legnav eval` numbers them within a cell).
+        #[arg(long, default_value_t = 0)]
+        episode: u64,
+        #[arg(long, default_value_t = 0.9)]
+        vmax: f32,
+        #[arg(long, default_value_t = 9.0)]
+        max_goal_distance: f32,
+        /// Topics and frames of the simulated robot (TOML).
+        #[arg(long, value_name = "FILE")]
+        robot: Option<PathBuf>,
+        /// Step only when the TwistStamped answering the current scan arrives (implies --stamped).
+        #[arg(long)]
+        lockstep: bool,
+        #[command(flatten)]
+        link: robot::LinkArgs,
+        /// Write the episode's waypoints (odometry frame) as JSON for `legnav robot drive --waypoints`.
+        #[arg(long, value_name = "FILE")]
+        waypoints_out: Option<PathBuf>,
+        /// Write one JSON line per step (pose, command, outcome).
+        #[arg(long, value_name = "FILE")]
+        record: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
 enum ModelCommand {
     /// Parameter counts of a model with an algorithm's heads.
     Summary {
@@ -486,9 +564,95 @@ fn main() -> std::process::ExitCode {
     }
 }
 
+fn run_robot(what: RobotCommand) -> Result<()> {
+    match what {
+        RobotCommand::Drive {
+            config,
+            policy,
+            robot: robot_file,
+            goals,
+            waypoints,
+            waypoint_frame,
+            vmax,
+            tick,
+            link,
+            exit_on_arrival,
+            seed,
+            record,
+        } => {
+            let mut cfg = robot::load_robot_config(robot_file.as_deref())?;
+            if let Some(file) = waypoints {
+                let w = robot::read_waypoints(&file)?;
+                cfg.waypoints = w.waypoints;
+                cfg.waypoint_frame = w.frame;
+            } else if !goals.is_empty() {
+                cfg.waypoints = goals;
+            }
+            if let Some(f) = waypoint_frame {
+                cfg.waypoint_frame = f.into();
+            }
+            cfg.v_max = vmax.unwrap_or(cfg.v_max);
+            cfg.tick = tick.map(Into::into).unwrap_or(cfg.tick);
+            cfg.stamped |= link.stamped;
+            cfg.lidar_yaw = link.lidar_yaw.unwrap_or(cfg.lidar_yaw);
+            cfg.domain_id = link.domain_id.unwrap_or(cfg.domain_id);
+            cfg.exit_on_arrival |= exit_on_arrival;
+            robot::drive(robot::DriveOptions {
+                sim: config.load()?,
+                controller: policy,
+                robot: cfg,
+                seed,
+                record,
+            })
+        }
+        RobotCommand::Sim {
+            config,
+            scenario,
+            seed,
+            episode,
+            vmax,
+            max_goal_distance,
+            robot: robot_file,
+            lockstep,
+            link,
+            waypoints_out,
+            record,
+        } => {
+            let mut cfg = match &robot_file {
+                Some(p) => {
+                    let text =
+                        std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+                    toml::from_str(&text).with_context(|| format!("simulated robot file {}", p.display()))?
+                }
+                None => legnav_robot::sim_robot::SimRobotConfig {
+                    domain_id: robot::ros_domain_id()?.unwrap_or(0),
+                    ..Default::default()
+                },
+            };
+            cfg.lockstep |= lockstep;
+            cfg.stamped |= link.stamped || lockstep;
+            cfg.lidar_yaw = link.lidar_yaw.unwrap_or(cfg.lidar_yaw);
+            cfg.domain_id = link.domain_id.unwrap_or(cfg.domain_id);
+            robot::sim(robot::SimRobotOptions {
+                sim: config.load()?,
+                scenarios: scenario,
+                seed,
+                episode,
+                v_max: vmax,
+                max_goal_distance,
+                robot: cfg,
+                waypoints_out,
+                record,
+            })
+        }
+    }
+}
+
 fn run(cli: Cli) -> Result<()> {
+    // ros2-client 0.12 drops a node's own writers after its DDS participant has stopped, and
+    // RustDDS logs an ERROR for each on every clean exit of `legnav robot`; RUST_LOG shows them.
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,rustdds::dds::pubsub=off"));
     let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
     match cli.log_format {
         LogFormat::Text => builder.init(),
@@ -587,6 +751,7 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Command::Robot { what } => run_robot(what),
         Command::Scenarios { what: ScenariosCommand::List } => {
             print!("{}", scenarios::list()?);
             Ok(())

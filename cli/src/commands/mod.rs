@@ -4,6 +4,7 @@ pub mod bench_transport;
 pub mod eval;
 pub mod learner;
 pub mod render;
+pub mod robot;
 pub mod scan;
 pub mod scenarios;
 pub mod service;
