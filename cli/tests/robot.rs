@@ -110,7 +110,7 @@ fn lockstep_matches_in_process(dir: &Path, profile: &str, controller: &str, scen
            --waypoints w.json --vmax 0.9 --exit-on-arrival --record drive.jsonl > drive.out 2> drive.err &\n\
          DRIVE=$!\n\
          wait $SIM\n\
-         sleep 0.5\n\
+         sleep 1.5\n\
          kill -INT $DRIVE 2>/dev/null || true\n\
          wait $DRIVE\n"
     );
@@ -126,6 +126,12 @@ fn lockstep_matches_in_process(dir: &Path, profile: &str, controller: &str, scen
     let ticks = json_lines(&dir.join("drive.jsonl"));
     let driving: Vec<_> = ticks.iter().filter(|t| t["status"] != "stale").collect();
     assert!(driving.len() >= want.len(), "{} driver steps for {} simulated", driving.len(), want.len());
+    if outcome != "goal" {
+        // The robot went quiet after its collision: acting on scans, the driver still stops it.
+        let last = ticks.last().expect("driver steps");
+        assert_eq!(last["status"], "stale", "{last}");
+        assert_eq!(pair(&last["command"]), [0.0, 0.0]);
+    }
     // The driver's summary (its last stdout line) counts the same episode.
     let summary: serde_json::Value =
         serde_json::from_str(std::fs::read_to_string(dir.join("drive.out")).expect("drive.out").trim())

@@ -356,20 +356,35 @@ pub fn run_driver(
                 true
             }
             TickSource::Scan => {
-                let Some((s, _, received)) = &scan else { continue };
-                match &acted {
-                    // The same scan again (the lock-step robot re-sends it): the same answer.
-                    Some((stamp, decision)) if *stamp == s.header.stamp => {
-                        if scan_arrived {
-                            out.send(decision.command, s.header.stamp)?;
+                let fresh_scan = scan
+                    .as_ref()
+                    .filter(|(_, _, at)| now.duration_since(*at).as_secs_f32() <= cfg.max_scan_age);
+                match fresh_scan {
+                    // Nothing to wait for without scans: every period, the step below stops
+                    // the robot.
+                    None => {
+                        if now < next_tick {
+                            continue;
                         }
-                        continue;
+                        next_tick = now + period;
+                        acted = None;
+                        true
                     }
-                    _ => {}
+                    Some((s, _, received)) => {
+                        // The same scan again (the lock-step robot re-sends it): the same answer.
+                        if let Some((stamp, decision)) = &acted
+                            && *stamp == s.header.stamp
+                        {
+                            if scan_arrived {
+                                out.send(decision.command, s.header.stamp)?;
+                            }
+                            continue;
+                        }
+                        let odom_caught_up =
+                            odom.as_ref().is_some_and(|(o, _)| !stamp_before(o.header.stamp, s.header.stamp));
+                        odom_caught_up || now.duration_since(*received) >= period / 4
+                    }
                 }
-                let odom_caught_up =
-                    odom.as_ref().is_some_and(|(o, _)| !stamp_before(o.header.stamp, s.header.stamp));
-                odom_caught_up || now.duration_since(*received) >= period / 4
             }
         };
         if !due {
