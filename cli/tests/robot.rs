@@ -213,3 +213,69 @@ fn a_real_time_driver_stops_when_the_robot_goes_quiet() {
     };
     assert!((median - period).abs() < 0.5 * period, "steps {median} s apart, the period is {period} s");
 }
+
+/// A Python with the `cyclonedds` package ($LEGNAV_PYTHON, else python3), or a skip message;
+/// `LEGNAV_REQUIRE_CYCLONEDDS` makes its absence a failure.
+fn cyclone_python() -> Option<String> {
+    let python = std::env::var("LEGNAV_PYTHON").unwrap_or_else(|_| "python3".into());
+    let ok =
+        Command::new(&python).args(["-c", "import cyclonedds.domain"]).status().is_ok_and(|s| s.success());
+    if !ok {
+        assert!(
+            std::env::var_os("LEGNAV_REQUIRE_CYCLONEDDS").is_none(),
+            "LEGNAV_REQUIRE_CYCLONEDDS is set but {python} cannot import cyclonedds"
+        );
+        eprintln!("SKIPPED: {python} has no `cyclonedds` (PyPI); set LEGNAV_PYTHON to one that has");
+        return None;
+    }
+    Some(python)
+}
+
+/// The other DDS: a robot made of Eclipse Cyclone DDS (the DDS of rmw_cyclonedds_cpp) with
+/// ROS 2's topic and type names, a 360-ray LiDAR yawed +π/2 and its own clock, in a round room
+/// of radius 6 m. The driver must read its scans and odometry, and the robot its commands.
+#[test]
+fn a_cyclone_dds_robot_is_driven_to_its_goal() {
+    if !can_isolate() {
+        return;
+    }
+    let Some(python) = cyclone_python() else { return };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let robot = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/cyclone_robot.py");
+    let script = format!(
+        "{python} {robot} --seconds 60 > robot.out 2> robot.err &\n\
+         ROBOT=$!\n\
+         $LEGNAV robot drive --policy straight --goal 2,0 --vmax 0.5 --lidar-yaw 1.5707964 --exit-on-arrival \
+           --record drive.jsonl > drive.out 2> drive.err\n\
+         wait $ROBOT\n"
+    );
+    in_loopback_namespace(dir.path(), &script);
+    let read = |f: &str| std::fs::read_to_string(dir.path().join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+    let summary: serde_json::Value = serde_json::from_str(read("drive.out").trim()).expect("driver summary");
+    assert_eq!(summary["arrivals"], 1, "{summary}");
+    assert_eq!(summary["scans_rejected"], 0, "{summary}");
+    let robot: serde_json::Value = serde_json::from_str(read("robot.out").trim()).expect("robot report");
+    // `straight` drives at v_max towards a goal dead ahead; the robot stopped at the goal radius.
+    assert_eq!(robot["first_command"], serde_json::json!([0.5, 0.0]), "{robot}");
+    assert_eq!(robot["max_v"], 0.5, "{robot}");
+    let [x, y] = [robot["pose"][0].as_f64().expect("x"), robot["pose"][1].as_f64().expect("y")];
+    assert!((1.6..2.1).contains(&x) && y.abs() < 0.05, "the robot stopped at ({x}, {y})");
+    // The scans arrived whole and turned the right way: the nearest wall is straight ahead, at
+    // 6 m less the distance driven (the scan may be up to one scan period older than the pose).
+    let ticks = json_lines(&dir.path().join("drive.jsonl"));
+    let mut checked = 0;
+    for t in ticks.iter().filter(|t| t["status"] == "driving") {
+        let px = t["pose"][0].as_f64().expect("x") as f32;
+        if px < 0.2 {
+            continue;
+        }
+        let [d, bearing] = pair(&t["nearest_return"]);
+        assert!((d - (6.0 - px)).abs() < 0.1, "nearest return {d} m at x = {px}");
+        assert!(
+            bearing.abs() < 0.03,
+            "nearest return at bearing {bearing} rad: the LiDAR's yaw was not applied"
+        );
+        checked += 1;
+    }
+    assert!(checked >= 5, "only {checked} steps checked");
+}

@@ -232,6 +232,9 @@ pub struct TickRecord {
     pub status: &'static str,
     /// The current goal in the odometry frame (none when idle or arrived).
     pub goal: Option<[f32; 2]>,
+    /// The nearest return of the resampled scan the controller saw: distance (m) and bearing
+    /// in the base frame (rad); none when it saw no scan this step.
+    pub nearest_return: Option<[f32; 2]>,
 }
 
 /// What a run of the node did.
@@ -444,6 +447,10 @@ pub fn run_driver(
             command: decision.command,
             status,
             goal: driver.remaining_waypoints().first().map(|g| [g.x, g.y]),
+            nearest_return: match (inputs.is_some(), decision.status) {
+                (true, Status::Driving | Status::Waypoint(_)) => nearest_return(driver.ranges()),
+                _ => None,
+            },
         });
         if inputs.is_some() {
             if decision.status == Status::Arrived && last_status != Status::Arrived {
@@ -475,6 +482,12 @@ pub(crate) fn wait_for_messages(
         Err(e) if e.kind() != std::io::ErrorKind::Interrupted => Err(RobotError::Ros(format!("poll: {e}"))),
         _ => Ok(()),
     }
+}
+
+/// The nearest of the simulator's rays: its reading and its bearing.
+fn nearest_return(ranges: &[f32]) -> Option<[f32; 2]> {
+    let (i, d) = ranges.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
+    Some([*d, legnav_sim::observation::ray_angle(i, ranges.len())])
 }
 
 /// `a` strictly earlier than `b`.
@@ -563,6 +576,15 @@ mod tests {
         for key in all.keys() {
             assert!(table.contains_key(key), "turtlebot4.toml leaves out {key}");
         }
+    }
+
+    #[test]
+    fn the_nearest_return_is_the_smallest_reading_with_its_ray_angle() {
+        assert_eq!(nearest_return(&[]), None);
+        // Ray 2 of 4 looks ahead (bearing 0), ray 3 to the left (π/2).
+        assert_eq!(nearest_return(&[5.0, 4.0, 1.5, 3.0]), Some([1.5, 0.0]));
+        let [d, b] = nearest_return(&[5.0, 4.0, 3.0, 1.0]).expect("some");
+        assert!(d == 1.0 && (b - std::f32::consts::FRAC_PI_2).abs() < 1e-6);
     }
 
     #[test]
