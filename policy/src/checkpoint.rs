@@ -260,6 +260,141 @@ fn parse<'a>(bytes: &'a [u8], what: &str) -> Result<(SafeTensors<'a>, String), C
     Ok((file, header))
 }
 
+/// Writes a checkpoint directory through `fill` (given a sibling temporary directory) and swaps
+/// it in: the previous checkpoint is removed only once the new one is complete and in place.
+fn write_checkpoint_dir(
+    dir: &Path,
+    fill: impl FnOnce(&Path) -> Result<(), CheckpointError>,
+) -> Result<(), CheckpointError> {
+    let parent = dir.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(io(parent))?;
+    let name =
+        dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
+    let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    fill(&tmp)?;
+    let old = parent.join(format!(".{name}.old-{}", std::process::id()));
+    if dir.exists() {
+        std::fs::rename(dir, &old).map_err(io(dir))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(io(dir))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io(&old))?;
+    }
+    Ok(())
+}
+
+fn write_optimiser(
+    optimiser: &burn::optim::ModuleOptimizer,
+    path: &Path,
+    what: &str,
+) -> Result<(), CheckpointError> {
+    let bytes = optimiser
+        .to_record()
+        .into_bytes()
+        .map_err(|e| CheckpointError::State(what.into(), format!("{e:?}")))?;
+    std::fs::write(path, &bytes[..]).map_err(io(path))
+}
+
+/// Gives the configured optimiser in `slot` (its ε) the moments saved at `path`.
+fn read_optimiser(slot: &mut burn::optim::ModuleOptimizer, path: &Path) -> Result<(), CheckpointError> {
+    let bytes = std::fs::read(path).map_err(io(path))?;
+    let record = OptimizerRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
+        .map_err(|e| CheckpointError::State(path.display().to_string(), format!("{e:?}")))?;
+    let configured = std::mem::replace(slot, burn::optim::AdamConfig::new().init());
+    *slot = configured.load_record(record);
+    Ok(())
+}
+
+/// What a PPO trainer checkpoint holds besides its tensors and Adam state.
+#[derive(Serialize, Deserialize)]
+struct PpoState {
+    format_version: u32,
+    config_json: String,
+    observation_len: usize,
+    action_len: usize,
+    updates: u64,
+    grad_steps: u64,
+    env_steps: usize,
+    episodes: usize,
+    recent_returns: Vec<f32>,
+    rng: rand_pcg::Pcg64Mcg,
+    resumes: u32,
+    param_ids: BTreeMap<String, u64>,
+}
+
+impl crate::ppo::Ppo {
+    /// Writes a PPO trainer checkpoint to `dir` (atomically replacing any previous one): the
+    /// policy file, every parameter with its id, the Adam state and the counters and
+    /// generator. Taken between rollouts, it resumes exactly (fresh episodes aside).
+    pub fn save_trainer(&self, dir: &Path, profile: Option<&str>) -> Result<(), CheckpointError> {
+        let what = dir.display().to_string();
+        let fail = |e: String| CheckpointError::State(what.clone(), e);
+        write_checkpoint_dir(dir, |tmp| {
+            let policy = self.policy_bytes(self.updates(), profile).map_err(fail)?;
+            std::fs::write(tmp.join("policy.safetensors"), policy).map_err(io(tmp))?;
+            let mut tensors = Vec::new();
+            collect(&self.model, "model", &mut tensors);
+            let param_ids = tensors.iter().map(|t| (t.name.clone(), t.id)).collect();
+            std::fs::write(
+                tmp.join("networks.safetensors"),
+                serialise(&tensors, HashMap::new()).map_err(fail)?,
+            )
+            .map_err(io(tmp))?;
+            write_optimiser(&self.optimiser, &tmp.join("optim-model.bpk"), &what)?;
+            let state = PpoState {
+                format_version: FORMAT_VERSION,
+                config_json: serde_json::to_string(self.config()).map_err(|e| fail(e.to_string()))?,
+                observation_len: self.obs_len,
+                action_len: self.action_len,
+                updates: self.updates,
+                grad_steps: self.grad_steps,
+                env_steps: self.env_steps,
+                episodes: self.episodes,
+                recent_returns: self.recent_returns.iter().copied().collect(),
+                rng: self.rng.clone(),
+                resumes: self.resumes,
+                param_ids,
+            };
+            let bytes = postcard::to_stdvec(&state).map_err(|e| fail(e.to_string()))?;
+            std::fs::write(tmp.join("state.postcard"), bytes).map_err(io(tmp))
+        })
+    }
+
+    /// Restores a PPO trainer from [`Ppo::save_trainer`]'s directory; its `resumes` counts up.
+    pub fn load_trainer(dir: &Path) -> Result<Self, CheckpointError> {
+        let what = dir.display().to_string();
+        let state_path = dir.join("state.postcard");
+        let bytes = std::fs::read(&state_path).map_err(io(&state_path))?;
+        let state: PpoState =
+            postcard::from_bytes(&bytes).map_err(|e| CheckpointError::State(what.clone(), e.to_string()))?;
+        if state.format_version != FORMAT_VERSION {
+            return Err(CheckpointError::Version { what, found: state.format_version });
+        }
+        let config: crate::ppo::PpoConfig = serde_json::from_str(&state.config_json)
+            .map_err(|e| CheckpointError::State(what.clone(), format!("config: {e}")))?;
+        let mut ppo = Self::new(config, state.observation_len, state.action_len, 0)
+            .map_err(|e| CheckpointError::Mismatch(what.clone(), e))?;
+        let nets_path = dir.join("networks.safetensors");
+        let bytes = std::fs::read(&nets_path).map_err(io(&nets_path))?;
+        let file =
+            SafeTensors::deserialize(&bytes).map_err(|e| CheckpointError::Safetensors(what.clone(), e))?;
+        ppo.model = load(ppo.model.clone(), "model", &file, Some(&state.param_ids), &what)?;
+        read_optimiser(&mut ppo.optimiser, &dir.join("optim-model.bpk"))?;
+        ppo.rng = state.rng;
+        ppo.updates = state.updates;
+        ppo.grad_steps = state.grad_steps;
+        ppo.env_steps = state.env_steps;
+        ppo.episodes = state.episodes;
+        ppo.recent_returns = state.recent_returns.into_iter().collect();
+        ppo.resumes = state.resumes + 1;
+        Ok(ppo)
+    }
+}
+
 impl OffPolicy {
     fn policy_header(&self, weights_version: u64, profile: Option<&str>) -> PolicyHeader {
         PolicyHeader {
@@ -403,50 +538,33 @@ impl OffPolicy {
         profile: Option<&str>,
     ) -> Result<(), CheckpointError> {
         let what = dir.display().to_string();
-        let parent = dir.parent().unwrap_or(Path::new("."));
-        std::fs::create_dir_all(parent).map_err(io(parent))?;
-        let name =
-            dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
-        let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
-        if tmp.exists() {
-            std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
-        }
-        std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
         let fail = |e: String| CheckpointError::State(what.clone(), e);
-        let policy = self.policy_bytes(weights_version, profile).map_err(fail)?;
-        std::fs::write(tmp.join("policy.safetensors"), policy).map_err(io(&tmp))?;
-        let tensors = self.all_tensors();
-        let param_ids: BTreeMap<String, u64> = tensors.iter().map(|t| (t.name.clone(), t.id)).collect();
-        let header = serde_json::to_string(&self.policy_header(weights_version, profile))
-            .map_err(|e| fail(e.to_string()))?;
-        let nets = serialise(&tensors, HashMap::from([(HEADER_KEY.to_string(), header)])).map_err(fail)?;
-        std::fs::write(tmp.join("networks.safetensors"), nets).map_err(io(&tmp))?;
-        for (name, optimiser) in self.optimisers() {
-            let bytes = optimiser.to_record().into_bytes().map_err(|e| fail(format!("{e:?}")))?;
-            std::fs::write(tmp.join(format!("optim-{name}.bpk")), &bytes[..]).map_err(io(&tmp))?;
-        }
-        let state = TrainerState {
-            format_version: FORMAT_VERSION,
-            config_json: serde_json::to_string(&self.cfg).map_err(|e| fail(e.to_string()))?,
-            observation_len: self.observation_len(),
-            action_len: self.action_len(),
-            updates: self.updates,
-            learner_rng: self.rng.clone(),
-            param_ids,
-            extra,
-        };
-        let bytes = postcard::to_stdvec(&state).map_err(|e| fail(e.to_string()))?;
-        std::fs::write(tmp.join("state.postcard"), bytes).map_err(io(&tmp))?;
-        // Swap the new directory in: the old one is only removed once the new one is in place.
-        let old = parent.join(format!(".{name}.old-{}", std::process::id()));
-        if dir.exists() {
-            std::fs::rename(dir, &old).map_err(io(dir))?;
-        }
-        std::fs::rename(&tmp, dir).map_err(io(dir))?;
-        if old.exists() {
-            std::fs::remove_dir_all(&old).map_err(io(&old))?;
-        }
-        Ok(())
+        write_checkpoint_dir(dir, |tmp| {
+            let policy = self.policy_bytes(weights_version, profile).map_err(fail)?;
+            std::fs::write(tmp.join("policy.safetensors"), policy).map_err(io(tmp))?;
+            let tensors = self.all_tensors();
+            let param_ids: BTreeMap<String, u64> = tensors.iter().map(|t| (t.name.clone(), t.id)).collect();
+            let header = serde_json::to_string(&self.policy_header(weights_version, profile))
+                .map_err(|e| fail(e.to_string()))?;
+            let nets =
+                serialise(&tensors, HashMap::from([(HEADER_KEY.to_string(), header)])).map_err(fail)?;
+            std::fs::write(tmp.join("networks.safetensors"), nets).map_err(io(tmp))?;
+            for (name, optimiser) in self.optimisers() {
+                write_optimiser(optimiser, &tmp.join(format!("optim-{name}.bpk")), &what)?;
+            }
+            let state = TrainerState {
+                format_version: FORMAT_VERSION,
+                config_json: serde_json::to_string(&self.cfg).map_err(|e| fail(e.to_string()))?,
+                observation_len: self.observation_len(),
+                action_len: self.action_len(),
+                updates: self.updates,
+                learner_rng: self.rng.clone(),
+                param_ids,
+                extra,
+            };
+            let bytes = postcard::to_stdvec(&state).map_err(|e| fail(e.to_string()))?;
+            std::fs::write(tmp.join("state.postcard"), bytes).map_err(io(tmp))
+        })
     }
 
     /// Restores a learner and the driver's state from a trainer checkpoint, on the CPU device.
@@ -484,13 +602,7 @@ impl OffPolicy {
         nets.targets = load(nets.targets.clone(), "targets", &file, ids, &what)?;
         nets.log_alpha = load(nets.log_alpha.clone(), "log_alpha", &file, ids, &what)?;
         for (name, slot) in learner.optimisers_mut() {
-            let path = dir.join(format!("optim-{name}.bpk"));
-            let bytes = std::fs::read(&path).map_err(io(&path))?;
-            let record = OptimizerRecord::from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
-                .map_err(|e| CheckpointError::State(path.display().to_string(), format!("{e:?}")))?;
-            // Keep the configured optimiser (its ε) and give it the saved moments.
-            let configured = std::mem::replace(slot, burn::optim::AdamConfig::new().init());
-            *slot = configured.load_record(record);
+            read_optimiser(slot, &dir.join(format!("optim-{name}.bpk")))?;
         }
         learner.rng = state.learner_rng;
         learner.updates = state.updates;

@@ -211,14 +211,16 @@ pub struct Ppo {
     cfg: PpoConfig,
     device: Device,
     plain: Device,
-    obs_len: usize,
-    action_len: usize,
-    model: PpoModel,
-    optimiser: ModuleOptimizer,
-    rng: Pcg64Mcg,
-    updates: u64,
+    pub(crate) obs_len: usize,
+    pub(crate) action_len: usize,
+    pub(crate) model: PpoModel,
+    pub(crate) optimiser: ModuleOptimizer,
+    pub(crate) rng: Pcg64Mcg,
+    pub(crate) updates: u64,
     /// Gradient steps (minibatches) taken.
-    grad_steps: u64,
+    pub(crate) grad_steps: u64,
+    /// Times this trainer was restored from a checkpoint (fresh episodes get streams of their own).
+    pub resumes: u32,
     obs: Vec<f32>,
     rollout: Rollout,
     returns: Vec<f32>,
@@ -248,6 +250,7 @@ impl Ppo {
             action_len,
             updates: 0,
             grad_steps: 0,
+            resumes: 0,
             obs: Vec::new(),
             rollout: Rollout::default(),
             returns: Vec::new(),
@@ -338,6 +341,17 @@ impl Ppo {
         env: &mut dyn BatchEnv,
         total_env_steps: usize,
     ) -> Result<PpoStats, legnav_sim::SimError> {
+        self.iterate_observed(env, total_env_steps, |_| {})
+    }
+
+    /// [`Ppo::iterate`], showing the environment to `after_step` after each of its steps (to
+    /// count episode outcomes, say).
+    pub fn iterate_observed<E: BatchEnv + ?Sized>(
+        &mut self,
+        env: &mut E,
+        total_env_steps: usize,
+        mut after_step: impl FnMut(&E),
+    ) -> Result<PpoStats, legnav_sim::SimError> {
         let (n, o, a, t_len) = (env.num_envs(), self.obs_len, self.action_len, self.cfg.rollout_steps);
         let r = &mut self.rollout;
         for v in [&mut r.obs, &mut r.actions, &mut r.log_probs, &mut r.values, &mut r.rewards] {
@@ -360,6 +374,7 @@ impl Ppo {
                 }
             }
             env.step_normalised(&clipped)?;
+            after_step(env);
             let mut rewards = env.rewards().to_vec();
             let truncated: Vec<usize> =
                 (0..n).filter(|&i| env.truncated()[i] && !env.terminated()[i]).collect();
@@ -783,6 +798,46 @@ mod tests {
         assert_eq!((ppo.env_steps, ppo.grad_steps()), (32, 4));
         let after = ppo.policy().act(&obs, 4, crate::acting::ActMode::Deterministic, &mut rng);
         assert_ne!(before, after);
+    }
+
+    /// A trainer saved after two updates and loaded again takes the third exactly as the one
+    /// that went on: same parameters, Adam moments, generator and counters (a CALF encoder, so
+    /// every kind of layer is restored).
+    #[test]
+    fn ppo_trainer_resumes_bit_for_bit() {
+        let sim = legnav_sim::SimConfig::profile("paper").unwrap();
+        let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(216, 3, 14) };
+        let cfg = PpoConfig { rollout_steps: 4, minibatch_size: 8, epochs: 2, ..PpoConfig::calf(calf) };
+        let model = legnav_sim::SimModel::new(sim.clone()).unwrap();
+        let settings = model.settings_for(&["random"], 3.0).unwrap();
+        let env = |seed| legnav_sim::VecEnv::with_model(model.clone(), 4, seed, settings.clone()).unwrap();
+        let mut ppo = Ppo::new(cfg, sim.observation_len(), 2, 3).unwrap();
+        let mut first = env(1);
+        ppo.begin(&mut first).unwrap();
+        for _ in 0..2 {
+            ppo.iterate(&mut first, 100).unwrap();
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("checkpoint");
+        ppo.save_trainer(&path, Some("paper")).unwrap();
+        // Saving again replaces the checkpoint in place.
+        ppo.save_trainer(&path, Some("paper")).unwrap();
+        let mut resumed = Ppo::load_trainer(&path).unwrap();
+        assert_eq!(
+            (resumed.resumes, resumed.env_steps, resumed.updates(), resumed.grad_steps()),
+            (1, 32, 2, 8)
+        );
+        let (mut a, mut b) = (env(2), env(2));
+        ppo.begin(&mut a).unwrap();
+        resumed.begin(&mut b).unwrap();
+        let sa = ppo.iterate(&mut a, 100).unwrap();
+        let sb = resumed.iterate(&mut b, 100).unwrap();
+        assert_eq!(sa, sb);
+        assert_eq!(ppo.policy_bytes(3, None).unwrap(), resumed.policy_bytes(3, None).unwrap());
+        // A corrupt state file is a named error, and nothing is loaded.
+        std::fs::write(path.join("state.postcard"), b"junk").unwrap();
+        let e = Ppo::load_trainer(&path).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("corrupt trainer state") && e.contains("checkpoint"), "{e}");
     }
 
     /// A PPO policy file loads back to the same deterministic actions (clip(μ)).

@@ -107,6 +107,90 @@ const BUILTIN: [(&str, &str); 6] = [
     ("smoke", include_str!("../presets/smoke.toml")),
 ];
 
+/// PPO presets (on-policy: `legnav train --single-process` only).
+const BUILTIN_PPO: [(&str, &str); 1] = [("ppo-quick", include_str!("../presets/ppo-quick.toml"))];
+
+/// Whether a preset's TOML describes PPO (a `[ppo]` table instead of `[learner]`).
+pub fn is_ppo_toml(text: &str) -> bool {
+    toml::from_str::<toml::Table>(text).is_ok_and(|t| t.contains_key("ppo"))
+}
+
+/// A PPO training: the simulation, the run's length and logging, and the PPO configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PpoPreset {
+    pub name: String,
+    pub description: String,
+    pub seed: u64,
+    pub sim: SimSection,
+    pub run: PpoRunSection,
+    pub ppo: crate::ppo::PpoConfig,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PpoRunSection {
+    /// Rounded up to whole rollouts (envs × rollout_steps).
+    pub total_env_steps: usize,
+    /// Checkpoints and log lines come after the first rollout that reaches each multiple.
+    pub checkpoint_every_env_steps: usize,
+    pub log_every_env_steps: usize,
+}
+
+impl PpoPreset {
+    pub fn builtin_names() -> Vec<&'static str> {
+        BUILTIN_PPO.iter().map(|(n, _)| *n).collect()
+    }
+
+    pub fn builtin(name: &str) -> Option<Result<Self, PresetError>> {
+        BUILTIN_PPO
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, t)| Self::from_toml(t, &format!("preset {name}")))
+    }
+
+    pub fn from_toml(text: &str, what: &str) -> Result<Self, PresetError> {
+        let preset: Self =
+            toml::from_str(text).map_err(|e| PresetError::Parse(what.into(), e.to_string()))?;
+        preset.validate().map_err(|e| PresetError::Invalid(what.into(), e))?;
+        Ok(preset)
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if self.sim.envs == 0 {
+            return Err("sim.envs must be at least 1".into());
+        }
+        if self.sim.scenarios.is_empty() {
+            return Err("sim.scenarios needs at least one scenario name".into());
+        }
+        if !(0.0..=1.0).contains(&self.sim.ghost_probability) {
+            return Err(format!("sim.ghost_probability {} is not in [0, 1]", self.sim.ghost_probability));
+        }
+        if self.run.log_every_env_steps == 0 || self.run.checkpoint_every_env_steps == 0 {
+            return Err("run.log_every_env_steps and run.checkpoint_every_env_steps must be positive".into());
+        }
+        let sim = legnav_sim::SimConfig::profile(&self.sim.profile).map_err(|e| e.to_string())?;
+        self.ppo.validate(sim.observation_len())?;
+        let samples = self.sim.envs * self.ppo.rollout_steps;
+        if self.ppo.minibatch_size > samples {
+            return Err(format!(
+                "ppo.minibatch_size {} is more than a rollout holds (sim.envs × ppo.rollout_steps = {samples})",
+                self.ppo.minibatch_size
+            ));
+        }
+        Ok(())
+    }
+
+    /// Env steps of one rollout.
+    pub fn rollout_env_steps(&self) -> usize {
+        self.sim.envs * self.ppo.rollout_steps
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_else(|e| format!("# could not serialise the preset: {e}\n"))
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum PresetError {
     #[error("unknown preset `{0}` (built-in: {1})")]
@@ -123,6 +207,9 @@ impl TrainPreset {
     }
 
     pub fn builtin(name: &str) -> Result<Self, PresetError> {
+        if let Some((_, text)) = BUILTIN_PPO.iter().find(|(n, _)| *n == name) {
+            return Self::from_toml(text, &format!("preset {name}"));
+        }
         let text = BUILTIN
             .iter()
             .find(|(n, _)| *n == name)
@@ -133,6 +220,14 @@ impl TrainPreset {
 
     /// Parses and checks a preset; `what` names the source in errors.
     pub fn from_toml(text: &str, what: &str) -> Result<Self, PresetError> {
+        if is_ppo_toml(text) {
+            return Err(PresetError::Invalid(
+                what.into(),
+                "a PPO preset: PPO is on-policy and trains with `legnav train --single-process`; the \
+                 service's learner is off-policy (SAC / TQC)"
+                    .into(),
+            ));
+        }
         let preset: Self =
             toml::from_str(text).map_err(|e| PresetError::Parse(what.into(), e.to_string()))?;
         preset.validate().map_err(|e| PresetError::Invalid(what.into(), e))?;
@@ -220,6 +315,40 @@ mod tests {
             tqc.learner.critic,
             CriticKind::Quantile { critics: 5, quantiles: 25, drop_per_critic: 2 }
         );
+    }
+
+    #[test]
+    fn ppo_presets_parse_round_trip_and_stay_out_of_the_service() {
+        for name in PpoPreset::builtin_names() {
+            let p = PpoPreset::builtin(name).unwrap().unwrap();
+            assert_eq!(p.name, name);
+            assert_eq!(PpoPreset::from_toml(&p.to_toml(), "round trip").unwrap(), p);
+            let e = TrainPreset::builtin(name).unwrap_err().to_string();
+            assert!(e.contains("--single-process"), "{e}");
+        }
+        assert!(PpoPreset::builtin("sac-quick").is_none());
+        let quick = PpoPreset::builtin("ppo-quick").unwrap().unwrap();
+        // The paper's CALF-PPO heads with the public code's update settings.
+        let calf = crate::calf::CalfConfig::paper(216, 3, 14);
+        let public = crate::ppo::PpoConfig::calf(calf);
+        assert_eq!(
+            crate::ppo::PpoConfig {
+                rollout_steps: public.rollout_steps,
+                minibatch_size: public.minibatch_size,
+                ..quick.ppo.clone()
+            },
+            public
+        );
+        let text = include_str!("../presets/ppo-quick.toml");
+        for (from, to, needle) in [
+            ("epochs", "epoch", "epoch"),
+            ("minibatch_size = 512", "minibatch_size = 1_000_000", "more than a rollout"),
+            ("gamma = 0.99", "gamma = 1.5", "gamma"),
+        ] {
+            let e = PpoPreset::from_toml(&text.replace(from, to), "p.toml").unwrap_err().to_string();
+            assert!(e.contains("p.toml") && e.contains(needle), "{from}: {e}");
+        }
+        assert!(is_ppo_toml(text) && !is_ppo_toml(include_str!("../presets/sac-quick.toml")));
     }
 
     #[test]
