@@ -390,6 +390,97 @@ fn learner_devices_are_checked_and_run() {
 
 /// A tiny CALF + SAC run: progress lines, checkpoint, policy file, resolved config; resuming
 /// continues the step and update counters; a typo in the preset is a named error.
+/// PPO's single-process run: whole rollouts, a checkpoint between them, and a resume that
+/// continues the counters; the service refuses the preset (PPO is on-policy).
+#[test]
+fn train_single_process_ppo_writes_a_run_and_resumes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let preset = include_str!("../../policy/presets/ppo-quick.toml")
+        .replace("envs = 16", "envs = 4")
+        .replace("rollout_steps = 128", "rollout_steps = 8")
+        .replace("minibatch_size = 512", "minibatch_size = 16")
+        .replace("epochs = 6", "epochs = 2")
+        .replace("total_env_steps = 500_000", "total_env_steps = 90")
+        .replace("checkpoint_every_env_steps = 20_480", "checkpoint_every_env_steps = 64")
+        .replace("log_every_env_steps = 2_048", "log_every_env_steps = 32")
+        .replace("mlp = [256, 128]", "mlp = [32, 16]");
+    let config = write(dir.path(), "tiny-ppo.toml", &preset);
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let out = legnav(&["train", "--single-process", "--config", &config, "--run-dir", run_s]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let lines = |p: &Path| -> Vec<Value> {
+        std::fs::read_to_string(p).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+    };
+    // 90 steps round up to three rollouts of 4 envs × 8 steps; two minibatches of 16 per epoch.
+    let progress = lines(&run.join("progress.jsonl"));
+    let at: Vec<(u64, u64, u64)> = progress
+        .iter()
+        .map(|l| {
+            (
+                l["env_steps"].as_u64().unwrap(),
+                l["updates"].as_u64().unwrap(),
+                l["grad_steps"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(at, [(32, 1, 4), (64, 2, 8), (96, 3, 12)]);
+    assert!(progress[2]["approx_kl"].as_f64().unwrap() >= 0.0, "{}", progress[2]);
+    for f in [
+        "config.toml",
+        "sim.toml",
+        "policy.safetensors",
+        "checkpoint/state.postcard",
+        "checkpoint/optim-model.bpk",
+    ] {
+        assert!(run.join(f).exists(), "{f} missing");
+    }
+    let policy = std::fs::read(run.join("policy.safetensors")).unwrap();
+    let header = legnav_policy::checkpoint::read_policy_header(&policy, "policy").unwrap();
+    assert_eq!((header.algo.as_str(), header.updates), ("ppo", 3));
+    let out = legnav(&["train", "--single-process", "--resume", run_s, "--steps", "160"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let progress = lines(&run.join("progress.jsonl"));
+    let last = progress.last().unwrap();
+    assert_eq!(
+        (last["env_steps"].as_u64(), last["updates"].as_u64(), last["grad_steps"].as_u64()),
+        (Some(160), Some(5), Some(20))
+    );
+    assert_eq!(progress.len(), 5);
+    if let Some(series) = common::read_tensorboard(&run.join("tensorboard")) {
+        let steps: Vec<u64> = series["loss/value"]
+            .as_array()
+            .unwrap_or_else(|| panic!("no loss/value in {series}"))
+            .iter()
+            .map(|p| p[0].as_u64().unwrap())
+            .collect();
+        assert_eq!(steps, vec![32, 64, 96, 128, 160]);
+    }
+    // The policy evaluates like any other.
+    let eval_dir = dir.path().join("eval");
+    let out = legnav(&[
+        "eval",
+        "--policy",
+        run_s,
+        "--suite",
+        "custom",
+        "--scenarios",
+        "random",
+        "--vmax",
+        "1",
+        "--episodes",
+        "2",
+        "--out",
+        eval_dir.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    // The service's learner is off-policy: it refuses the preset and says what to do.
+    let out = legnav(&["train", "--config", &config, "--run-dir", dir.path().join("svc").to_str().unwrap()]);
+    assert!(!out.status.success() && stderr(&out).contains("--single-process"), "{}", stderr(&out));
+    let out = legnav(&["train", "--single-process", "--config", &config, "--run-dir", run_s]);
+    assert!(!out.status.success() && stderr(&out).contains("--resume"), "{}", stderr(&out));
+}
+
 #[test]
 fn train_single_process_writes_a_run_and_resumes_it() {
     let dir = tempfile::tempdir().unwrap();

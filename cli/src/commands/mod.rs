@@ -10,3 +10,4 @@ pub mod scenarios;
 pub mod service;
 pub mod step;
 pub mod train;
+pub mod train_ppo;

@@ -1,5 +1,5 @@
 //! `legnav train --single-process`: CALF + SAC/TQC on LegNav in one process, the reference
-//! loop the distributed service has to reproduce.
+//! loop the distributed service has to reproduce (PPO presets: `train_ppo.rs`).
 //!
 //! A run directory holds `config.toml` (the resolved preset), `sim.toml` (the resolved
 //! simulator configuration), `progress.jsonl` (one line per log interval), `checkpoint/`
@@ -104,6 +104,15 @@ fn default_run_dir(preset: &TrainPreset) -> PathBuf {
 }
 
 pub fn run(opts: &TrainOptions) -> Result<()> {
+    // PPO presets (and runs) take their own loop.
+    if opts.resume.as_deref().is_some_and(super::train_ppo::is_ppo_run) {
+        return super::train_ppo::run(opts, None);
+    }
+    if opts.resume.is_none()
+        && let Some(preset) = super::train_ppo::ppo_preset(opts)?
+    {
+        return super::train_ppo::run(opts, Some(preset));
+    }
     let (preset, run_dir, mut trainer) = match &opts.resume {
         Some(dir) => {
             let mut preset = super::service::run_preset(dir)?;

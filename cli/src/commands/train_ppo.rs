@@ -1,0 +1,240 @@
+//! `legnav train --single-process` with a PPO preset: CALF + PPO on LegNav in one process.
+//!
+//! The run directory is laid out as for SAC / TQC (`config.toml`, `sim.toml`,
+//! `progress.jsonl`, `checkpoint/`, `policy.safetensors`, `tensorboard/`). Checkpoints are
+//! taken between rollouts; a resumed run continues the same schedule (learning-rate decay,
+//! counters, generator) on fresh episodes.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use legnav_policy::device::ComputeDevice;
+use legnav_policy::ppo::{Ppo, PpoStats};
+use legnav_policy::preset::PpoPreset;
+use legnav_sim::{SimConfig, VecEnv};
+use serde::Serialize;
+use tracing::info;
+
+use super::train::{OutcomeCounts, TrainOptions};
+
+#[derive(Debug, Serialize)]
+struct PpoProgressLine<'a> {
+    env_steps: usize,
+    /// PPO updates (one per rollout) and the gradient steps (minibatches) they took.
+    updates: u64,
+    grad_steps: u64,
+    episodes: usize,
+    env_steps_per_s: f64,
+    grad_steps_per_s: f64,
+    success_rate: f64,
+    outcomes: &'a OutcomeCounts,
+    mean_train_return: f32,
+    #[serde(flatten)]
+    stats: PpoStats,
+}
+
+/// The PPO preset of `opts`, if it names one (a built-in PPO preset, or a file with `[ppo]`).
+pub fn ppo_preset(opts: &TrainOptions) -> Result<Option<PpoPreset>> {
+    let mut preset = match (&opts.config, &opts.preset) {
+        (Some(path), _) => {
+            let text =
+                std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            if !legnav_policy::preset::is_ppo_toml(&text) {
+                return Ok(None);
+            }
+            PpoPreset::from_toml(&text, &path.display().to_string())?
+        }
+        (None, Some(name)) => match PpoPreset::builtin(name) {
+            Some(p) => p?,
+            None => return Ok(None),
+        },
+        (None, None) => return Ok(None),
+    };
+    if let Some(steps) = opts.steps {
+        preset.run.total_env_steps = steps;
+    }
+    if let Some(seed) = opts.seed {
+        preset.seed = seed;
+    }
+    if let Some(envs) = opts.envs {
+        preset.sim.envs = envs;
+    }
+    preset.validate().map_err(anyhow::Error::msg)?;
+    Ok(Some(preset))
+}
+
+/// Whether the run in `dir` trains PPO.
+pub fn is_ppo_run(dir: &Path) -> bool {
+    std::fs::read_to_string(dir.join("config.toml")).is_ok_and(|t| legnav_policy::preset::is_ppo_toml(&t))
+}
+
+fn check_device(device: Option<ComputeDevice>) -> Result<()> {
+    match device {
+        None | Some(ComputeDevice::Flex) => Ok(()),
+        Some(other) => bail!("PPO trains on the flex backend only (asked for --device {other})"),
+    }
+}
+
+pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
+    check_device(opts.device)?;
+    let (preset, run_dir, mut ppo) = match (&opts.resume, fresh) {
+        (Some(dir), _) => {
+            let path = dir.join("config.toml");
+            let text =
+                std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+            let mut preset = PpoPreset::from_toml(&text, &path.display().to_string())?;
+            if let Some(steps) = opts.steps {
+                preset.run.total_env_steps = steps;
+            }
+            let ppo = Ppo::load_trainer(&dir.join("checkpoint"))
+                .with_context(|| format!("resuming from {}", dir.display()))?;
+            if ppo.config() != &preset.ppo {
+                bail!("{}: the checkpoint's PPO configuration differs from its config.toml", dir.display());
+            }
+            info!(dir = %dir.display(), env_steps = ppo.env_steps, updates = ppo.updates(), "resumed");
+            (preset, dir.clone(), ppo)
+        }
+        (None, Some(preset)) => {
+            let dir = opts.run_dir.clone().unwrap_or_else(|| {
+                let secs = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_secs());
+                PathBuf::from("runs").join(format!("{}-{secs}", preset.name))
+            });
+            if dir.join("checkpoint").exists() {
+                bail!(
+                    "{} already holds a run; continue it with --resume {0}, or pick another --run-dir",
+                    dir.display()
+                );
+            }
+            let sim = SimConfig::profile(&preset.sim.profile)?;
+            let ppo = Ppo::new(preset.ppo.clone(), sim.observation_len(), 2, preset.seed)
+                .map_err(|e| anyhow::anyhow!("ppo config: {e}"))?;
+            (preset, dir, ppo)
+        }
+        (None, None) => bail!("no PPO preset given"),
+    };
+    // Whole rollouts: the budget is rounded up to the next one.
+    let rollout = preset.rollout_env_steps();
+    let total = preset.run.total_env_steps.div_ceil(rollout) * rollout;
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let sim = SimConfig::profile(&preset.sim.profile)?;
+    std::fs::write(run_dir.join("config.toml"), preset.to_toml())
+        .with_context(|| format!("writing {}", run_dir.join("config.toml").display()))?;
+    std::fs::write(run_dir.join("sim.toml"), sim.to_toml_string())
+        .with_context(|| format!("writing {}", run_dir.join("sim.toml").display()))?;
+
+    let model = legnav_sim::SimModel::new(sim)?;
+    let names: Vec<&str> = preset.sim.scenarios.iter().map(String::as_str).collect();
+    let mut settings = model.settings_for(&names, preset.sim.max_goal_distance)?;
+    settings.ghost_probability = preset.sim.ghost_probability;
+    // A resumed run starts fresh episodes on streams of its own.
+    let env_seed = preset.seed.wrapping_add(u64::from(ppo.resumes) << 32);
+    let mut venv = VecEnv::with_model(model, preset.sim.envs, env_seed, settings)?;
+    ppo.begin(&mut venv)?;
+    info!(
+        preset = %preset.name,
+        model = preset.ppo.encoder.name(),
+        algo = "ppo",
+        run_dir = %run_dir.display(),
+        envs = preset.sim.envs,
+        rollout_steps = preset.ppo.rollout_steps,
+        steps = total,
+        "training single-process"
+    );
+    let progress_path = run_dir.join("progress.jsonl");
+    let mut progress_file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&progress_path)
+        .with_context(|| format!("opening {}", progress_path.display()))?;
+    let profile = Some(preset.sim.profile.as_str());
+    let mut tb = crate::telemetry::open_tensorboard(&run_dir);
+    let mut window = OutcomeCounts::default();
+    let mut window_start = (Instant::now(), ppo.env_steps, ppo.grad_steps());
+    let next_multiple = |now: usize, every: usize| (now / every + 1) * every;
+    let mut next_log = next_multiple(ppo.env_steps, preset.run.log_every_env_steps);
+    let mut next_checkpoint = next_multiple(ppo.env_steps, preset.run.checkpoint_every_env_steps);
+    let bar = crate::progress::bar(total as u64, "env steps");
+    bar.set_message(preset.name.clone());
+    bar.set_position(ppo.env_steps as u64);
+    while ppo.env_steps < total {
+        let stats = ppo.iterate_observed(&mut venv, total, |env: &VecEnv| {
+            for info in env.infos() {
+                if let Some(outcome) = info.outcome {
+                    window.add(outcome);
+                }
+            }
+        })?;
+        bar.set_position(ppo.env_steps as u64);
+        let done = ppo.env_steps >= total;
+        if ppo.env_steps >= next_log || done {
+            let dt = window_start.0.elapsed().as_secs_f64().max(1e-9);
+            let line = PpoProgressLine {
+                env_steps: ppo.env_steps,
+                updates: ppo.updates(),
+                grad_steps: ppo.grad_steps(),
+                episodes: ppo.episodes,
+                env_steps_per_s: (ppo.env_steps - window_start.1) as f64 / dt,
+                grad_steps_per_s: (ppo.grad_steps() - window_start.2) as f64 / dt,
+                success_rate: window.success_rate(),
+                outcomes: &window,
+                mean_train_return: ppo.mean_train_return(),
+                stats,
+            };
+            info!(
+                env_steps = line.env_steps,
+                updates = line.updates,
+                env_steps_per_s = format!("{:.0}", line.env_steps_per_s),
+                success = format!("{:.3}", line.success_rate),
+                episodes = window.episodes,
+                mean_return = format!("{:.2}", line.mean_train_return),
+                approx_kl = format!("{:.4}", stats.approx_kl),
+                explained_variance = format!("{:.3}", stats.explained_variance),
+                "progress"
+            );
+            writeln!(progress_file, "{}", serde_json::to_string(&line)?)?;
+            let share =
+                |k: usize| if window.episodes == 0 { f64::NAN } else { k as f64 / window.episodes as f64 };
+            let scalars = [
+                ("episode/return_mean", f64::from(line.mean_train_return)),
+                ("episode/success_rate", line.success_rate),
+                ("episode/outcome/obstacle", share(window.obstacle)),
+                ("episode/outcome/wall", share(window.wall)),
+                ("episode/outcome/active_collision", share(window.active_collision)),
+                ("episode/outcome/passive_collision", share(window.passive_collision)),
+                ("episode/outcome/timeout", share(window.timeout)),
+                ("loss/policy", f64::from(stats.policy_loss)),
+                ("loss/value", f64::from(stats.value_loss)),
+                ("train/entropy", f64::from(stats.entropy)),
+                ("train/approx_kl", f64::from(stats.approx_kl)),
+                ("train/clip_fraction", f64::from(stats.clip_fraction)),
+                ("train/explained_variance", f64::from(stats.explained_variance)),
+                ("train/learning_rate", stats.learning_rate),
+                ("throughput/env_steps_per_s", line.env_steps_per_s),
+                ("throughput/grad_steps_per_s", line.grad_steps_per_s),
+            ];
+            crate::telemetry::write_scalars(&mut tb, ppo.env_steps as u64, &scalars);
+            window = OutcomeCounts::default();
+            window_start = (Instant::now(), ppo.env_steps, ppo.grad_steps());
+            next_log = next_multiple(ppo.env_steps, preset.run.log_every_env_steps);
+        }
+        if ppo.env_steps >= next_checkpoint || done {
+            save(&ppo, &run_dir, profile)?;
+            next_checkpoint = next_multiple(ppo.env_steps, preset.run.checkpoint_every_env_steps);
+        }
+    }
+    bar.finish_and_clear();
+    info!(run_dir = %run_dir.display(), "done");
+    Ok(())
+}
+
+fn save(ppo: &Ppo, run_dir: &Path, profile: Option<&str>) -> Result<()> {
+    ppo.save_trainer(&run_dir.join("checkpoint"), profile)?;
+    let bytes = ppo.policy_bytes(ppo.updates(), profile).map_err(anyhow::Error::msg)?;
+    legnav_policy::checkpoint::write_atomically(&run_dir.join("policy.safetensors"), &bytes)?;
+    info!(updates = ppo.updates(), "checkpoint written");
+    Ok(())
+}
