@@ -85,6 +85,28 @@ pub struct SimSection {
     pub ghost_probability: f32,
 }
 
+impl SimSection {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.envs == 0 {
+            return Err("sim.envs must be at least 1".into());
+        }
+        if self.scenarios.is_empty() {
+            return Err("sim.scenarios needs at least one scenario name".into());
+        }
+        if !(0.0..=1.0).contains(&self.ghost_probability) {
+            return Err(format!("sim.ghost_probability {} is not in [0, 1]", self.ghost_probability));
+        }
+        Ok(())
+    }
+}
+
+fn check_intervals(log_every: usize, checkpoint_every: usize) -> Result<(), String> {
+    if log_every == 0 || checkpoint_every == 0 {
+        return Err("run.log_every_env_steps and run.checkpoint_every_env_steps must be positive".into());
+    }
+    Ok(())
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunSection {
@@ -157,18 +179,8 @@ impl PpoPreset {
     }
 
     pub fn validate(&self) -> Result<(), String> {
-        if self.sim.envs == 0 {
-            return Err("sim.envs must be at least 1".into());
-        }
-        if self.sim.scenarios.is_empty() {
-            return Err("sim.scenarios needs at least one scenario name".into());
-        }
-        if !(0.0..=1.0).contains(&self.sim.ghost_probability) {
-            return Err(format!("sim.ghost_probability {} is not in [0, 1]", self.sim.ghost_probability));
-        }
-        if self.run.log_every_env_steps == 0 || self.run.checkpoint_every_env_steps == 0 {
-            return Err("run.log_every_env_steps and run.checkpoint_every_env_steps must be positive".into());
-        }
+        self.sim.validate()?;
+        check_intervals(self.run.log_every_env_steps, self.run.checkpoint_every_env_steps)?;
         let sim = legnav_sim::SimConfig::profile(&self.sim.profile).map_err(|e| e.to_string())?;
         self.ppo.validate(sim.observation_len())?;
         let samples = self.sim.envs * self.ppo.rollout_steps;
@@ -235,18 +247,8 @@ impl TrainPreset {
     }
 
     pub fn validate(&self) -> Result<(), String> {
-        if self.sim.envs == 0 {
-            return Err("sim.envs must be at least 1".into());
-        }
-        if self.sim.scenarios.is_empty() {
-            return Err("sim.scenarios needs at least one scenario name".into());
-        }
-        if !(0.0..=1.0).contains(&self.sim.ghost_probability) {
-            return Err(format!("sim.ghost_probability {} is not in [0, 1]", self.sim.ghost_probability));
-        }
-        if self.run.log_every_env_steps == 0 || self.run.checkpoint_every_env_steps == 0 {
-            return Err("run.log_every_env_steps and run.checkpoint_every_env_steps must be positive".into());
-        }
+        self.sim.validate()?;
+        check_intervals(self.run.log_every_env_steps, self.run.checkpoint_every_env_steps)?;
         let s = &self.service;
         if s.actors == 0 || s.envs_per_actor == 0 || s.chunk_steps == 0 {
             return Err(

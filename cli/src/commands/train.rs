@@ -58,6 +58,53 @@ impl OutcomeCounts {
     pub fn success_rate(&self) -> f64 {
         if self.episodes == 0 { f64::NAN } else { self.goal as f64 / self.episodes as f64 }
     }
+
+    /// The TensorBoard scalars of a log window's episodes, with the mean training return.
+    pub fn scalars(&self, mean_return: f32) -> Vec<(&'static str, f64)> {
+        let share = |k: usize| if self.episodes == 0 { f64::NAN } else { k as f64 / self.episodes as f64 };
+        vec![
+            ("episode/return_mean", f64::from(mean_return)),
+            ("episode/success_rate", self.success_rate()),
+            ("episode/outcome/obstacle", share(self.obstacle)),
+            ("episode/outcome/wall", share(self.wall)),
+            ("episode/outcome/active_collision", share(self.active_collision)),
+            ("episode/outcome/passive_collision", share(self.passive_collision)),
+            ("episode/outcome/timeout", share(self.timeout)),
+        ]
+    }
+}
+
+/// `runs/<name>-<unix seconds>`.
+pub(super) fn default_run_dir(name: &str) -> PathBuf {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    PathBuf::from("runs").join(format!("{name}-{secs}"))
+}
+
+/// Refuses to start a new run where one already is.
+pub(super) fn refuse_existing_run(dir: &Path) -> Result<()> {
+    if dir.join("checkpoint").exists() {
+        bail!(
+            "{} already holds a run; continue it with --resume {0}, or pick another --run-dir",
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+/// Creates the run directory with its resolved preset and simulator configuration, and opens
+/// its `progress.jsonl` for appending.
+pub(super) fn prepare_run_dir(dir: &Path, preset_toml: &str, sim: &SimConfig) -> Result<std::fs::File> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    for (name, text) in [("config.toml", preset_toml.to_string()), ("sim.toml", sim.to_toml_string())] {
+        std::fs::write(dir.join(name), text)
+            .with_context(|| format!("writing {}", dir.join(name).display()))?;
+    }
+    let path = dir.join("progress.jsonl");
+    std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .with_context(|| format!("opening {}", path.display()))
 }
 
 #[derive(Debug, Serialize)]
@@ -98,11 +145,6 @@ fn load_preset(opts: &TrainOptions) -> Result<TrainPreset> {
     Ok(preset)
 }
 
-fn default_run_dir(preset: &TrainPreset) -> PathBuf {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-    PathBuf::from("runs").join(format!("{}-{secs}", preset.name))
-}
-
 pub fn run(opts: &TrainOptions) -> Result<()> {
     // PPO presets (and runs) take their own loop.
     if opts.resume.as_deref().is_some_and(super::train_ppo::is_ppo_run) {
@@ -129,13 +171,8 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
         }
         None => {
             let preset = load_preset(opts)?;
-            let dir = opts.run_dir.clone().unwrap_or_else(|| default_run_dir(&preset));
-            if dir.join("checkpoint").exists() {
-                bail!(
-                    "{} already holds a run; continue it with --resume {0}, or pick another --run-dir",
-                    dir.display()
-                );
-            }
+            let dir = opts.run_dir.clone().unwrap_or_else(|| default_run_dir(&preset.name));
+            refuse_existing_run(&dir)?;
             let sim = SimConfig::profile(&preset.sim.profile)?;
             let device = preset.run.device.device()?;
             let learner =
@@ -145,12 +182,8 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
             (preset.clone(), dir, OffPolicyTrainer::like_service(learner, preset.seed, cap))
         }
     };
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let sim = SimConfig::profile(&preset.sim.profile)?;
-    std::fs::write(run_dir.join("config.toml"), preset.to_toml())
-        .with_context(|| format!("writing {}", run_dir.join("config.toml").display()))?;
-    std::fs::write(run_dir.join("sim.toml"), sim.to_toml_string())
-        .with_context(|| format!("writing {}", run_dir.join("sim.toml").display()))?;
+    let mut progress_file = prepare_run_dir(&run_dir, &preset.to_toml(), &sim)?;
 
     let model = legnav_sim::SimModel::new(sim.clone())?;
     let names: Vec<&str> = preset.sim.scenarios.iter().map(String::as_str).collect();
@@ -173,11 +206,6 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
         device = %preset.run.device,
         "training single-process"
     );
-    let mut progress_file = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(run_dir.join("progress.jsonl"))
-        .with_context(|| format!("opening {}", run_dir.join("progress.jsonl").display()))?;
     let profile = Some(preset.sim.profile.as_str());
     let mut tb = crate::telemetry::open_tensorboard(&run_dir);
     let mut window = OutcomeCounts::default();
@@ -226,24 +254,15 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
                 "progress"
             );
             writeln!(progress_file, "{}", serde_json::to_string(&line)?)?;
-            let share = |k: usize| {
-                if window.episodes == 0 { f64::NAN } else { k as f64 / window.episodes as f64 }
-            };
-            let scalars = [
-                ("episode/return_mean", f64::from(line.mean_train_return)),
-                ("episode/success_rate", line.success_rate),
-                ("episode/outcome/obstacle", share(window.obstacle)),
-                ("episode/outcome/wall", share(window.wall)),
-                ("episode/outcome/active_collision", share(window.active_collision)),
-                ("episode/outcome/passive_collision", share(window.passive_collision)),
-                ("episode/outcome/timeout", share(window.timeout)),
+            let mut scalars = window.scalars(line.mean_train_return);
+            scalars.extend([
                 ("loss/critic", f64::from(line.critic_loss)),
                 ("loss/actor", f64::from(line.actor_loss)),
                 ("train/alpha", f64::from(line.alpha)),
                 ("train/entropy", f64::from(line.entropy)),
                 ("throughput/env_steps_per_s", line.env_steps_per_s),
                 ("throughput/grad_steps_per_s", line.grad_steps_per_s),
-            ];
+            ]);
             crate::telemetry::write_scalars(&mut tb, p.env_steps as u64, &scalars);
             window = OutcomeCounts::default();
             window_start = (Instant::now(), p.env_steps, p.updates);

@@ -6,7 +6,7 @@
 //! counters, generator) on fresh episodes.
 
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
@@ -17,7 +17,7 @@ use legnav_sim::{SimConfig, VecEnv};
 use serde::Serialize;
 use tracing::info;
 
-use super::train::{OutcomeCounts, TrainOptions};
+use super::train::{OutcomeCounts, TrainOptions, default_run_dir, prepare_run_dir, refuse_existing_run};
 
 #[derive(Debug, Serialize)]
 struct PpoProgressLine<'a> {
@@ -97,18 +97,8 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
             (preset, dir.clone(), ppo)
         }
         (None, Some(preset)) => {
-            let dir = opts.run_dir.clone().unwrap_or_else(|| {
-                let secs = std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map_or(0, |d| d.as_secs());
-                PathBuf::from("runs").join(format!("{}-{secs}", preset.name))
-            });
-            if dir.join("checkpoint").exists() {
-                bail!(
-                    "{} already holds a run; continue it with --resume {0}, or pick another --run-dir",
-                    dir.display()
-                );
-            }
+            let dir = opts.run_dir.clone().unwrap_or_else(|| default_run_dir(&preset.name));
+            refuse_existing_run(&dir)?;
             let sim = SimConfig::profile(&preset.sim.profile)?;
             let ppo = Ppo::new(preset.ppo.clone(), sim.observation_len(), 2, preset.seed)
                 .map_err(|e| anyhow::anyhow!("ppo config: {e}"))?;
@@ -119,12 +109,8 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
     // Whole rollouts: the budget is rounded up to the next one.
     let rollout = preset.rollout_env_steps();
     let total = preset.run.total_env_steps.div_ceil(rollout) * rollout;
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let sim = SimConfig::profile(&preset.sim.profile)?;
-    std::fs::write(run_dir.join("config.toml"), preset.to_toml())
-        .with_context(|| format!("writing {}", run_dir.join("config.toml").display()))?;
-    std::fs::write(run_dir.join("sim.toml"), sim.to_toml_string())
-        .with_context(|| format!("writing {}", run_dir.join("sim.toml").display()))?;
+    let mut progress_file = prepare_run_dir(&run_dir, &preset.to_toml(), &sim)?;
 
     let model = legnav_sim::SimModel::new(sim)?;
     let names: Vec<&str> = preset.sim.scenarios.iter().map(String::as_str).collect();
@@ -144,12 +130,6 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
         steps = total,
         "training single-process"
     );
-    let progress_path = run_dir.join("progress.jsonl");
-    let mut progress_file = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&progress_path)
-        .with_context(|| format!("opening {}", progress_path.display()))?;
     let profile = Some(preset.sim.profile.as_str());
     let mut tb = crate::telemetry::open_tensorboard(&run_dir);
     let mut window = OutcomeCounts::default();
@@ -196,16 +176,8 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
                 "progress"
             );
             writeln!(progress_file, "{}", serde_json::to_string(&line)?)?;
-            let share =
-                |k: usize| if window.episodes == 0 { f64::NAN } else { k as f64 / window.episodes as f64 };
-            let scalars = [
-                ("episode/return_mean", f64::from(line.mean_train_return)),
-                ("episode/success_rate", line.success_rate),
-                ("episode/outcome/obstacle", share(window.obstacle)),
-                ("episode/outcome/wall", share(window.wall)),
-                ("episode/outcome/active_collision", share(window.active_collision)),
-                ("episode/outcome/passive_collision", share(window.passive_collision)),
-                ("episode/outcome/timeout", share(window.timeout)),
+            let mut scalars = window.scalars(line.mean_train_return);
+            scalars.extend([
                 ("loss/policy", f64::from(stats.policy_loss)),
                 ("loss/value", f64::from(stats.value_loss)),
                 ("train/entropy", f64::from(stats.entropy)),
@@ -215,7 +187,7 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
                 ("train/learning_rate", stats.learning_rate),
                 ("throughput/env_steps_per_s", line.env_steps_per_s),
                 ("throughput/grad_steps_per_s", line.grad_steps_per_s),
-            ];
+            ]);
             crate::telemetry::write_scalars(&mut tb, ppo.env_steps as u64, &scalars);
             window = OutcomeCounts::default();
             window_start = (Instant::now(), ppo.env_steps, ppo.grad_steps());
