@@ -332,16 +332,13 @@ pub fn run_driver(
         if let Some(g) = &goals {
             drain(g, &cfg.goal_topic, &mut goal_buf);
             for goal in goal_buf.drain(..) {
-                let odom_frame = odom.as_ref().map(|(o, _)| o.header.frame_id.as_str()).unwrap_or("");
-                if !goal.header.frame_id.is_empty() && goal.header.frame_id != odom_frame {
+                let odom_frame = odom.as_ref().map(|(o, _)| o.header.frame_id.as_str());
+                let p = goal.pose.position;
+                if let Some(why) = goal_refusal(&goal.header.frame_id, odom_frame, [p.x, p.y]) {
                     summary.goals_rejected += 1;
-                    tracing::warn!(
-                        frame = %goal.header.frame_id, odom_frame,
-                        "ignored a goal not in the odometry frame (no TF here: publish goals in the odometry frame)"
-                    );
+                    tracing::warn!(frame = %goal.header.frame_id, "ignored a goal: {why}");
                     continue;
                 }
-                let p = goal.pose.position;
                 driver.set_goals(vec![Vec2::new(p.x as f32, p.y as f32)], WaypointFrame::Odom)?;
                 tracing::info!(x = p.x, y = p.y, "new goal");
             }
@@ -484,6 +481,22 @@ pub(crate) fn wait_for_messages(
     }
 }
 
+/// Why a `PoseStamped` goal cannot be used, if it cannot: there is no TF here, so it must be
+/// in the odometry frame (an empty frame is taken to mean that one), and that frame must be
+/// known.
+fn goal_refusal(goal_frame: &str, odom_frame: Option<&str>, [x, y]: [f64; 2]) -> Option<String> {
+    if !(x.is_finite() && y.is_finite()) {
+        return Some(format!("its position ({x}, {y}) is not finite"));
+    }
+    match odom_frame {
+        None => Some("no odometry has arrived yet, so its frame cannot be checked; send it again".into()),
+        Some(odom) if !goal_frame.is_empty() && goal_frame != odom => Some(format!(
+            "it is in frame `{goal_frame}`, the odometry in `{odom}` (no TF here: publish goals in the odometry frame)"
+        )),
+        Some(_) => None,
+    }
+}
+
 /// The nearest of the simulator's rays: its reading and its bearing.
 fn nearest_return(ranges: &[f32]) -> Option<[f32; 2]> {
     let (i, d) = ranges.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
@@ -576,6 +589,16 @@ mod tests {
         for key in all.keys() {
             assert!(table.contains_key(key), "turtlebot4.toml leaves out {key}");
         }
+    }
+
+    #[test]
+    fn goals_must_be_in_the_odometry_frame() {
+        assert_eq!(goal_refusal("odom", Some("odom"), [1.0, 2.0]), None);
+        assert_eq!(goal_refusal("", Some("odom"), [1.0, 2.0]), None, "an empty frame means the odometry's");
+        let e = goal_refusal("map", Some("odom"), [1.0, 2.0]).expect("refused");
+        assert!(e.contains("`map`") && e.contains("`odom`"), "{e}");
+        assert!(goal_refusal("odom", None, [1.0, 2.0]).expect("refused").contains("no odometry"));
+        assert!(goal_refusal("odom", Some("odom"), [f64::NAN, 0.0]).expect("refused").contains("not finite"));
     }
 
     #[test]
