@@ -31,10 +31,15 @@ pub fn load_config_file(path: &Path) -> Result<SimConfig> {
 
 /// Writes the resolved configuration beside an output file, as `<output>.config.toml`.
 pub fn write_resolved_config(cfg: &SimConfig, output: &Path) -> Result<PathBuf> {
+    write_beside(output, ".config.toml", &cfg.to_toml_string())
+}
+
+/// Writes `text` beside `output` as `<output><suffix>`.
+pub fn write_beside(output: &Path, suffix: &str, text: &str) -> Result<PathBuf> {
     let mut name = output.file_name().map(|n| n.to_os_string()).unwrap_or_default();
-    name.push(".config.toml");
+    name.push(suffix);
     let path = output.with_file_name(name);
-    std::fs::write(&path, cfg.to_toml_string()).with_context(|| format!("writing {}", path.display()))?;
+    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
 }
 

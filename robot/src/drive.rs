@@ -175,7 +175,6 @@ impl Driver {
             self.continuing = false;
             self.applied = [0.0; 2];
             self.episode += 1;
-            self.controller.begin(&[self.episode], self.seed);
         }
         let position = Vec2::new(pose.x, pose.y);
         // The simulator moves to the next waypoint inside the step that reaches it, before it
@@ -184,16 +183,12 @@ impl Driver {
         while self.waypoint < self.waypoints.len()
             && (self.waypoints[self.waypoint] - position).norm() < self.cfg.goal_radius
         {
-            if self.waypoint + 1 == self.waypoints.len() {
-                self.waypoint += 1;
-                self.continuing = false;
-                self.applied = [0.0; 2];
-                return Decision { command: [0.0; 2], status: Status::Arrived };
-            }
             status = Status::Waypoint(self.waypoint);
             self.waypoint += 1;
         }
+        // Past the last waypoint (or none given): stand still; new goals start a new episode.
         if self.waypoint >= self.waypoints.len() {
+            self.continuing = false;
             self.applied = [0.0; 2];
             let status = if self.waypoints.is_empty() { Status::Idle } else { Status::Arrived };
             return Decision { command: [0.0; 2], status };

@@ -14,7 +14,7 @@ use legnav_robot::sim_robot::{SimRobotConfig, run_sim_robot};
 use legnav_sim::{Env, SimConfig};
 use serde::{Deserialize, Serialize};
 
-use crate::profile::{ScenarioArgs, write_resolved_config};
+use crate::profile::{ScenarioArgs, write_beside, write_resolved_config};
 
 /// A goal chain as a file: what `legnav robot sim --waypoints-out` writes and
 /// `legnav robot drive --waypoints` reads.
@@ -88,15 +88,6 @@ impl Record {
         }
         Ok(())
     }
-}
-
-/// Writes `text` beside `output` as `<output><suffix>`.
-fn write_beside(output: &Path, suffix: &str, text: &str) -> Result<PathBuf> {
-    let mut name = output.file_name().map(|n| n.to_os_string()).unwrap_or_default();
-    name.push(suffix);
-    let path = output.with_file_name(name);
-    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
-    Ok(path)
 }
 
 pub struct DriveOptions {
