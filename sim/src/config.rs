@@ -39,6 +39,24 @@ pub struct SimConfig {
     pub reward: RewardConfig,
     pub observation: ObservationConfig,
     pub episode: EpisodeConfig,
+    /// What the evaluation metrics measure beyond the reward (files without it: the paper's).
+    #[serde(default)]
+    pub metrics: MetricsConfig,
+}
+
+/// The frontal zone of the Yielding Score (YS). It is the reward's yield zone in the paper;
+/// the public code scores yielding in a 1.5 m, ±45° cone while its reward looks 1.8 m, ±90°.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MetricsConfig {
+    pub yield_score_radius: f32,
+    pub yield_score_half_angle_deg: f32,
+}
+
+impl Default for MetricsConfig {
+    fn default() -> Self {
+        Self { yield_score_radius: 1.5, yield_score_half_angle_deg: 45.0 }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -113,9 +131,10 @@ pub struct GaitConfig {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum HeadingTarget {
-    /// Farina 2017: the heading is steered toward the goal force; gains use |F_goal|.
+    /// Farina 2017's original: the heading is steered toward the goal force; gains use |F_goal|.
     GoalForce,
-    /// JHSFM: the heading is steered toward the total force; gains use |F|.
+    /// The paper's §3.2 and JHSFM: the heading is steered toward the net (total) force; gains
+    /// use |F|.
     TotalForce,
 }
 
@@ -150,8 +169,11 @@ pub enum CircleModel {
 #[serde(deny_unknown_fields)]
 pub struct HsfmConfig {
     pub mass: f32,
-    /// v⁰, also the speed cap of the integrator.
+    /// v⁰, the speed of the goal force.
     pub desired_speed: f32,
+    /// The integrator caps |(u, v)| here after each sub-step (a guard of the public code, not
+    /// an HSFM equation); 0 disables it.
+    pub speed_limit: f32,
     pub tau: f32,
     pub a_agent: f32,
     pub b_agent: f32,
@@ -172,7 +194,7 @@ pub struct HsfmConfig {
     pub obstacle_force: ObstacleForce,
     pub wall_tangential: WallTangential,
     pub circle_model: CircleModel,
-    /// |τ_z| bound, N·m.
+    /// |τ_z| bound, N·m (`inf` in TOML: no bound).
     pub torque_limit: f32,
     /// |ω| bound, rad/s.
     pub omega_limit: f32,
@@ -376,6 +398,16 @@ impl SimConfig {
         positive("observation.vmax_span", self.observation.vmax_span);
         positive("reward.yield_term.radius", self.reward.yield_term.radius);
         positive("reward.comfort_distance", self.reward.comfort_distance);
+        positive("metrics.yield_score_radius", self.metrics.yield_score_radius);
+        positive("metrics.yield_score_half_angle_deg", self.metrics.yield_score_half_angle_deg);
+        if self.hsfm.speed_limit.is_nan() || self.hsfm.speed_limit < 0.0 {
+            problems.push("hsfm.speed_limit must be ≥ 0 (0 disables the cap)".into());
+        }
+        let not_positive = |x: f32| x.is_nan() || x <= 0.0;
+        if not_positive(self.hsfm.torque_limit) || not_positive(self.hsfm.omega_limit) {
+            problems
+                .push("hsfm.torque_limit and hsfm.omega_limit must be positive (inf disables them)".into());
+        }
         if self.lidar.rays == 0 || self.lidar.rays > 4096 {
             problems.push(format!("lidar.rays must be in 1..=4096 (got {})", self.lidar.rays));
         }
@@ -473,11 +505,12 @@ mod tests {
         assert_eq!((h.a_agent, h.b_agent, h.a_wall, h.b_wall), (2000.0, 0.08, 2000.0, 0.08));
         assert_eq!((h.c_agent, h.d_agent, h.c_wall, h.d_wall), (0.0, 0.6, 0.0, 0.6));
         assert_eq!((h.k1, h.k2, h.k_o, h.k_d, h.alpha, h.k_lambda), (1.2e5, 2.4e5, 1.0, 500.0, 3.0, 0.3));
-        assert_eq!(h.heading_target, HeadingTarget::GoalForce);
+        assert_eq!(h.heading_target, HeadingTarget::TotalForce);
         assert_eq!(h.obstacle_force, ObstacleForce::Sum);
         assert_eq!(h.wall_tangential, WallTangential::Friction);
         assert_eq!(h.circle_model, CircleModel::Exact);
-        assert_eq!((h.torque_limit, h.omega_limit, h.goal_force_cutoff), (100.0, 10.0, 0.4));
+        assert_eq!((h.torque_limit, h.omega_limit, h.goal_force_cutoff), (f32::INFINITY, 10.0, 0.4));
+        assert_eq!(h.speed_limit, 1.0);
         assert_eq!((h.waypoint_radius, h.room_margin, h.stop_probability), (0.5, 0.1, 0.003));
         assert_eq!(h.stop_steps, [25, 60]);
         assert_eq!(
@@ -535,6 +568,7 @@ mod tests {
             }
         );
         assert_eq!(c.observation_len(), 662);
+        assert_eq!(c.metrics, MetricsConfig { yield_score_radius: 1.5, yield_score_half_angle_deg: 45.0 });
     }
 
     /// Pins every value of the `legnav-sim` profile (legnav-sim-code.md §2–7).
@@ -584,6 +618,7 @@ mod tests {
         assert_eq!(h.wall_tangential, WallTangential::Jhsfm);
         assert_eq!(h.circle_model, CircleModel::Octagon);
         assert_eq!((h.torque_limit, h.omega_limit, h.goal_force_cutoff), (100.0, 10.0, 0.4));
+        assert_eq!(h.speed_limit, 1.0);
         assert_eq!((h.waypoint_radius, h.room_margin, h.stop_probability), (0.5, 0.1, 0.003));
         assert_eq!(h.stop_steps, [25, 60]);
         assert_eq!(
@@ -628,6 +663,9 @@ mod tests {
             c.episode,
             EpisodeConfig { vmax_override: None, ghost_probability: 0.0, first_waypoint_only: false }
         );
+        // The public code's Yielding Score cone, narrower than its reward's (1.8 m, ±90°).
+        assert_eq!(c.metrics, MetricsConfig { yield_score_radius: 1.5, yield_score_half_angle_deg: 45.0 });
+        assert_eq!((c.reward.yield_term.radius, c.reward.yield_term.half_angle_deg), (1.8, 90.0));
     }
 
     #[test]

@@ -50,6 +50,8 @@ pub struct HsfmParams {
     pub mass: f32,
     pub inertia: f32,
     pub v0: f32,
+    /// |(u, v)| is capped here after each sub-step; 0 disables the cap.
+    pub speed_limit: f32,
     pub tau: f32,
     pub a_agent: f32,
     pub inv_b_agent: f32,
@@ -85,6 +87,7 @@ impl HsfmParams {
             mass: h.mass,
             inertia: 0.5 * h.mass * body_radius * body_radius,
             v0: h.desired_speed,
+            speed_limit: h.speed_limit,
             tau: h.tau,
             a_agent: h.a_agent,
             inv_b_agent: 1.0 / h.b_agent,
@@ -559,8 +562,8 @@ impl Crowd {
             let mut u = self.u[i] + h * f_u / p.mass;
             let mut v = self.v[i] + h * f_v / p.mass;
             let speed = (u * u + v * v).sqrt();
-            if speed > p.v0 {
-                let k = p.v0 / speed;
+            if p.speed_limit > 0.0 && speed > p.speed_limit {
+                let k = p.speed_limit / speed;
                 u *= k;
                 v *= k;
             }
@@ -975,6 +978,126 @@ mod tests {
                 speed_sum / (samples as f64) < 0.95 * p.v0 as f64,
                 "{profile}: crowding slows people down"
             );
+        }
+    }
+
+    /// §3.2: the torque aligns the heading with the **net** force. A walker facing its goal
+    /// (+x) with a neighbour 0.9 m to its left is pushed toward −y, so the net force points
+    /// right of the heading and the first sub-step turns it clockwise; steered by the goal
+    /// force alone (Farina's original) it would not turn at all.
+    #[test]
+    fn the_paper_profile_turns_toward_the_net_force() {
+        let (p, g, o) = setup("paper");
+        assert_eq!(p.heading_target, HeadingTarget::TotalForce);
+        let first_turn = |p: &HsfmParams| {
+            let mut rng = Pcg64Mcg::seed_from_u64(0);
+            let mut crowd = Crowd { stop_and_go: false, ..Default::default() };
+            let (me, neighbour) = (Vec2::new(6.0, 6.0), Vec2::new(6.0, 6.9));
+            crowd.push(me, 0.0, &[Vec2::new(11.0, 6.0)], Behaviour::Patrol, Rect::default(), &g, &mut rng);
+            crowd.push(neighbour, 0.0, &[neighbour], Behaviour::Static, Rect::default(), &g, &mut rng);
+            crowd.set_theta(0, 0.0);
+            crowd.substep(0.01, None, &o, p, &mut ForceScratch::default());
+            crowd.omega[0]
+        };
+        let net = first_turn(&p);
+        // By hand: F_goal = m/τ·v⁰ x̂ = 150 N, F_social = −A·e^{(0.8 − 0.9)/B}·d/(d + ε) ŷ ≈ −572 N
+        // (the guarded normal, as in `pair_force_by_hand`), so the heading error is
+        // atan2(572, 150) ≈ 1.315 rad; k_θ = I·k_λ·|F| with I = m·r²/2, so
+        // ω = −h·k_λ·|F|·1.315 ≈ −2.33 rad/s (the torque is not clipped any more).
+        let social = 2000.0 * (-0.1f32 / 0.08).exp() * (0.9 / (0.9 + DIST_EPS));
+        let force = (150f32.powi(2) + social.powi(2)).sqrt();
+        let expected = -0.01 * 0.3 * force * social.atan2(150.0);
+        assert!((net - expected).abs() < 1e-3 * expected.abs(), "ω = {net}, by hand {expected}");
+        let goal_only = first_turn(&HsfmParams { heading_target: HeadingTarget::GoalForce, ..p });
+        assert_eq!(goal_only, 0.0);
+    }
+
+    /// The dense crowd and a U-turn under one set of parameters: (finite, min body gap, mean
+    /// speed / v⁰, max speed / v⁰, share of samples with |ω| at its limit, max |ω|, seconds to
+    /// turn by π).
+    fn crowd_and_turn(
+        p: &HsfmParams,
+        g: &GaitParams,
+        o: &ForceObstacles,
+    ) -> (bool, f32, f64, f32, f64, f32, f32) {
+        let mut rng = Pcg64Mcg::seed_from_u64(2);
+        let mut crowd = Crowd::default();
+        for k in 0..MAX_PEDESTRIANS {
+            let a = Vec2::new(2.0 + (k % 6) as f32 * 1.6, 2.0 + (k / 6) as f32 * 2.5);
+            let b = Vec2::new(12.0 - a.x, 12.0 - a.y);
+            crowd.push(a, 0.0, &[b, a], Behaviour::Patrol, Rect::default(), g, &mut rng);
+        }
+        let mut s = ForceScratch::default();
+        let (mut finite, mut min_gap, mut speed_sum, mut saturated, mut samples, mut max_omega) =
+            (true, f32::INFINITY, 0.0f64, 0usize, 0usize, 0.0f32);
+        let mut max_speed = 0.0f32;
+        for _ in 0..10_000 / 15 {
+            crowd.step(15, 0.01, None, o, p, g, &mut s, &mut rng);
+            for i in 0..crowd.n {
+                let speed = (crowd.u[i].powi(2) + crowd.v[i].powi(2)).sqrt();
+                finite &= speed.is_finite() && crowd.theta[i].is_finite() && crowd.omega[i].is_finite();
+                speed_sum += speed as f64;
+                max_speed = max_speed.max(speed);
+                saturated += (crowd.omega[i].abs() >= p.omega_limit * 0.999) as usize;
+                max_omega = max_omega.max(crowd.omega[i].abs());
+                samples += 1;
+                for j in 0..i {
+                    min_gap = min_gap.min((crowd.position(i) - crowd.position(j)).norm());
+                }
+            }
+        }
+        // One person at rest facing away from a waypoint 5 m behind it.
+        let mut one = Crowd { stop_and_go: false, ..Default::default() };
+        one.push(
+            Vec2::new(6.0, 6.0),
+            0.0,
+            &[Vec2::new(1.0, 6.0)],
+            Behaviour::Patrol,
+            Rect::default(),
+            g,
+            &mut rng,
+        );
+        one.set_theta(0, 0.0);
+        let mut turn = f32::INFINITY;
+        for k in 1..=2000 {
+            one.substep(0.01, None, o, p, &mut s);
+            if wrap_angle(one.theta[0] - std::f32::consts::PI).abs() < 0.1 {
+                turn = k as f32 * 0.01;
+                break;
+            }
+        }
+        let mean_speed = speed_sum / samples as f64 / p.v0 as f64;
+        (finite, min_gap, mean_speed, max_speed / p.v0, saturated as f64 / samples as f64, max_omega, turn)
+    }
+
+    /// The public code's numerical guards, each switched off in turn (run with `--ignored
+    /// --nocapture`; docs/model.md quotes the table).
+    #[test]
+    #[ignore = "a measurement that prints a table"]
+    fn guards_measured() {
+        for profile in ["paper", "legnav-sim"] {
+            let (p0, g, o) = setup(profile);
+            for target in [HeadingTarget::GoalForce, HeadingTarget::TotalForce] {
+                let base = HsfmParams { heading_target: target, ..p0 };
+                let variants = [
+                    ("all guards", base),
+                    ("no torque clip", HsfmParams { torque_limit: f32::INFINITY, ..base }),
+                    ("no omega clip", HsfmParams { omega_limit: f32::INFINITY, ..base }),
+                    ("no speed cap", HsfmParams { speed_limit: 0.0, ..base }),
+                    ("no goal cutoff", HsfmParams { goal_force_cutoff: 0.0, ..base }),
+                    (
+                        "no torque/omega clip",
+                        HsfmParams { torque_limit: f32::INFINITY, omega_limit: f32::INFINITY, ..base },
+                    ),
+                ];
+                for (name, p) in variants {
+                    let (finite, gap, speed, top, sat, max_omega, turn) = crowd_and_turn(&p, &g, &o);
+                    println!(
+                        "{profile:10} {target:?} {name:22} finite {finite} min gap {gap:.3} speed/v0 {speed:.3} \
+                         max {top:.2} |ω| at limit {sat:.4} max |ω| {max_omega:.2} U-turn {turn:.2} s"
+                    );
+                }
+            }
         }
     }
 
