@@ -160,13 +160,13 @@ impl Gait {
         // Half-cycle crossings, in the order they happened: the right foot lands at φ = 0.5,
         // the left at φ = 1.
         if phi0 < 0.5 && phi1 >= 0.5 {
-            self.touch_down(i, RIGHT, body, fwd, theta, vel, speed, c, (phi1 - 0.5) / c, p);
+            self.touch_down(i, RIGHT, body, fwd, vel, speed, c, (phi1 - 0.5) / c, p);
         }
         if phi1 >= 1.0 {
-            self.touch_down(i, LEFT, body, fwd, theta, vel, speed, c, (phi1 - 1.0) / c, p);
+            self.touch_down(i, LEFT, body, fwd, vel, speed, c, (phi1 - 1.0) / c, p);
             phi1 -= 1.0;
             if phi1 >= 0.5 {
-                self.touch_down(i, RIGHT, body, fwd, theta, vel, speed, c, (phi1 - 0.5) / c, p);
+                self.touch_down(i, RIGHT, body, fwd, vel, speed, c, (phi1 - 0.5) / c, p);
             }
         }
         self.phase[i] = phi1;
@@ -197,7 +197,6 @@ impl Gait {
         foot: usize,
         body: Vec2,
         fwd: Vec2,
-        theta: f32,
         vel: Vec2,
         speed: f32,
         c: f32,
@@ -212,9 +211,8 @@ impl Gait {
         };
         self.set_anchor(i, foot, landing);
         self.set_foot(i, foot, landing);
-        if p.heading_min_speed <= 0.0 || speed > p.heading_min_speed {
-            self.heading[foot][i] = theta;
-        }
+        // The heading is not touched: a landing foot keeps β(t−1), the value it tracked while
+        // swinging (the paper's stance case of the β equation, as the public code does).
     }
 }
 
@@ -324,7 +322,8 @@ mod tests {
         assert_eq!(g.foot(0, LEFT), Vec2::new(0.0, 0.15), "the left foot stands on its anchor");
     }
 
-    /// Stance feet keep the heading they landed with; swinging feet follow the body.
+    /// Stance feet keep the heading they landed with; swinging feet follow the body. A foot
+    /// that lands during a step keeps β(t−1), the heading it had before that step.
     #[test]
     fn foot_headings_frozen_in_stance_and_tracking_in_swing() {
         let p = params("paper");
@@ -332,6 +331,7 @@ mod tests {
         g.reset(0, Vec2::ZERO, 0.0, 0.0, &p);
         let mut theta = 0.0f32;
         let mut pos = Vec2::ZERO;
+        let mut landings = 0;
         for _ in 0..200 {
             let stance_before = [g.in_stance(0, LEFT), g.in_stance(0, RIGHT)];
             let heading_before = [g.heading[LEFT][0], g.heading[RIGHT][0]];
@@ -340,13 +340,15 @@ mod tests {
             pos = pos + vel * 0.15;
             g.update(0, pos, theta, vel, 0.15, &p);
             for foot in [LEFT, RIGHT] {
-                if stance_before[foot] && g.in_stance(0, foot) {
+                if g.in_stance(0, foot) {
                     assert_eq!(g.heading[foot][0], heading_before[foot]);
+                    landings += usize::from(!stance_before[foot]);
                 } else {
                     assert_eq!(g.heading[foot][0], theta);
                 }
             }
         }
+        assert!(landings > 20, "only {landings} touchdowns were checked");
     }
 
     #[test]
