@@ -792,6 +792,40 @@ mod tests {
         }
     }
 
+    /// The public code draws these offsets from U[−a, a]; `choose(−a, a)` once collapsed them
+    /// to two points. Over 1 000 resets each offset stays inside [−a, a] and fills its four
+    /// quarters about equally (a two-point draw puts everything in the outer two).
+    #[test]
+    fn spawn_offsets_are_uniform_over_a_thousand_resets() {
+        type Offset = fn(&EpisodeSpec) -> Vec<f32>;
+        let cases: [(&str, f32, Offset); 3] = [
+            ("bottleneck", 0.4, |s| vec![s.robot.x - s.waypoints[0].x]),
+            ("bottleneck", 0.5, |s| s.peds.iter().map(|p| p.route()[0].x - s.waypoints[0].x).collect()),
+            ("sequential-rooms", 1.2, |s| vec![s.robot.y - s.waypoints[0].y]),
+        ];
+        for (name, a, offset) in cases {
+            let scenario = builtin(name);
+            let mut spec = EpisodeSpec::default();
+            let mut quarters = [0usize; 4];
+            let mut count = 0;
+            for seed in 0..1000u64 {
+                let mut rng = Pcg64Mcg::seed_from_u64(seed);
+                let settings =
+                    EpisodeSettings { scenarios: vec![0], max_goal_distance: 9.0, ghost_probability: 0.0 };
+                scenario.generate(&mut spec, &mut rng, &settings).unwrap();
+                for d in offset(&spec) {
+                    assert!(d.abs() <= a + 1e-4, "{name}: offset {d} outside ±{a}");
+                    quarters[(((d + a) / (2.0 * a) * 4.0) as usize).min(3)] += 1;
+                    count += 1;
+                }
+            }
+            for q in quarters {
+                let share = q as f64 / count as f64;
+                assert!((0.19..=0.31).contains(&share), "{name} ±{a}: quarters {quarters:?} of {count}");
+            }
+        }
+    }
+
     /// Streams reappear at their source, patrols turn, and nobody leaves the room or walks
     /// into an obstacle over a long run.
     #[test]
