@@ -112,6 +112,8 @@ pub struct StepInfo {
     /// Robot centre to the nearest pedestrian body centre, and its bearing.
     pub closest_body: f32,
     pub closest_bearing: f32,
+    /// A pedestrian body centre is inside the Yielding Score's frontal zone (`[metrics]`),
+    /// which is not the reward's yield zone in the `legnav-sim` profile.
     pub yield_zone_occupied: bool,
     pub ghost: bool,
 }
@@ -363,7 +365,7 @@ impl Env {
         events.timeout = self.step + 1 >= cfg.max_episode_steps;
         let progress_from = if events.waypoint { goal_distance } else { before };
         let goal_bearing = wrap_angle((self.goal() - to).angle() - theta);
-        let (mut parts, occupied) = reward::dense_reward(
+        let (mut parts, _) = reward::dense_reward(
             &cfg.reward,
             &RewardInputs {
                 goal_distance_before: progress_from,
@@ -385,6 +387,11 @@ impl Env {
         self.frames.push(cfg, &ego, &self.ranges);
         self.step += 1;
         let (gap, closest, bearing) = self.nearest_pedestrian();
+        let m = &cfg.metrics;
+        let occupied = self
+            .peds_view
+            .iter()
+            .any(|p| reward::in_frontal_zone(p, m.yield_score_radius, m.yield_score_half_angle_deg));
         self.info = StepInfo {
             step: self.step,
             reward: parts,
@@ -707,6 +714,49 @@ mod tests {
         }
         assert_eq!(outcome, Some(Outcome::PassiveCollision));
         assert_eq!(env.info().reward.total, -3.5);
+    }
+
+    /// The Yielding Score's zone comes from `[metrics]`, not from the reward's yield term: a
+    /// standing pedestrian 1.7 m ahead is in the `legnav-sim` reward's 1.8 m zone (the yield
+    /// term charges the moving robot) but outside the score's 1.5 m cone; at 1.2 m and 60°
+    /// off the heading it is outside the ±45° cone too.
+    #[test]
+    fn the_yield_score_zone_is_the_metrics_cone() {
+        let step_with_ped_at = |distance: f32, bearing: f32| {
+            let (mut env, mut obs) = env_with(
+                "legnav-sim",
+                |_| {},
+                move |s: &mut EpisodeSpec| {
+                    robot_at(2.0, 3.0, 0.0, Vec2::new(11.0, 3.0))(s);
+                    let at = Vec2::new(2.0, 3.0) + Vec2::from_angle(bearing) * distance;
+                    s.push_ped(at, &[at], Behaviour::Static, Rect::default());
+                },
+            );
+            // Standing still keeps the pedestrian where it was put.
+            *env.step([0.0, 0.0], &mut obs)
+        };
+        let far = step_with_ped_at(1.7, 0.0);
+        assert!(!far.yield_zone_occupied);
+        let moving = {
+            let (mut env, mut obs) = env_with(
+                "legnav-sim",
+                |_| {},
+                |s: &mut EpisodeSpec| {
+                    robot_at(2.0, 3.0, 0.0, Vec2::new(11.0, 3.0))(s);
+                    s.push_ped(
+                        Vec2::new(3.7, 3.0),
+                        &[Vec2::new(3.7, 3.0)],
+                        Behaviour::Static,
+                        Rect::default(),
+                    );
+                },
+            );
+            *env.step([0.5, 0.0], &mut obs)
+        };
+        assert!(moving.reward.yield_ < 0.0, "the reward's 1.8 m zone sees it: {}", moving.reward.yield_);
+        assert!(!moving.yield_zone_occupied, "the score's 1.5 m cone does not");
+        assert!(!step_with_ped_at(1.2, 60f32.to_radians()).yield_zone_occupied);
+        assert!(step_with_ped_at(1.2, 30f32.to_radians()).yield_zone_occupied);
     }
 
     #[test]

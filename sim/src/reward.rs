@@ -73,6 +73,11 @@ pub struct RewardInputs<'a> {
     pub peds: &'a [PedView],
 }
 
+/// Whether a pedestrian is inside the frontal zone of `radius` and ±`half_angle_deg`.
+pub fn in_frontal_zone(p: &PedView, radius: f32, half_angle_deg: f32) -> bool {
+    p.distance < radius && p.bearing.abs() < half_angle_deg.to_radians()
+}
+
 /// The dense reward terms and whether the yield zone is occupied.
 pub fn dense_reward(cfg: &RewardConfig, x: &RewardInputs<'_>) -> (RewardParts, bool) {
     let speed_ratio = x.v / x.v_max.max(1e-3);
@@ -82,8 +87,7 @@ pub fn dense_reward(cfg: &RewardConfig, x: &RewardInputs<'_>) -> (RewardParts, b
         _ => d_omega * d_omega,
     };
     let y = &cfg.yield_term;
-    let half = y.half_angle_deg.to_radians();
-    let in_zone = |p: &PedView| p.distance < y.radius && p.bearing.abs() < half;
+    let in_zone = |p: &PedView| in_frontal_zone(p, y.radius, y.half_angle_deg);
     let nearest_in_zone =
         x.peds.iter().filter(|p| in_zone(p)).map(|p| p.distance).fold(f32::INFINITY, f32::min);
     let occupied = nearest_in_zone.is_finite();
