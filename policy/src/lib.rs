@@ -10,6 +10,7 @@
 //! - [`offpolicy`]: SAC with automatic entropy tuning and TQC, as pure update functions.
 //! - [`device`]: which burn backend a learner runs on (`flex`, or LibTorch / CUDA behind features).
 //! - [`checkpoint`]: policy files (safetensors + header) and exact-resume trainer checkpoints.
+//! - [`grads`]: global-norm gradient clipping and sums of gradient sets.
 //! - [`ppo`]: PPO (GAE, clipped surrogate, global gradient-norm clipping) on any encoder.
 //! - [`train`]: the single-process off-policy loop over any [`legnav_sim::batch::BatchEnv`].
 
@@ -19,6 +20,7 @@ pub mod checkpoint;
 pub mod device;
 pub mod encoder;
 pub mod frame_tokens;
+pub mod grads;
 pub mod nets;
 pub mod offpolicy;
 pub mod ppo;

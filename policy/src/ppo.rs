@@ -9,7 +9,7 @@
 //! The encoder (none, CALF or TAGD) is shared by the policy and value heads and trained by the
 //! whole loss.
 
-use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use rand::SeedableRng;
@@ -22,6 +22,7 @@ use crate::acting::{Policy, PolicyHead, matrix, to_vec};
 use crate::calf::CalfConfig;
 use crate::checkpoint::{FORMAT, FORMAT_VERSION, PolicyHeader, policy_file_bytes};
 use crate::encoder::{Encoder, EncoderSpec};
+use crate::grads::clip_global_norm;
 use crate::nets::{Activation, GaussianActor, Mlp, linear, log_2pi};
 use legnav_sim::batch::BatchEnv;
 
@@ -47,7 +48,12 @@ pub struct PpoConfig {
     pub clip_range: f32,
     /// CleanRL's clipped value loss with this range; plain MSE when absent (SB3).
     pub value_clip_range: Option<f32>,
+    /// The entropy bonus at the curriculum's highest exploration level.
     pub entropy_coef: f32,
+    /// The entropy bonus at the lowest exploration level; in between it moves linearly with the
+    /// level (the public code: 0.02 → 0.005). None: `entropy_coef` throughout.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub final_entropy_coef: Option<f32>,
     /// Weight of the value loss, an MSE without the ½ (SB3's form).
     pub value_coef: f32,
     pub max_grad_norm: f32,
@@ -81,6 +87,7 @@ impl PpoConfig {
             clip_range: 0.2,
             value_clip_range: None,
             entropy_coef: 0.0,
+            final_entropy_coef: None,
             value_coef: 0.5,
             max_grad_norm: 0.5,
             adam_epsilon: 1e-5,
@@ -92,7 +99,8 @@ impl PpoConfig {
     /// CALF with the paper's PPO heads (state-independent log σ, value MLP 64) and the public
     /// code's settings (`legnav-sim-code.md` §11) except its rollout size, which is a
     /// configuration of the run: γ 0.99, λ 0.95, clip 0.2, 6 epochs, value coefficient 0.25,
-    /// entropy 0.005, global clip 0.5, Adam ε 1e-5, lr 2.5e-4 decaying, timeouts cut.
+    /// entropy 0.02 → 0.005 with the curriculum's exploration level, global clip 0.5, Adam
+    /// ε 1e-5, lr 2.5e-4 decaying, timeouts cut.
     pub fn calf(calf: CalfConfig) -> Self {
         Self {
             encoder: EncoderSpec::Calf(calf),
@@ -110,7 +118,8 @@ impl PpoConfig {
             gae_lambda: 0.95,
             clip_range: 0.2,
             value_clip_range: None,
-            entropy_coef: 0.005,
+            entropy_coef: 0.02,
+            final_entropy_coef: Some(0.005),
             value_coef: 0.25,
             max_grad_norm: 0.5,
             adam_epsilon: 1e-5,
@@ -228,6 +237,8 @@ pub struct Ppo {
     pub episodes: usize,
     /// Returns of the last ten finished training episodes.
     pub recent_returns: std::collections::VecDeque<f32>,
+    /// The curriculum's exploration level in [0, 1] (1: the most exploration).
+    exploration: f32,
 }
 
 impl Ppo {
@@ -257,7 +268,22 @@ impl Ppo {
             env_steps: 0,
             episodes: 0,
             recent_returns: Default::default(),
+            exploration: 1.0,
         })
+    }
+
+    /// Sets the curriculum's exploration level (clamped to [0, 1]).
+    pub fn set_exploration(&mut self, level: f32) {
+        if level.is_finite() {
+            self.exploration = level.clamp(0.0, 1.0);
+        }
+    }
+
+    /// The entropy coefficient at the current exploration level.
+    pub fn entropy_coef(&self) -> f32 {
+        let start = self.cfg.entropy_coef;
+        let end = self.cfg.final_entropy_coef.unwrap_or(start);
+        end + self.exploration * (start - end)
     }
 
     pub fn config(&self) -> &PpoConfig {
@@ -427,8 +453,11 @@ impl Ppo {
         let cfg = self.cfg.clone();
         let (o, a) = (self.obs_len, self.action_len);
         let samples = advantages.len();
-        let progress =
-            if total_env_steps == 0 { 0.0 } else { self.env_steps as f64 / total_env_steps as f64 };
+        // The share of the budget spent before this rollout (CleanRL's `1 − (i − 1)/N`): the first
+        // rollout trains at the full rate and the last at 1/N of it, never at 0.
+        let spent = self.env_steps.saturating_sub(samples);
+        let progress = if total_env_steps == 0 { 0.0 } else { spent as f64 / total_env_steps as f64 };
+        let entropy_coef = self.entropy_coef();
         let lr = if cfg.anneal_learning_rate {
             cfg.learning_rate * (1.0 - progress).max(0.0)
         } else {
@@ -483,7 +512,7 @@ impl Ppo {
                 // Gaussian entropy Σ_i (½ log 2πe + log σ_i).
                 let entropy = log_std.add_scalar(0.5 * (1.0 + log_2pi())).sum();
                 let loss = policy_loss.clone() + value_loss.clone().mul_scalar(cfg.value_coef)
-                    - entropy.clone().mul_scalar(cfg.entropy_coef);
+                    - entropy.clone().mul_scalar(entropy_coef);
 
                 let mut grads = loss.backward();
                 let mut params = GradientsParams::from_module(&mut grads, &self.model);
@@ -607,52 +636,10 @@ pub fn explained_variance(predicted: &[f32], targets: &[f32]) -> f32 {
     1.0 - var(&mut targets.iter().zip(predicted).map(|(y, p)| y - p), n) / vy
 }
 
-/// Sums squared gradients over every float parameter.
-struct SquaredNorm<'a> {
-    grads: &'a GradientsParams,
-    total: f32,
-}
-
-impl ModuleVisitor for SquaredNorm<'_> {
-    fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
-        if let Some(g) = self.grads.get::<D>(p.id) {
-            let v = g.into_data().try_to_vec::<f32>().unwrap_or_default();
-            self.total += v.iter().map(|x| x * x).sum::<f32>();
-        }
-    }
-}
-
-/// Multiplies every parameter's gradient by `scale`.
-struct ScaleGrads<'a> {
-    grads: &'a mut GradientsParams,
-    scale: f32,
-}
-
-impl ModuleMapper for ScaleGrads<'_> {
-    fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        if let Some(g) = self.grads.remove::<D>(p.id) {
-            self.grads.register::<D>(p.id, g.mul_scalar(self.scale));
-        }
-        p
-    }
-}
-
-/// torch's `clip_grad_norm_`: one L2 norm over all gradients, scaled down to `max_norm`.
-/// Returns the norm before clipping.
-pub fn clip_global_norm<M: Module>(module: &M, grads: &mut GradientsParams, max_norm: f32) -> f32 {
-    let mut norm = SquaredNorm { grads, total: 0.0 };
-    module.visit(&mut norm);
-    let total = norm.total.sqrt();
-    let scale = max_norm / (total + 1e-6);
-    if scale < 1.0 {
-        let _ = module.clone().map(&mut ScaleGrads { grads, scale });
-    }
-    total
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use burn::module::{ModuleVisitor, Param};
 
     #[test]
     fn gae_by_hand() {
@@ -707,30 +694,6 @@ mod tests {
         let got = to_vec(GaussianActor::log_prob(mean, log_std, a))[0];
         let expected = -0.5 - 0.125 - 2f32.ln() - log_2pi();
         assert!((got - expected).abs() < 1e-5, "{got} vs {expected}");
-    }
-
-    #[test]
-    fn global_norm_clipping_scales_all_gradients_together() {
-        // Loss = 3·w₁ + 4·w₂ over two separate parameters: gradient norm 5, clipped to 1 gives
-        // (0.6, 0.8): one norm over both tensors, not 1 each.
-        #[derive(Module, Debug)]
-        struct Two {
-            a: Param<Tensor<1>>,
-            b: Param<Tensor<1>>,
-        }
-        let device = crate::cpu_device().autodiff();
-        let m = Two {
-            a: Param::from_tensor(Tensor::<1>::zeros([1], &device)),
-            b: Param::from_tensor(Tensor::<1>::zeros([1], &device)),
-        };
-        let loss = m.a.val().mul_scalar(3.0) + m.b.val().mul_scalar(4.0);
-        let mut grads = loss.backward();
-        let mut params = GradientsParams::from_module(&mut grads, &m);
-        let norm = clip_global_norm(&m, &mut params, 1.0);
-        assert!((norm - 5.0).abs() < 1e-5);
-        let ga = params.get::<1>(m.a.id).unwrap().into_data().try_to_vec::<f32>().unwrap()[0];
-        let gb = params.get::<1>(m.b.id).unwrap().into_data().try_to_vec::<f32>().unwrap()[0];
-        assert!((ga - 0.6).abs() < 1e-5 && (gb - 0.8).abs() < 1e-5, "{ga} {gb}");
     }
 
     #[test]
@@ -794,10 +757,44 @@ mod tests {
             stats.policy_loss.is_finite() && stats.value_loss.is_finite() && stats.approx_kl >= 0.0,
             "{stats:?}"
         );
-        assert!(stats.learning_rate < 2.5e-4, "annealed: {}", stats.learning_rate);
         assert_eq!((ppo.env_steps, ppo.grad_steps()), (32, 4));
         let after = ppo.policy().act(&obs, 4, crate::acting::ActMode::Deterministic, &mut rng);
         assert_ne!(before, after);
+    }
+
+    /// CleanRL's anneal: the rollout after `spent` of `total` env steps trains at
+    /// lr·(1 − spent/total). Over a budget of two rollouts of 32 steps that is the full rate,
+    /// then half of it (it was one rollout late: 1/2, then 0).
+    #[test]
+    fn the_learning_rate_anneals_from_the_full_rate() {
+        let sim = legnav_sim::SimConfig::profile("paper").unwrap();
+        let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(216, 3, 14) };
+        let cfg = PpoConfig { rollout_steps: 8, minibatch_size: 16, epochs: 1, ..PpoConfig::calf(calf) };
+        let mut ppo = Ppo::new(cfg, sim.observation_len(), 2, 3).unwrap();
+        let model = legnav_sim::SimModel::new(sim).unwrap();
+        let settings = model.settings_for(&["random"], 3.0).unwrap();
+        let mut env = legnav_sim::VecEnv::with_model(model, 4, 9, settings).unwrap();
+        ppo.begin(&mut env).unwrap();
+        let rates: Vec<f64> = (0..2).map(|_| ppo.iterate(&mut env, 64).unwrap().learning_rate).collect();
+        assert_eq!(rates, vec![2.5e-4, 1.25e-4]);
+    }
+
+    /// The entropy bonus follows the exploration level: 0.02 at level 1, 0.005 at 0, halfway
+    /// at 0.5; without a final value it stays put.
+    #[test]
+    fn the_exploration_level_sets_the_entropy_bonus() {
+        let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(216, 3, 14) };
+        let mut ppo = Ppo::new(PpoConfig::calf(calf), 662, 2, 3).unwrap();
+        let mut coefs = Vec::new();
+        for level in [1.0, 0.5, 0.0, -3.0] {
+            ppo.set_exploration(level);
+            coefs.push(ppo.entropy_coef());
+        }
+        assert!((coefs[0] - 0.02).abs() < 1e-7 && (coefs[1] - 0.0125).abs() < 1e-7, "{coefs:?}");
+        assert!((coefs[2] - 0.005).abs() < 1e-7 && coefs[3] == coefs[2], "{coefs:?}");
+        let mut fixed = Ppo::new(PpoConfig::pendulum(), 3, 1, 0).unwrap();
+        fixed.set_exploration(0.0);
+        assert_eq!(fixed.entropy_coef(), 0.0);
     }
 
     /// A trainer saved after two updates and loaded again takes the third exactly as the one
