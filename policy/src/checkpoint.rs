@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::acting::{Policy, PolicyHead};
 use crate::encoder::{Encoder, EncoderSpec};
-use crate::nets::{Activation, Actor, GaussianActor};
+use crate::nets::{ActionHead, Activation, Actor, GaussianActor};
 use crate::offpolicy::{OffPolicy, OffPolicyConfig};
 
 pub const FORMAT: &str = "legnav-checkpoint";
@@ -60,7 +60,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
 }
 
 /// The action squashings a policy file may declare.
-pub const SQUASHINGS: [&str; 2] = ["tanh-gaussian", "clipped-gaussian"];
+pub const SQUASHINGS: [&str; 3] = ["tanh-gaussian", "tanh-mean-clipped-gaussian", "clipped-gaussian"];
 
 /// What a policy file says about itself.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -77,8 +77,9 @@ pub struct PolicyHeader {
     /// Simulator profile and observation layout the policy was trained on, when known.
     pub profile: Option<String>,
     pub observation_layout: Option<String>,
-    /// How actions map to commands: `tanh-gaussian` (a = tanh(u), the SAC / TQC head) or
-    /// `clipped-gaussian` (a = clip(u, −1, 1), PPO's state-independent σ); then
+    /// How actions map to commands: `tanh-gaussian` (a = tanh(u), the SAC / TQC head),
+    /// `tanh-mean-clipped-gaussian` (a = clip(tanh(μ) + σε, −1, 1), the public code's SAC / TQC
+    /// head) or `clipped-gaussian` (a = clip(u, −1, 1), PPO's state-independent σ); then
     /// v = (a₀+1)/2·v_max, ω = a₁·ω_max.
     pub action_squashing: String,
     /// The nonlinearity of the actor's hidden layers (files without it: ReLU).
@@ -407,7 +408,7 @@ impl OffPolicy {
             action_len: self.action_len(),
             profile: profile.map(str::to_string),
             observation_layout: None,
-            action_squashing: "tanh-gaussian".into(),
+            action_squashing: self.nets.actor.head().squashing_name().into(),
             actor_activation: Activation::Relu,
             updates: self.updates,
             weights_version,
@@ -458,7 +459,12 @@ pub fn load_policy(bytes: &[u8], what: &str) -> Result<(PolicyHeader, Policy), C
         let _ = actor.distribution(probe);
         PolicyHead::Clipped(load(actor, "actor", &file, None, what)?)
     } else {
-        let actor = Actor::new(features, hidden, actions, &device);
+        let head = if header.action_squashing == ActionHead::TanhMeanClipped.squashing_name() {
+            ActionHead::TanhMeanClipped
+        } else {
+            ActionHead::TanhGaussian
+        };
+        let actor = Actor::with_head(features, hidden, actions, head, &device);
         let _ = actor.distribution(probe);
         PolicyHead::Squashed(load(actor, "actor", &file, None, what)?)
     };
@@ -506,26 +512,19 @@ impl OffPolicy {
     }
 
     /// Every Adam state with the file stem it is saved under.
-    fn optimisers_mut(&mut self) -> [(&'static str, &mut burn::optim::ModuleOptimizer); 5] {
+    fn optimisers_mut(&mut self) -> [(&'static str, &mut burn::optim::ModuleOptimizer); 4] {
         let o = &mut self.optimisers;
         [
             ("actor", &mut o.actor),
             ("critic", &mut o.critic),
             ("encoder", &mut o.encoder),
-            ("encoder_actor", &mut o.encoder_actor),
             ("alpha", &mut o.alpha),
         ]
     }
 
-    fn optimisers(&self) -> [(&'static str, &burn::optim::ModuleOptimizer); 5] {
+    fn optimisers(&self) -> [(&'static str, &burn::optim::ModuleOptimizer); 4] {
         let o = &self.optimisers;
-        [
-            ("actor", &o.actor),
-            ("critic", &o.critic),
-            ("encoder", &o.encoder),
-            ("encoder_actor", &o.encoder_actor),
-            ("alpha", &o.alpha),
-        ]
+        [("actor", &o.actor), ("critic", &o.critic), ("encoder", &o.encoder), ("alpha", &o.alpha)]
     }
 
     /// Writes a trainer checkpoint to `dir` (replacing any previous one there atomically);
@@ -647,6 +646,27 @@ mod tests {
         let names = file.names();
         assert!(names.contains(&"encoder.calf.convs.0.weight"), "{names:?}");
         assert!(names.contains(&"actor.mean.weight"), "{names:?}");
+    }
+
+    /// The public code's head (tanh inside the mean, clipped sample) is written into the header
+    /// and rebuilt on load: stochastic actions with the same noise agree bit for bit.
+    #[test]
+    fn the_clipped_tanh_mean_head_round_trips() {
+        let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(24, 3, 5) };
+        let cfg = OffPolicyConfig {
+            critic_hidden: vec![16],
+            action_head: Some(ActionHead::TanhMeanClipped),
+            ..OffPolicyConfig::calf_sac(calf)
+        };
+        let mut learner = OffPolicy::new(cfg, 77, 2, 3).unwrap();
+        let bytes = learner.policy_bytes(1, Some("legnav-sim")).unwrap();
+        let (header, loaded) = load_policy(&bytes, "mem").unwrap();
+        assert_eq!(header.action_squashing, "tanh-mean-clipped-gaussian");
+        let x = obs(5);
+        let a = learner.policy().act(&x, 5, ActMode::Stochastic, &mut Pcg64Mcg::seed_from_u64(4));
+        let b = loaded.act(&x, 5, ActMode::Stochastic, &mut Pcg64Mcg::seed_from_u64(4));
+        assert_eq!(a, b);
+        assert!(a.iter().all(|v| (-1.0..=1.0).contains(v)));
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! Plain MLP networks: the actor and critic heads, on raw low-dimensional observations
 //! (Pendulum, the VanillaE2E ablation) or on the embedding of an encoder such as CALF.
 
-use burn::nn::{Linear, LinearConfig};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::relu;
 use serde::{Deserialize, Serialize};
@@ -71,6 +71,11 @@ impl Mlp {
         self.layers.is_empty()
     }
 
+    /// An MLP of the given layers.
+    pub fn from_layers(layers: Vec<Linear>, activation: Activation) -> Self {
+        Self { layers, activation }
+    }
+
     pub fn activation(&self) -> Activation {
         self.activation
     }
@@ -106,12 +111,41 @@ pub(crate) fn log_2pi() -> f32 {
 pub const LOG_STD_MIN: f32 = -20.0;
 pub const LOG_STD_MAX: f32 = 2.0;
 
-/// A tanh-squashed Gaussian policy with state-dependent log σ.
+/// How the SAC / TQC actor turns its Gaussian into an action in [−1, 1].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActionHead {
+    /// a = tanh(μ + σ·ε), log π with the tanh Jacobian (the paper, SB3, the TQC paper).
+    #[default]
+    TanhGaussian,
+    /// a = clip(tanh(μ) + σ·ε, −1, 1), log π of the unclipped Gaussian sample with no Jacobian
+    /// (the public code's SAC and TQC heads, `legnav-sim` profile).
+    TanhMeanClipped,
+}
+
+impl ActionHead {
+    /// The `action_squashing` a policy file records for this head.
+    pub fn squashing_name(self) -> &'static str {
+        match self {
+            Self::TanhGaussian => "tanh-gaussian",
+            Self::TanhMeanClipped => "tanh-mean-clipped-gaussian",
+        }
+    }
+
+    /// The head a simulator profile trains with when the learner config does not say.
+    pub fn for_profile(profile: &str) -> Self {
+        if profile == "legnav-sim" { Self::TanhMeanClipped } else { Self::TanhGaussian }
+    }
+}
+
+/// A Gaussian policy with state-dependent log σ, squashed to [−1, 1] by its [`ActionHead`].
 #[derive(Module, Debug)]
 pub struct Actor {
     trunk: Mlp,
     mean: Linear,
     log_std: Linear,
+    #[module(skip)]
+    head: ActionHead,
 }
 
 /// A sampled action: a = tanh(u) and log π(a|s) with the tanh correction, shape [B, 1].
@@ -121,7 +155,18 @@ pub struct ActionSample {
 }
 
 impl Actor {
+    /// The tanh-squashed Gaussian actor.
     pub fn new(obs: usize, hidden: &[usize], actions: usize, device: &Device) -> Self {
+        Self::with_head(obs, hidden, actions, ActionHead::TanhGaussian, device)
+    }
+
+    pub fn with_head(
+        obs: usize,
+        hidden: &[usize],
+        actions: usize,
+        head: ActionHead,
+        device: &Device,
+    ) -> Self {
         let mut sizes = vec![obs];
         sizes.extend_from_slice(hidden);
         let h = *sizes.last().unwrap_or(&obs);
@@ -129,7 +174,12 @@ impl Actor {
             trunk: Mlp::new(&sizes, device),
             mean: LinearConfig::new(h, actions).init(device),
             log_std: LinearConfig::new(h, actions).init(device),
+            head,
         }
+    }
+
+    pub fn head(&self) -> ActionHead {
+        self.head
     }
 
     /// (μ, log σ), log σ clamped.
@@ -144,16 +194,23 @@ impl Actor {
         self.distribution(obs).0.tanh()
     }
 
-    /// A reparameterised sample u = μ + σ·ε, a = tanh(u), with
+    /// A reparameterised sample. `TanhGaussian`: u = μ + σ·ε, a = tanh(u), with
     /// log π = Σ_i [−ε_i²/2 − log σ_i − ½ log 2π − log(1 − tanh²(u_i) + 1e-6)].
+    /// `TanhMeanClipped`: u = tanh(μ) + σ·ε, a = clip(u, −1, 1), with the Gaussian terms only.
     pub fn sample(&self, obs: Tensor<2>, noise: Tensor<2>) -> ActionSample {
         let (mean, log_std) = self.distribution(obs);
-        let u = mean + log_std.clone().exp() * noise.clone();
-        let action = u.tanh();
-        let gaussian = noise.powf_scalar(2.0).mul_scalar(-0.5) - log_std - 0.5 * log_2pi();
-        let squash = (action.clone().powf_scalar(2.0).neg().add_scalar(1.0 + 1e-6)).log();
-        let log_prob = (gaussian - squash).sum_dim(1);
-        ActionSample { action, log_prob }
+        let gaussian = noise.clone().powf_scalar(2.0).mul_scalar(-0.5) - log_std.clone() - 0.5 * log_2pi();
+        match self.head {
+            ActionHead::TanhGaussian => {
+                let action = (mean + log_std.exp() * noise).tanh();
+                let squash = (action.clone().powf_scalar(2.0).neg().add_scalar(1.0 + 1e-6)).log();
+                ActionSample { action, log_prob: (gaussian - squash).sum_dim(1) }
+            }
+            ActionHead::TanhMeanClipped => {
+                let action = (mean.tanh() + log_std.exp() * noise).clamp(-1.0, 1.0);
+                ActionSample { action, log_prob: gaussian.sum_dim(1) }
+            }
+        }
     }
 }
 
@@ -207,22 +264,51 @@ impl GaussianActor {
     }
 }
 
-/// Q(s, a) with `outputs` values: 1 for SAC, M quantile atoms for TQC.
+/// Q(s, a) with `outputs` values: 1 for SAC, M quantile atoms for TQC. Optionally each
+/// hidden layer is Dense → ReLU → LayerNorm (the public code's SAC critics).
 #[derive(Module, Debug)]
 pub struct Critic {
     net: Mlp,
+    /// One per hidden layer, or none.
+    norms: Vec<LayerNorm>,
 }
 
 impl Critic {
     pub fn new(obs: usize, actions: usize, hidden: &[usize], outputs: usize, device: &Device) -> Self {
+        Self::with_layer_norm(obs, actions, hidden, outputs, false, device)
+    }
+
+    pub fn with_layer_norm(
+        obs: usize,
+        actions: usize,
+        hidden: &[usize],
+        outputs: usize,
+        layer_norm: bool,
+        device: &Device,
+    ) -> Self {
         let mut sizes = vec![obs + actions];
         sizes.extend_from_slice(hidden);
         sizes.push(outputs);
-        Self { net: Mlp::new(&sizes, device) }
+        let norms = if layer_norm {
+            hidden.iter().map(|&h| LayerNormConfig::new(h).init(device)).collect()
+        } else {
+            Vec::new()
+        };
+        Self { net: Mlp::new(&sizes, device), norms }
     }
 
     pub fn forward(&self, obs: Tensor<2>, action: Tensor<2>) -> Tensor<2> {
-        self.net.forward(Tensor::cat(vec![obs, action], 1))
+        let x = Tensor::cat(vec![obs, action], 1);
+        if self.norms.is_empty() {
+            return self.net.forward(x);
+        }
+        let layers = self.net.layers();
+        let last = layers.len() - 1;
+        let mut x = x;
+        for (layer, norm) in layers[..last].iter().zip(&self.norms) {
+            x = norm.forward(relu(layer.forward(x)));
+        }
+        layers[last].forward(x)
     }
 }
 
@@ -251,5 +337,64 @@ impl LogAlpha {
     pub fn new(initial_alpha: f32, device: &Device) -> Self {
         let t = Tensor::<1>::from_data(TensorData::new(vec![initial_alpha.ln()], [1]), device);
         Self { value: burn::module::Param::from_tensor(t) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// With LayerNorm the critic is Dense → ReLU → LayerNorm per hidden layer: fresh norms
+    /// (γ = 1, β = 0) make every hidden activation row zero-mean, unit-variance, so scaling the
+    /// input's hidden pre-activations by a positive factor leaves the output unchanged.
+    #[test]
+    fn layer_norm_critics_normalise_each_hidden_layer() {
+        let device = crate::cpu_device();
+        let plain = Critic::new(3, 1, &[8, 4], 1, &device);
+        let normed = Critic::with_layer_norm(3, 1, &[8, 4], 1, true, &device);
+        assert_eq!(normed.norms.len(), 2);
+        assert_eq!(normed.num_params(), plain.num_params() + 2 * (8 + 4));
+        // A first layer without bias: doubling the input doubles its ReLU output, which the
+        // norm undoes (up to its ε).
+        let mut c = Critic::with_layer_norm(3, 1, &[8, 4], 1, true, &device);
+        let mut layers = c.net.layers().to_vec();
+        layers[0].bias = None;
+        c.net = Mlp::from_layers(layers, Activation::Relu);
+        let x = |k: f32| {
+            Tensor::<2>::from_data(TensorData::new(vec![0.5 * k, -0.2 * k, 0.9 * k], [1, 3]), &device)
+        };
+        let a = |k: f32| Tensor::<2>::from_data(TensorData::new(vec![0.3 * k], [1, 1]), &device);
+        let q = |k: f32| c.forward(x(k), a(k)).into_data().try_to_vec::<f32>().unwrap_or_default()[0];
+        assert!((q(1.0) - q(2.0)).abs() < 1e-3, "{} vs {}", q(1.0), q(2.0));
+    }
+
+    /// The public code's head: a = clip(tanh(μ) + σ·ε, −1, 1) and log π = Σ(−ε²/2 − log σ −
+    /// ½ log 2π), checked against the actor's own (μ, log σ); the deterministic action is tanh(μ).
+    #[test]
+    fn tanh_mean_clipped_sample_by_hand() {
+        let device = crate::cpu_device();
+        let actor = Actor::with_head(3, &[4], 2, ActionHead::TanhMeanClipped, &device);
+        let obs =
+            Tensor::<2>::from_data(TensorData::new(vec![0.3f32, -0.7, 1.1, 2.0, 0.0, -1.5], [2, 3]), &device);
+        let eps = [0.4f32, -2.5, 30.0, 0.1];
+        let noise = Tensor::<2>::from_data(TensorData::new(eps.to_vec(), [2, 2]), &device);
+        let values = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap_or_default();
+        let (mu, log_std) = actor.distribution(obs.clone());
+        let (mu, log_std) = (values(mu), values(log_std));
+        let s = actor.sample(obs.clone(), noise);
+        let (action, log_prob) = (values(s.action), values(s.log_prob));
+        for row in 0..2 {
+            let mut lp = 0.0;
+            for k in 0..2 {
+                let i = row * 2 + k;
+                let u = mu[i].tanh() + log_std[i].exp() * eps[i];
+                assert!((action[i] - u.clamp(-1.0, 1.0)).abs() < 1e-6, "{i}: {} vs {u}", action[i]);
+                lp += -0.5 * eps[i] * eps[i] - log_std[i] - 0.5 * log_2pi();
+            }
+            assert!((log_prob[row] - lp).abs() < 1e-4, "{} vs {lp}", log_prob[row]);
+        }
+        assert!(action[2] == 1.0, "ε = 30 clips at the bound");
+        let det = values(actor.deterministic(obs));
+        assert!(det.iter().zip(&mu).all(|(d, m)| (d - m.tanh()).abs() < 1e-6));
     }
 }

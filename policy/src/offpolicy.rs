@@ -1,8 +1,11 @@
 //! SAC (twin critics, automatic entropy tuning) and TQC (N critics × M quantiles, truncation
 //! of the top atoms of the pooled target) as one learner: the critic head is the only
 //! difference. Both can sit on a shared encoder (CALF) with a target copy. The order within an
-//! update: critic target, critics (+ encoder), actor (+ scaled encoder), α, polyak; α is read
-//! once at the start, so this equals SB3's order (α first) whenever there is no encoder.
+//! update: critic target, critics, actor (against the updated critics), the encoder, α,
+//! polyak. The encoder takes **one** Adam step on g_critic + s·g_actor, both taken at the
+//! weights it had when the update began (a second optimiser for the actor's share would give
+//! it a nearly full-size step whatever s is, since Adam ignores a constant gradient scale).
+//! α is read once at the start, so this equals SB3's order (α first) without an encoder.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
@@ -14,7 +17,8 @@ use serde::{Deserialize, Serialize};
 use crate::acting::{ActMode, Policy, matrix, normal_noise};
 use crate::calf::CalfConfig;
 use crate::encoder::{Encoder, EncoderSpec};
-use crate::nets::{Actor, Critic, Critics, LogAlpha};
+use crate::grads::{add_scaled, clip_global_norm};
+use crate::nets::{ActionHead, Actor, Critic, Critics, LogAlpha};
 use crate::replay::{Batch, FramePrecision, ObsLayout, ReplayBuffer};
 
 /// Which critics the learner trains.
@@ -34,9 +38,10 @@ pub enum CriticKind {
 pub struct EncoderGradients {
     /// The critic loss trains the encoder (the public code's SAC and TQC both do).
     pub from_critic: bool,
-    /// Scale of the actor loss's gradient into the encoder: 0 blocks it (SAC in the public
-    /// code), 0.1 is its TQC. A non-zero scale steps the encoder a second time with its own
-    /// Adam state, after the actor's update.
+    /// Scale s of the actor loss's gradient into the encoder: its one Adam step follows
+    /// g_critic + s·g_actor. 0 blocks it (SAC in the public code). The public TQC's 0.1 is
+    /// relative to a critic loss summed over the K target atoms; ours takes their mean, so the
+    /// same balance is 0.1 / K.
     pub actor_scale: f32,
 }
 
@@ -69,6 +74,9 @@ pub struct OffPolicyConfig {
     pub actor_hidden: Vec<usize>,
     /// Hidden widths of each critic on [features, action].
     pub critic_hidden: Vec<usize>,
+    /// Dense → ReLU → LayerNorm in each critic's hidden layers (the public code's SAC critics).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub critic_layer_norm: bool,
     pub encoder_gradients: EncoderGradients,
     pub next_action_features: NextActionFeatures,
     pub learning_rate: f64,
@@ -81,8 +89,21 @@ pub struct OffPolicyConfig {
     /// Uniform random actions before this many env steps; updates start after it.
     pub learning_starts: usize,
     pub initial_alpha: f32,
-    /// Default −dim(A).
+    /// Default −dim(A). With `final_target_entropy`, this is the target at the curriculum's
+    /// highest exploration level.
     pub target_entropy: Option<f32>,
+    /// The target entropy at the curriculum's lowest exploration level; in between it moves
+    /// linearly with the level. None: the target stays put.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub final_target_entropy: Option<f32>,
+    /// Each optimiser's gradients (critics, actor, encoder; not α) are scaled to this global
+    /// L2 norm when above it (the public code: 10). None: no clipping.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_grad_norm: Option<f32>,
+    /// How the actor squashes its Gaussian; unset, the simulator profile decides
+    /// ([`ActionHead::for_profile`], filled in when a preset is loaded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_head: Option<ActionHead>,
     pub adam_epsilon: f64,
     /// Gradient steps per collected transition (SB3's default 1; the public CALF code 0.0244).
     pub updates_per_transition: f64,
@@ -98,6 +119,7 @@ impl OffPolicyConfig {
             encoder: EncoderSpec::Flat,
             actor_hidden: vec![256, 256],
             critic_hidden: vec![256, 256],
+            critic_layer_norm: false,
             encoder_gradients: EncoderGradients { from_critic: true, actor_scale: 0.0 },
             next_action_features: NextActionFeatures::Target,
             learning_rate: 1e-3,
@@ -109,6 +131,9 @@ impl OffPolicyConfig {
             learning_starts: 100,
             initial_alpha: 1.0,
             target_entropy: None,
+            final_target_entropy: None,
+            max_grad_norm: None,
+            action_head: None,
             adam_epsilon: 1e-8,
             updates_per_transition: 1.0,
             replay_precision: FramePrecision::F32,
@@ -120,15 +145,16 @@ impl OffPolicyConfig {
         Self { critic: CriticKind::Quantile { critics: 5, quantiles: 25, drop_per_critic: 2 }, ..Self::sac() }
     }
 
-    /// CALF with the public code's SAC head and settings (`legnav-sim-code.md` §11): heads on
-    /// the 128-d embedding, critics 256-128 on [embedding, action], encoder trained by the
-    /// critics only, lr 3e-4 (α 1e-4), Adam ε 1e-5, batch 512, target entropy −1.
+    /// CALF with the public code's SAC settings: heads on the 128-d embedding, critics 256-128
+    /// (Dense → ReLU → LayerNorm) on [embedding, action], encoder trained by the critics only, lr 3e-4 (α 1e-4), Adam
+    /// ε 1e-5, gradients clipped at a global norm of 10, batch 512, target entropy −1.
     pub fn calf_sac(calf: CalfConfig) -> Self {
         Self {
             critic: CriticKind::Twin,
             encoder: EncoderSpec::Calf(calf),
             actor_hidden: Vec::new(),
             critic_hidden: vec![256, 128],
+            critic_layer_norm: true,
             encoder_gradients: EncoderGradients { from_critic: true, actor_scale: 0.0 },
             next_action_features: NextActionFeatures::Target,
             learning_rate: 3e-4,
@@ -140,6 +166,9 @@ impl OffPolicyConfig {
             learning_starts: 10_000,
             initial_alpha: 1.0,
             target_entropy: Some(-1.0),
+            final_target_entropy: None,
+            max_grad_norm: Some(10.0),
+            action_head: None,
             adam_epsilon: 1e-5,
             updates_per_transition: 50.0 / 2048.0,
             replay_precision: FramePrecision::F16,
@@ -147,12 +176,14 @@ impl OffPolicyConfig {
     }
 
     /// CALF with TQC as the public code runs it, except that the truncation is the TQC paper's
-    /// 2 atoms per critic (the code drops 3 of 125): actor → encoder gradient ×0.1, next action
-    /// from the online encoder, target entropy −2, buffer 300 k.
+    /// 2 atoms per critic (the code drops 3 of 125): the actor's encoder gradient at the public
+    /// code's 0.1 relative to its atom-summed critic loss (0.1 / 115 against our mean over the
+    /// 115 kept atoms), next action from the online encoder, target entropy −2, buffer 300 k.
     pub fn calf_tqc(calf: CalfConfig) -> Self {
         Self {
             critic: CriticKind::Quantile { critics: 5, quantiles: 25, drop_per_critic: 2 },
-            encoder_gradients: EncoderGradients { from_critic: true, actor_scale: 0.1 },
+            encoder_gradients: EncoderGradients { from_critic: true, actor_scale: 0.1 / 115.0 },
+            critic_layer_norm: false,
             next_action_features: NextActionFeatures::Online,
             target_entropy: Some(-2.0),
             buffer_size: 300_000,
@@ -164,13 +195,14 @@ impl OffPolicyConfig {
     /// TAGD with a SAC head, sized as the public code's TAGD (`legnav-sim-code.md` §11: actor
     /// and critics 128-64-64, γ 0.98, τ 0.005, lr 3e-4, batch 256, buffer 600 k). The public
     /// code trains it with DDPG and a separate encoder per network; here the one encoder is
-    /// trained by the critics and by the actor at full scale, with SAC's entropy tuning.
+    /// trained by the critics' and the actor's gradients summed, with SAC's entropy tuning.
     pub fn tagd_sac(tagd: crate::tagd::TagdConfig) -> Self {
         Self {
             critic: CriticKind::Twin,
             encoder: EncoderSpec::Tagd(tagd),
             actor_hidden: vec![128, 64, 64],
             critic_hidden: vec![128, 64, 64],
+            critic_layer_norm: false,
             encoder_gradients: EncoderGradients { from_critic: true, actor_scale: 1.0 },
             next_action_features: NextActionFeatures::Target,
             learning_rate: 3e-4,
@@ -182,6 +214,9 @@ impl OffPolicyConfig {
             learning_starts: 10_000,
             initial_alpha: 1.0,
             target_entropy: Some(-2.0),
+            final_target_entropy: None,
+            max_grad_norm: Some(10.0),
+            action_head: None,
             adam_epsilon: 1e-8,
             updates_per_transition: 50.0 / 2048.0,
             replay_precision: FramePrecision::F16,
@@ -224,6 +259,20 @@ impl OffPolicyConfig {
         if !(0.0..=1.0).contains(&self.tau) || !(0.0..=1.0).contains(&self.gamma) {
             return Err(format!("tau {} and gamma {} must lie in [0, 1]", self.tau, self.gamma));
         }
+        if let Some(n) = self.max_grad_norm
+            && !(n > 0.0 && n.is_finite())
+        {
+            return Err(format!("max_grad_norm {n} must be positive (leave it out for no clipping)"));
+        }
+        if !self.encoder_gradients.actor_scale.is_finite() || self.encoder_gradients.actor_scale < 0.0 {
+            return Err(format!(
+                "encoder_gradients.actor_scale {} must be ≥ 0",
+                self.encoder_gradients.actor_scale
+            ));
+        }
+        if self.final_target_entropy.is_some_and(|h| !h.is_finite()) {
+            return Err("final_target_entropy must be finite".into());
+        }
         Ok(())
     }
 }
@@ -246,7 +295,10 @@ pub struct OffPolicy {
     plain: Device,
     obs_len: usize,
     action_len: usize,
-    target_entropy: f32,
+    /// The target entropy at the highest and at the lowest exploration level.
+    target_entropy: [f32; 2],
+    /// The curriculum's exploration level in [0, 1] (1: the most exploration).
+    exploration: f32,
     pub(crate) nets: Networks,
     pub(crate) optimisers: Optimisers,
     /// Noise of the updates (the acting noise belongs to whoever acts).
@@ -268,24 +320,11 @@ pub(crate) struct Optimisers {
     pub actor: ModuleOptimizer,
     pub critic: ModuleOptimizer,
     pub encoder: ModuleOptimizer,
-    pub encoder_actor: ModuleOptimizer,
     pub alpha: ModuleOptimizer,
 }
 
 fn scalar(t: Tensor<1>) -> f32 {
     t.into_data().try_to_vec::<f32>().ok().and_then(|v| v.first().copied()).unwrap_or(f32::NAN)
-}
-
-/// y with its gradient multiplied by `scale` on the way back (0 detaches it).
-fn scale_gradient(y: Tensor<2>, scale: f32) -> Tensor<2> {
-    if scale == 0.0 {
-        y.detach()
-    } else if scale == 1.0 {
-        y
-    } else {
-        let frozen = y.clone().detach();
-        frozen.clone() + (y - frozen).mul_scalar(scale)
-    }
 }
 
 impl OffPolicy {
@@ -314,10 +353,25 @@ impl OffPolicy {
         };
         let features = cfg.encoder.feature_len(obs_len);
         let encoder = Encoder::new(&cfg.encoder, &device);
-        let actor = Actor::new(features, &cfg.actor_hidden, action_len, &device);
+        let actor = Actor::with_head(
+            features,
+            &cfg.actor_hidden,
+            action_len,
+            cfg.action_head.unwrap_or_default(),
+            &device,
+        );
         let critics = Critics {
             nets: (0..n_critics)
-                .map(|_| Critic::new(features, action_len, &cfg.critic_hidden, outputs, &device))
+                .map(|_| {
+                    Critic::with_layer_norm(
+                        features,
+                        action_len,
+                        &cfg.critic_hidden,
+                        outputs,
+                        cfg.critic_layer_norm,
+                        &device,
+                    )
+                })
                 .collect(),
         };
         // Parameters are drawn lazily on first use: touch every network now, in a fixed order,
@@ -334,13 +388,14 @@ impl OffPolicy {
             actor,
             critics,
         };
+        let start = cfg.target_entropy.unwrap_or(-(action_len as f32));
         Ok(Self {
-            target_entropy: cfg.target_entropy.unwrap_or(-(action_len as f32)),
+            target_entropy: [start, cfg.final_target_entropy.unwrap_or(start)],
+            exploration: 1.0,
             optimisers: Optimisers {
                 actor: adam.init(),
                 critic: adam.init(),
                 encoder: adam.init(),
-                encoder_actor: adam.init(),
                 alpha: adam.init(),
             },
             nets,
@@ -369,6 +424,30 @@ impl OffPolicy {
     }
     pub fn alpha(&self) -> f32 {
         scalar(self.nets.log_alpha.value.val().exp())
+    }
+
+    /// Sets the curriculum's exploration level (clamped to [0, 1]); the entropy target moves
+    /// with it when the config has a `final_target_entropy`.
+    pub fn set_exploration(&mut self, level: f32) {
+        if level.is_finite() {
+            self.exploration = level.clamp(0.0, 1.0);
+        }
+    }
+
+    pub fn exploration(&self) -> f32 {
+        self.exploration
+    }
+
+    /// H* at the current exploration level: the final target at level 0, the first at 1.
+    pub fn target_entropy(&self) -> f32 {
+        let [start, end] = self.target_entropy;
+        end + self.exploration * (start - end)
+    }
+
+    fn clip<M: Module>(&self, module: &M, grads: &mut GradientsParams) {
+        if let Some(max) = self.cfg.max_grad_norm {
+            clip_global_norm(module, grads, max);
+        }
     }
 
     /// The current policy, as an inference copy (cached until the next update).
@@ -428,12 +507,12 @@ impl OffPolicy {
             }
         };
 
-        // 2. Critics (and the encoder, when they train it).
+        // 2. Critics. Their loss's gradient into the encoder is kept for the encoder's step.
         let features = self.nets.encoder.forward(obs.clone());
         let features = if grads_cfg.from_critic { features } else { features.detach() };
         // Without actor → encoder gradient the actor reads this embedding (detached) instead of
-        // a second encoder pass: one CNN forward fewer per update, and the same as computing
-        // the actor's loss before the encoder's step, as a joint update would.
+        // a second encoder pass: one CNN forward fewer per update, and the same values, since
+        // the encoder only steps after the actor.
         let reuse = (has_encoder && grads_cfg.actor_scale == 0.0).then(|| features.clone().detach());
         let current = self.nets.critics.forward_all(features, actions); // [B, N, out]
         let critic_loss = match self.cfg.critic {
@@ -448,17 +527,20 @@ impl OffPolicy {
         };
         let critic_loss_value = scalar(critic_loss.clone());
         let mut grads = critic_loss.backward();
-        let critic_grads = GradientsParams::from_module(&mut grads, &self.nets.critics);
+        let mut critic_grads = GradientsParams::from_module(&mut grads, &self.nets.critics);
+        self.clip(&self.nets.critics, &mut critic_grads);
         self.nets.critics = self.optimisers.critic.step(lr, self.nets.critics.clone(), critic_grads);
-        if has_encoder && grads_cfg.from_critic {
-            let encoder_grads = GradientsParams::from_module(&mut grads, &self.nets.encoder);
-            self.nets.encoder = self.optimisers.encoder.step(lr, self.nets.encoder.clone(), encoder_grads);
-        }
+        let mut encoder_grads = if has_encoder && grads_cfg.from_critic {
+            GradientsParams::from_module(&mut grads, &self.nets.encoder)
+        } else {
+            GradientsParams::new()
+        };
 
-        // 3. Actor, against the updated critics (and the updated encoder when it gets a gradient).
+        // 3. Actor, against the updated critics, on the encoder as the update found it.
+        let actor_trains_encoder = has_encoder && grads_cfg.actor_scale != 0.0;
         let features = match reuse {
             Some(f) => f,
-            None if has_encoder => scale_gradient(self.nets.encoder.forward(obs), grads_cfg.actor_scale),
+            None if actor_trains_encoder => self.nets.encoder.forward(obs),
             None => obs,
         };
         let pi = self.nets.actor.sample(features.clone(), noise);
@@ -472,18 +554,24 @@ impl OffPolicy {
         let actor_loss = (pi.log_prob.mul_scalar(alpha) - q_pi).mean();
         let actor_loss_value = scalar(actor_loss.clone());
         let mut grads = actor_loss.backward();
-        let actor_grads = GradientsParams::from_module(&mut grads, &self.nets.actor);
+        let mut actor_grads = GradientsParams::from_module(&mut grads, &self.nets.actor);
+        self.clip(&self.nets.actor, &mut actor_grads);
         self.nets.actor = self.optimisers.actor.step(lr, self.nets.actor.clone(), actor_grads);
-        if has_encoder && grads_cfg.actor_scale != 0.0 {
-            let encoder_grads = GradientsParams::from_module(&mut grads, &self.nets.encoder);
-            self.nets.encoder =
-                self.optimisers.encoder_actor.step(lr, self.nets.encoder.clone(), encoder_grads);
+
+        // The encoder: one step on g_critic + s·g_actor.
+        if actor_trains_encoder {
+            let mut from_actor = GradientsParams::from_module(&mut grads, &self.nets.encoder);
+            add_scaled(&self.nets.encoder, &mut encoder_grads, &mut from_actor, grads_cfg.actor_scale);
+        }
+        if !encoder_grads.is_empty() {
+            self.clip(&self.nets.encoder, &mut encoder_grads);
+            self.nets.encoder = self.optimisers.encoder.step(lr, self.nets.encoder.clone(), encoder_grads);
         }
         self.acting = None;
 
         // 4. Entropy coefficient, on the batch's log π (no gradient into the actor).
         let log_alpha = self.nets.log_alpha.value.val().unsqueeze_dim::<2>(0);
-        let alpha_loss = (log_alpha * log_prob.add_scalar(self.target_entropy)).mean().neg();
+        let alpha_loss = (log_alpha * log_prob.add_scalar(self.target_entropy())).mean().neg();
         let alpha_loss_value = scalar(alpha_loss.clone());
         let grads = GradientsParams::from_grads(alpha_loss.backward(), &self.nets.log_alpha);
         let alpha_lr = self.cfg.alpha_learning_rate.unwrap_or(lr);
@@ -629,15 +717,59 @@ mod tests {
         assert!(moved(EncoderGradients { from_critic: false, actor_scale: 0.1 }));
     }
 
+    /// Largest |Δθ| of the encoder over the first update.
+    fn first_step_of_the_encoder(gradients: EncoderGradients) -> f32 {
+        let mut l = learner(gradients);
+        let before = encoder_values(&l);
+        l.update(&batch());
+        before.iter().zip(encoder_values(&l)).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max)
+    }
+
+    fn encoder_values(l: &OffPolicy) -> Vec<f32> {
+        encoder_weights(l).chunks(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+    }
+
+    /// The critic's and the actor's gradients reach the encoder as one Adam step on
+    /// g_critic + s·g_actor. A fresh Adam moves every weight by at most one step size on its
+    /// first update whatever the gradient, so the encoder moves no farther with both sources
+    /// than with the critic's alone; two optimisers (one per source) moved it up to twice as far.
     #[test]
-    fn scaled_gradient_is_scaled_and_the_value_unchanged() {
-        let dev = crate::cpu_device().autodiff();
-        let x = Tensor::<2>::from_data(TensorData::new(vec![2.0f32], [1, 1]), &dev).require_grad();
-        let y = scale_gradient(x.clone().powf_scalar(2.0), 0.25);
-        assert_eq!(y.clone().into_data().try_to_vec::<f32>().unwrap(), vec![4.0]);
-        let grads = y.sum().backward();
-        // d(x²)/dx = 4 at x = 2, scaled by 0.25.
-        assert_eq!(x.grad(&grads).unwrap().into_data().try_to_vec::<f32>().unwrap(), vec![1.0]);
+    fn the_encoder_takes_one_adam_step_on_the_summed_gradient() {
+        let critic_only = first_step_of_the_encoder(EncoderGradients { from_critic: true, actor_scale: 0.0 });
+        assert!(critic_only > 0.0);
+        for scale in [0.1, 1.0] {
+            let both = first_step_of_the_encoder(EncoderGradients { from_critic: true, actor_scale: scale });
+            assert!(both <= critic_only * 1.001, "scale {scale}: {both} against one step of {critic_only}");
+            assert!(both > 0.5 * critic_only);
+        }
+    }
+
+    /// H* moves linearly from `target_entropy` (level 1) to `final_target_entropy` (level 0),
+    /// and the α loss −log α·(log π + H*) uses the current one.
+    #[test]
+    fn the_exploration_level_sets_the_entropy_target() {
+        let make = |level: f32| {
+            let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(24, 3, 5) };
+            let cfg = OffPolicyConfig {
+                critic_hidden: vec![16],
+                initial_alpha: 0.5,
+                target_entropy: Some(-1.0),
+                final_target_entropy: Some(-3.0),
+                ..OffPolicyConfig::calf_sac(calf)
+            };
+            let mut l = OffPolicy::new(cfg, 77, 2, 4).unwrap();
+            l.set_exploration(level);
+            l
+        };
+        let targets: Vec<f32> = [1.0, 0.25, 0.0, 7.0].map(|e| make(e).target_entropy()).to_vec();
+        assert_eq!(targets, vec![-1.0, -2.5, -3.0, -1.0]);
+        // The α loss −log α·mean(log π + H*) = ln 2·(H* − entropy) at α = 0.5, whatever the
+        // initial weights (parallel tests share burn's generator).
+        for (level, target) in [(1.0, -1.0), (0.0, -3.0)] {
+            let losses = make(level).update(&batch());
+            let by_hand = 2f32.ln() * (target - losses.entropy);
+            assert!((losses.alpha_loss - by_hand).abs() < 1e-4, "{} vs {by_hand}", losses.alpha_loss);
+        }
     }
 
     #[test]
@@ -648,6 +780,13 @@ mod tests {
         };
         assert!(OffPolicy::new(bad, 3, 1, 0).err().unwrap().contains("leaves no target atom"));
         let calf = OffPolicyConfig::calf_sac(CalfConfig::paper(216, 3, 14));
-        assert!(OffPolicy::new(calf, 100, 2, 0).err().unwrap().contains("662"));
+        assert!(OffPolicy::new(calf.clone(), 100, 2, 0).err().unwrap().contains("662"));
+        let clip = OffPolicyConfig { max_grad_norm: Some(0.0), ..calf.clone() };
+        assert!(OffPolicy::new(clip, 662, 2, 0).err().unwrap().contains("max_grad_norm"));
+        let scale = OffPolicyConfig {
+            encoder_gradients: EncoderGradients { from_critic: true, actor_scale: -0.1 },
+            ..calf
+        };
+        assert!(OffPolicy::new(scale, 662, 2, 0).err().unwrap().contains("actor_scale"));
     }
 }
