@@ -56,19 +56,24 @@ impl Default for ServiceSection {
     }
 }
 
-/// The orchestrator's curriculum (`legnav-sim-code.md` §9).
+/// The orchestrator's curriculum (goal distance, scenario unlocking, ghost mode, exploration).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CurriculumSection {
     pub enabled: bool,
+    /// Episodes per curriculum update (500: see `legnav_orchestrator::curriculum`).
     pub window_episodes: usize,
     pub max_distance_step: f64,
-    pub ghost_follows_curriculum: bool,
+    /// Whether the ghost probability follows the curriculum's anchors (0 → 1). Unset, the
+    /// profile decides when the preset is loaded: `legnav-sim` does (the public code), `paper`
+    /// keeps `sim.ghost_probability` (ghost mode throughout, as the paper trains).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ghost_follows_curriculum: Option<bool>,
 }
 
 impl Default for CurriculumSection {
     fn default() -> Self {
-        Self { enabled: true, window_episodes: 200, max_distance_step: 0.2, ghost_follows_curriculum: false }
+        Self { enabled: true, window_episodes: 500, max_distance_step: 0.2, ghost_follows_curriculum: None }
     }
 }
 
@@ -120,8 +125,9 @@ pub struct RunSection {
     pub device: crate::device::ComputeDevice,
 }
 
-const BUILTIN: [(&str, &str); 6] = [
+const BUILTIN: [(&str, &str); 7] = [
     ("sac", include_str!("../presets/sac.toml")),
+    ("sac-2core", include_str!("../presets/sac-2core.toml")),
     ("tqc", include_str!("../presets/tqc.toml")),
     ("sac-quick", include_str!("../presets/sac-quick.toml")),
     ("tagd-sac-quick", include_str!("../presets/tagd-sac-quick.toml")),
@@ -240,10 +246,25 @@ impl TrainPreset {
                     .into(),
             ));
         }
-        let preset: Self =
+        let mut preset: Self =
             toml::from_str(text).map_err(|e| PresetError::Parse(what.into(), e.to_string()))?;
+        preset.resolve_profile_defaults();
         preset.validate().map_err(|e| PresetError::Invalid(what.into(), e))?;
         Ok(preset)
+    }
+
+    /// Fills what the simulator profile decides when the file leaves it out: the actor's
+    /// action head and whether ghost mode follows the curriculum. The resolved preset written
+    /// beside a run then states both.
+    pub fn resolve_profile_defaults(&mut self) {
+        let profile = self.sim.profile.as_str();
+        self.learner.action_head.get_or_insert(crate::nets::ActionHead::for_profile(profile));
+        self.curriculum.ghost_follows_curriculum.get_or_insert(profile == "legnav-sim");
+    }
+
+    /// Whether the ghost probability follows the curriculum (see [`CurriculumSection`]).
+    pub fn ghost_follows_curriculum(&self) -> bool {
+        self.curriculum.ghost_follows_curriculum.unwrap_or(self.sim.profile == "legnav-sim")
     }
 
     pub fn validate(&self) -> Result<(), String> {
@@ -300,15 +321,17 @@ mod tests {
             let again = TrainPreset::from_toml(&p.to_toml(), "round trip").unwrap();
             assert_eq!(p, again);
         }
-        // The full presets carry the public code's learner settings exactly.
+        // The full presets carry the public code's learner settings exactly, with the paper
+        // profile's action head filled in at load.
         let calf = crate::calf::CalfConfig::paper(216, 3, 14);
+        let paper_head = Some(crate::nets::ActionHead::TanhGaussian);
         assert_eq!(
             TrainPreset::builtin("sac").unwrap().learner,
-            crate::offpolicy::OffPolicyConfig::calf_sac(calf.clone())
+            OffPolicyConfig { action_head: paper_head, ..OffPolicyConfig::calf_sac(calf.clone()) }
         );
         assert_eq!(
             TrainPreset::builtin("tqc").unwrap().learner,
-            crate::offpolicy::OffPolicyConfig::calf_tqc(calf)
+            OffPolicyConfig { action_head: paper_head, ..OffPolicyConfig::calf_tqc(calf) }
         );
         let sac = TrainPreset::builtin("sac").unwrap();
         assert_eq!(sac.service.actors * sac.service.envs_per_actor, 2048, "the public code's 2048 envs");
@@ -317,6 +340,27 @@ mod tests {
             tqc.learner.critic,
             CriticKind::Quantile { critics: 5, quantiles: 25, drop_per_critic: 2 }
         );
+    }
+
+    /// What a preset leaves out, the profile decides, and the resolved preset says it: the
+    /// `legnav-sim` profile brings the public code's action head and its ghost curriculum,
+    /// `paper` the tanh-squashed head and ghost mode throughout. A preset that says otherwise wins.
+    #[test]
+    fn the_profile_fills_the_action_head_and_the_ghost_curriculum() {
+        let text = include_str!("../presets/sac-quick.toml");
+        let paper = TrainPreset::from_toml(text, "p").unwrap();
+        assert_eq!(paper.learner.action_head, Some(crate::nets::ActionHead::TanhGaussian));
+        assert_eq!(paper.curriculum.ghost_follows_curriculum, Some(false));
+        let code =
+            TrainPreset::from_toml(&text.replace("profile = \"paper\"", "profile = \"legnav-sim\""), "p")
+                .unwrap();
+        assert_eq!(code.learner.action_head, Some(crate::nets::ActionHead::TanhMeanClipped));
+        assert!(code.ghost_follows_curriculum());
+        assert!(code.to_toml().contains("ghost_follows_curriculum = true"));
+        assert!(code.to_toml().contains("action_head = \"tanh-mean-clipped\""));
+        let forced = format!("{text}\n[curriculum]\nghost_follows_curriculum = false\n")
+            .replace("profile = \"paper\"", "profile = \"legnav-sim\"");
+        assert!(!TrainPreset::from_toml(&forced, "p").unwrap().ghost_follows_curriculum());
     }
 
     #[test]
@@ -330,13 +374,17 @@ mod tests {
         }
         assert!(PpoPreset::builtin("sac-quick").is_none());
         let quick = PpoPreset::builtin("ppo-quick").unwrap().unwrap();
-        // The paper's CALF-PPO heads with the public code's update settings.
+        // The paper's CALF-PPO heads with the public code's update settings. The single-process
+        // trainer runs no curriculum, so the entropy bonus is the public code's final 0.005.
         let calf = crate::calf::CalfConfig::paper(216, 3, 14);
         let public = crate::ppo::PpoConfig::calf(calf);
+        assert_eq!((quick.ppo.entropy_coef, quick.ppo.final_entropy_coef), (0.005, None));
         assert_eq!(
             crate::ppo::PpoConfig {
                 rollout_steps: public.rollout_steps,
                 minibatch_size: public.minibatch_size,
+                entropy_coef: public.entropy_coef,
+                final_entropy_coef: public.final_entropy_coef,
                 ..quick.ppo.clone()
             },
             public
