@@ -63,6 +63,10 @@ pub struct Shared {
     pub batch_size: usize,
     /// The iceoryx2 service prefix when the learner serves shared memory.
     pub shm_prefix: Option<String>,
+    /// The curriculum's exploration level, when the orchestrator shares this process: the
+    /// learner thread hands it to the learner after each update (it moves SAC/TQC's entropy
+    /// target). A separate orchestrator does not reach it; the level then stays at 1.
+    pub exploration: Option<f32>,
 }
 
 impl Shared {
@@ -280,6 +284,9 @@ impl LearnerCore {
         let mut s = locked(&self.shared);
         s.limiter = self.state.limiter.clone();
         s.last_losses = losses;
+        if let Some(level) = s.exploration {
+            self.learner.set_exploration(level);
+        }
     }
 
     /// The learner thread's loop: runs until a shutdown command (or every sender is gone).

@@ -1,7 +1,18 @@
-//! The curriculum of `DECISIONS.md` / `legnav-sim-code.md` §9: rolling success
-//! r ← 0.9·r + 0.1·s over successive windows of episodes, monotone on the highest r seen, and
-//! piecewise-linear anchors for the goal distance (which rises at most 0.2 m per update), the
-//! ghost probability and the highest unlocked scenario (truncated to an integer).
+//! The public code's curriculum: rolling success r ← 0.9·r + 0.1·s over successive windows of
+//! episodes, monotone on the highest r seen, and piecewise-linear anchors for the goal distance
+//! (which rises at most 0.2 m per update), the ghost probability, the exploration level and the
+//! highest unlocked scenario (truncated to an integer).
+//!
+//! The exploration level is the public code's PPO entropy-coefficient anchors (0.02 → 0.005)
+//! mapped onto [0, 1]: 1 at the start, 0 at full success. Learners turn it into their own knob
+//! (PPO's entropy bonus, SAC/TQC's entropy target).
+//!
+//! The window: the public code updates once per learner batch (~100 k transitions, hundreds
+//! to a thousand episodes). The highest of a noisy rolling estimate ratchets above the true
+//! success; simulated over 100 k episodes at a constant success p ∈ {0.2, 0.5, 0.8} it sat
+//! +1.7 to +2.3 points above p with windows of 200, +0.9 to +1.1 with 500 and +0.4 to +0.6
+//! with 1 000, while the estimate's lag behind a rising success is ~9 windows. 500 episodes
+//! halves the ratchet of 200 and keeps the lag near the public code's (~5 k episodes).
 
 use serde::{Deserialize, Serialize};
 
@@ -10,6 +21,18 @@ const SUCCESS_ANCHORS: [f64; 9] = [0.0, 20.0, 35.0, 50.0, 60.0, 70.0, 82.0, 90.0
 const GOAL_DISTANCE: [f64; 9] = [1.5, 1.5, 2.5, 4.0, 6.0, 7.5, 9.0, 9.0, 9.0];
 const GHOST: [f64; 9] = [0.0, 0.0, 0.0, 0.0, 0.05, 0.15, 0.4, 0.7, 1.0];
 const MAX_SCENARIO: [f64; 9] = [0.0, 1.0, 2.0, 3.0, 5.0, 6.0, 6.0, 6.0, 6.0];
+/// The public code's PPO entropy coefficients at the anchors; the exploration level is their
+/// position between the last (0.005) and the first (0.02).
+const ENTROPY_COEF: [f64; 9] = [0.02, 0.02, 0.018, 0.015, 0.012, 0.01, 0.008, 0.006, 0.005];
+
+/// The exploration level in [0, 1] at rolling success `pct` (in %).
+pub fn exploration_level(pct: f64) -> f64 {
+    let (first, last) = (ENTROPY_COEF[0], ENTROPY_COEF[ENTROPY_COEF.len() - 1]);
+    (interp(pct, &SUCCESS_ANCHORS, &ENTROPY_COEF) - last) / (first - last)
+}
+
+/// Episodes per curriculum update by default (the module's doc says why).
+pub const DEFAULT_WINDOW_EPISODES: usize = 500;
 
 /// The training scenarios in unlock order.
 pub const TRAINING_SCENARIOS: [&str; 7] = [
@@ -57,7 +80,7 @@ impl Default for CurriculumConfig {
     fn default() -> Self {
         Self {
             enabled: true,
-            window_episodes: 200,
+            window_episodes: DEFAULT_WINDOW_EPISODES,
             max_distance_step: 0.2,
             ghost_follows_curriculum: false,
             fixed_ghost_probability: 1.0,
@@ -76,9 +99,16 @@ pub struct Curriculum {
     pub goal_distance: f64,
     pub max_scenario: usize,
     pub ghost_probability: f64,
+    /// 1 at the start, 0 at full success (monotone with the highest success).
+    #[serde(default = "full_exploration")]
+    pub exploration: f64,
     window_goals: usize,
     window_episodes: usize,
     pub updates: u64,
+}
+
+fn full_exploration() -> f64 {
+    1.0
 }
 
 impl Curriculum {
@@ -99,6 +129,7 @@ impl Curriculum {
             goal_distance,
             max_scenario: 0,
             ghost_probability: ghost,
+            exploration: 1.0,
             window_goals: 0,
             window_episodes: 0,
             updates: 0,
@@ -148,12 +179,15 @@ impl Curriculum {
         } else {
             self.ghost_probability
         };
+        let exploration = exploration_level(pct).min(self.exploration);
         let changed = distance != self.goal_distance
             || scenario != self.max_scenario
-            || ghost != self.ghost_probability;
+            || ghost != self.ghost_probability
+            || exploration != self.exploration;
         self.goal_distance = distance;
         self.max_scenario = scenario;
         self.ghost_probability = ghost;
+        self.exploration = exploration;
         if changed {
             self.version += 1;
         }
@@ -169,7 +203,7 @@ impl Curriculum {
             unlocked_scenarios: self.unlocked(),
             max_goal_distance: self.goal_distance as f32,
             ghost_probability: self.ghost_probability as f32,
-            exploration_scale: 1.0,
+            exploration_scale: self.exploration as f32,
         }
     }
 }
@@ -213,6 +247,53 @@ mod tests {
         assert_eq!(c.max_scenario, 1);
         assert!(c.goal_distance >= 1.7);
         assert!(c.version >= v);
+    }
+
+    /// The exploration level is the public code's entropy coefficient between 0.005 and 0.02:
+    /// 1 up to 20 % success, (0.015 − 0.005)/0.015 = 2/3 at 50 %, 0 at 100 %; it never rises
+    /// again when the success falls.
+    #[test]
+    fn exploration_level_by_hand_and_monotone() {
+        assert_eq!(exploration_level(0.0), 1.0);
+        assert_eq!(exploration_level(20.0), 1.0);
+        assert!((exploration_level(50.0) - 2.0 / 3.0).abs() < 1e-12);
+        assert!((exploration_level(55.0) - (0.0135 - 0.005) / 0.015).abs() < 1e-12);
+        assert_eq!(exploration_level(100.0), 0.0);
+        let mut c = Curriculum::new(CurriculumConfig::default());
+        assert_eq!(c.to_proto().exploration_scale, 1.0);
+        for _ in 0..30 {
+            c.update(0.8);
+        }
+        let low = c.exploration;
+        assert!(low < 0.5, "{low}");
+        assert_eq!(c.to_proto().exploration_scale, low as f32);
+        for _ in 0..30 {
+            c.update(0.0);
+        }
+        assert_eq!(c.exploration, low);
+    }
+
+    /// Why the default window is 500 episodes: at a constant true success of 50 % over 100 k
+    /// episodes, the highest rolling estimate ends ~1 point above it with 500 (it was ~2 with
+    /// 200). Averaged over 20 seeded runs to keep the check stable.
+    #[test]
+    fn the_default_window_keeps_the_ratchet_near_a_point() {
+        use rand::{RngExt, SeedableRng};
+        let overshoot = |window: usize| {
+            let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(5);
+            let mut total = 0.0;
+            for _ in 0..20 {
+                let mut c =
+                    Curriculum::new(CurriculumConfig { window_episodes: window, ..Default::default() });
+                for _ in 0..100_000 {
+                    c.record(rng.random::<f64>() < 0.5);
+                }
+                total += c.highest - 0.5;
+            }
+            100.0 * total / 20.0
+        };
+        let (w200, w500) = (overshoot(200), overshoot(DEFAULT_WINDOW_EPISODES));
+        assert!(w500 < 1.6 && w500 < 0.7 * w200, "ratchet: {w500:.2} points with 500, {w200:.2} with 200");
     }
 
     #[test]

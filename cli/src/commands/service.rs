@@ -75,7 +75,7 @@ fn curriculum_config(p: &TrainPreset) -> CurriculumConfig {
         enabled: p.curriculum.enabled,
         window_episodes: p.curriculum.window_episodes,
         max_distance_step: p.curriculum.max_distance_step,
-        ghost_follows_curriculum: p.curriculum.ghost_follows_curriculum,
+        ghost_follows_curriculum: p.ghost_follows_curriculum(),
         fixed_ghost_probability: f64::from(p.sim.ghost_probability),
         fixed_goal_distance: f64::from(p.sim.max_goal_distance),
         fixed_scenarios: p.sim.scenarios.clone(),
@@ -225,6 +225,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     };
     let s = shared.clone();
     let stats: StatsSource = Arc::new(move || lock(&s).stats());
+    let shared_for_ticks = shared.clone();
     let run_dir = opts.run_dir.clone();
     let budget = preset.service.total_env_steps;
     let supervisor = opts.supervisor_pid;
@@ -249,6 +250,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                 budget,
                 supervisor,
                 state_file: None,
+                learner: Some(shared_for_ticks),
             };
             async move {
                 let reason = tokio::select! {
@@ -413,6 +415,9 @@ struct Ticks {
     supervisor: Option<u32>,
     /// Where a separate orchestrator saves its state every 5 s.
     state_file: Option<PathBuf>,
+    /// The learner's counters when the learner and the orchestrator share this process: the
+    /// curriculum's exploration level goes there once a second.
+    learner: Option<Arc<Mutex<Shared>>>,
 }
 
 /// Runs until a signal, the budget or the supervisor's departure; says which.
@@ -452,6 +457,9 @@ async fn run_ticks(t: Ticks) -> &'static str {
             o.status(&l)
         };
         record_history(&t.dashboard, &status, &l, &losses, started);
+        if let (Some(shared), Some(c)) = (&t.learner, &status.curriculum) {
+            lock(shared).exploration = Some(c.exploration_scale);
+        }
         if !ticks.is_multiple_of(5) {
             continue;
         }
@@ -489,6 +497,7 @@ async fn run_ticks(t: Ticks) -> &'static str {
             ("curriculum/level", f64::from(c.level)),
             ("curriculum/rolling_success", c.rolling_success),
             ("curriculum/goal_distance_max_m", f64::from(c.max_goal_distance)),
+            ("curriculum/exploration", f64::from(c.exploration_scale)),
             ("loss/critic", f64::from(losses.critic)),
             ("loss/actor", f64::from(losses.actor)),
             ("loss/alpha", f64::from(losses.alpha_loss)),
@@ -596,6 +605,7 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
             budget: preset.service.total_env_steps,
             supervisor: None,
             state_file: Some(state_file.clone()),
+            learner: None,
         };
         let (learner_addr, token, o) = (opts.learner.clone(), opts.token.clone(), orchestrator.clone());
         let shutdown = async move {
