@@ -14,6 +14,19 @@ use std::str::FromStr;
 pub use burn::prelude::Device;
 use serde::{Deserialize, Serialize};
 
+/// Whether `device` computes on the CPU (flex, LibTorch's CPU device), where the learner
+/// takes its fused CPU kernels instead of the tensor forms GPUs want.
+pub fn is_cpu(device: &Device) -> bool {
+    if *device == Device::flex() {
+        return true;
+    }
+    #[cfg(feature = "tch")]
+    if *device == libtorch::cpu() {
+        return true;
+    }
+    false
+}
+
 /// A compute device by name: `flex`, `libtorch`, `cuda[:N]` (LibTorch's CUDA) or
 /// `cubecl-cuda[:N]`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]

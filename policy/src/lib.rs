@@ -8,6 +8,7 @@
 //! - [`acting`]: the inference copy of a policy, batched, with CALF's per-frame token cache.
 //! - [`replay`]: a uniform replay buffer that stores each LiDAR frame once.
 //! - [`offpolicy`]: SAC with automatic entropy tuning and TQC, as pure update functions.
+//! - [`quantile`]: TQC's quantile Huber loss, as tensors and as a fused CPU pass.
 //! - [`device`]: which burn backend a learner runs on (`flex`, or LibTorch / CUDA behind features).
 //! - [`checkpoint`]: policy files (safetensors + header) and exact-resume trainer checkpoints.
 //! - [`grads`]: global-norm gradient clipping and sums of gradient sets.
@@ -25,6 +26,7 @@ pub mod nets;
 pub mod offpolicy;
 pub mod ppo;
 pub mod preset;
+pub mod quantile;
 pub mod replay;
 pub mod tagd;
 #[cfg(feature = "tch")]
@@ -32,7 +34,7 @@ mod torch_calf;
 pub mod train;
 
 /// The default device, and the one every acting copy and policy file uses: burn's pure-Rust
-/// `flex` backend (chosen by measurement, see `burn-notes.md`: fastest pure-Rust backend, and
+/// `flex` backend (chosen by measurement, README "Backends": fastest pure-Rust backend, and
 /// the fastest of all at batch 1). Learners may run elsewhere: see [`device`].
 pub fn cpu_device() -> burn::prelude::Device {
     burn::prelude::Device::flex()

@@ -19,6 +19,7 @@ use crate::calf::CalfConfig;
 use crate::encoder::{Encoder, EncoderSpec};
 use crate::grads::{add_scaled, clip_global_norm};
 use crate::nets::{ActionHead, Actor, Critic, Critics, LogAlpha};
+use crate::quantile::{fused_quantile_huber, quantile_huber_loss};
 use crate::replay::{Batch, FramePrecision, ObsLayout, ReplayBuffer};
 
 /// Which critics the learner trains.
@@ -192,7 +193,7 @@ impl OffPolicyConfig {
         }
     }
 
-    /// TAGD with a SAC head, sized as the public code's TAGD (`legnav-sim-code.md` §11: actor
+    /// TAGD with a SAC head, sized as the public code's TAGD (actor
     /// and critics 128-64-64, γ 0.98, τ 0.005, lr 3e-4, batch 256, buffer 600 k). The public
     /// code trains it with DDPG and a separate encoder per network; here the one encoder is
     /// trained by the critics' and the actor's gradients summed, with SAC's entropy tuning.
@@ -515,17 +516,26 @@ impl OffPolicy {
         // the encoder only steps after the actor.
         let reuse = (has_encoder && grads_cfg.actor_scale == 0.0).then(|| features.clone().detach());
         let current = self.nets.critics.forward_all(features, actions); // [B, N, out]
-        let critic_loss = match self.cfg.critic {
+        // (what backward runs on, the loss's value)
+        let (critic_loss, critic_loss_value) = match self.cfg.critic {
             CriticKind::Twin => {
                 let n = self.nets.critics.nets.len() as f32;
-                (current - target.unsqueeze_dim::<3>(1)).powf_scalar(2.0).mean().mul_scalar(0.5 * n)
+                let loss =
+                    (current - target.unsqueeze_dim::<3>(1)).powf_scalar(2.0).mean().mul_scalar(0.5 * n);
+                let value = scalar(loss.clone());
+                (loss, value)
+            }
+            // On the CPU the closed-form gradient in one pass; elsewhere the tensor form.
+            CriticKind::Quantile { quantiles, .. } if crate::device::is_cpu(&self.plain) => {
+                fused_quantile_huber(current, target, quantiles, &self.device)
             }
             CriticKind::Quantile { quantiles, .. } => {
                 let keep = target.dims()[1];
-                quantile_huber_loss(current, target, b, quantiles, keep, &self.device)
+                let loss = quantile_huber_loss(current, target, b, quantiles, keep, &self.device);
+                let value = scalar(loss.clone());
+                (loss, value)
             }
         };
-        let critic_loss_value = scalar(critic_loss.clone());
         let mut grads = critic_loss.backward();
         let mut critic_grads = GradientsParams::from_module(&mut grads, &self.nets.critics);
         self.clip(&self.nets.critics, &mut critic_grads);
@@ -601,27 +611,6 @@ impl OffPolicy {
     pub fn critic_count(&self) -> usize {
         self.nets.critics.nets.len()
     }
-}
-
-/// Quantile Huber loss (κ = 1) of `current` [B, N, M] against `target` [B, K]: the mean over
-/// B × N × M × K of |τ_m − 1{δ < 0}| · H(δ), δ = target − current, τ_m = (m + ½)/M.
-pub fn quantile_huber_loss(
-    current: Tensor<3>,
-    target: Tensor<2>,
-    b: usize,
-    quantiles: usize,
-    keep: usize,
-    device: &Device,
-) -> Tensor<1> {
-    let delta = target.reshape([b, 1, 1, keep]) - current.unsqueeze_dim::<4>(3); // [B, N, M, K]
-    let abs = delta.clone().abs();
-    let clipped = abs.clone().clamp_max(1.0);
-    let huber = clipped.clone().powf_scalar(2.0).mul_scalar(0.5) + (abs - clipped);
-    let taus: Vec<f32> = (0..quantiles).map(|m| (m as f32 + 0.5) / quantiles as f32).collect();
-    let tau = Tensor::<4>::from_data(TensorData::new(taus, [1, 1, quantiles, 1]), device);
-    let below = delta.detach().lower_elem(0.0).float();
-    let weight = (tau - below).abs();
-    (weight * huber).mean()
 }
 
 struct Collect(Vec<Tensor<1>>);
@@ -742,6 +731,38 @@ mod tests {
             assert!(both <= critic_only * 1.001, "scale {scale}: {both} against one step of {critic_only}");
             assert!(both > 0.5 * critic_only);
         }
+    }
+
+    /// `max_grad_norm` reaches every optimiser: clipped to a global norm of 10⁻⁹, each
+    /// gradient falls far below Adam's ε (10⁻⁵), so the first step moves the actor's and the
+    /// encoder's weights by ~10⁻⁴ of the step size instead of about one step size.
+    #[test]
+    fn gradients_are_clipped_to_the_global_norm() {
+        let largest_first_step = |clip: Option<f32>| {
+            let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(24, 3, 5) };
+            let cfg = OffPolicyConfig {
+                critic_hidden: vec![16],
+                max_grad_norm: clip,
+                ..OffPolicyConfig::calf_sac(calf)
+            };
+            let mut l = OffPolicy::new(cfg, 77, 2, 4).unwrap();
+            let (encoder, actor) = (encoder_values(&l), actor_values(&l));
+            l.update(&batch());
+            let moved =
+                |a: &[f32], b: Vec<f32>| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+            (moved(&encoder, encoder_values(&l)), moved(&actor, actor_values(&l)))
+        };
+        let lr = OffPolicyConfig::calf_sac(CalfConfig::paper(24, 3, 5)).learning_rate as f32;
+        let (free_encoder, free_actor) = largest_first_step(None);
+        assert!(free_encoder > 0.5 * lr && free_actor > 0.5 * lr, "{free_encoder} {free_actor}");
+        let (encoder, actor) = largest_first_step(Some(1e-9));
+        assert!(encoder < 1e-3 * lr && actor < 1e-3 * lr, "{encoder} {actor} against a step of {lr}");
+    }
+
+    fn actor_values(l: &OffPolicy) -> Vec<f32> {
+        let mut t = Vec::new();
+        l.nets.actor.visit(&mut Collect(&mut t));
+        t.chunks(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
     }
 
     /// H* moves linearly from `target_entropy` (level 1) to `final_target_entropy` (level 0),

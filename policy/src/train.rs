@@ -272,29 +272,10 @@ pub fn evaluate_policy(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::offpolicy::{CriticKind, OffPolicyConfig, quantile_huber_loss};
-    use burn::prelude::*;
+    use crate::offpolicy::{CriticKind, OffPolicyConfig};
     use legnav_sim::pendulum::PendulumBatch;
 
     /// The quantile Huber loss by hand: one critic, two atoms at τ = 0.25 and 0.75, one target.
-    #[test]
-    fn quantile_huber_by_hand() {
-        let dev = crate::cpu_device();
-        let current = Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 3.0], [1, 1, 2]), &dev);
-        let target = Tensor::<2>::from_data(TensorData::new(vec![1.5f32], [1, 1]), &dev);
-        // δ = 1.5 − 0 = 1.5 → H = 1.0, weight |0.25 − 0| = 0.25 → 0.25;
-        // δ = 1.5 − 3 = −1.5 → H = 1.0, weight |0.75 − 1| = 0.25 → 0.25. Mean = 0.25.
-        let loss = quantile_huber_loss(current, target, 1, 2, 1, &dev);
-        let v = loss.into_data().try_to_vec::<f32>().unwrap()[0];
-        assert!((v - 0.25).abs() < 1e-6, "{v}");
-        let current = Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 0.0], [1, 1, 2]), &dev);
-        let target = Tensor::<2>::from_data(TensorData::new(vec![0.5f32], [1, 1]), &dev);
-        // δ = 0.5 inside the quadratic zone: H = 0.125; weights 0.25 and 0.75: mean 0.0625.
-        let v =
-            quantile_huber_loss(current, target, 1, 2, 1, &dev).into_data().try_to_vec::<f32>().unwrap()[0];
-        assert!((v - 0.0625).abs() < 1e-6, "{v}");
-    }
-
     /// A learner too short to be good still has to beat an untrained one by a wide margin: a
     /// broken update (wrong sign, no bootstrap, frozen actor) stays near −1200.
     fn learns(kind: CriticKind, steps: usize) -> f32 {
