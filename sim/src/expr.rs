@@ -107,7 +107,15 @@ pub fn is_identifier(s: &str) -> bool {
 impl Expr {
     /// Parses `text`; every name must already be in `names` (or be `pi`).
     pub fn parse(text: &str, names: &Names) -> Result<Expr, String> {
-        let mut p = Parser { s: text.as_bytes(), pos: 0, names };
+        // Parsing, evaluating and dropping recurse over the tree: its size and nesting are
+        // bounded so that no file can exhaust the stack.
+        if text.len() > MAX_EXPR_LEN {
+            return Err(format!(
+                "an expression of {} bytes is longer than the limit of {MAX_EXPR_LEN}",
+                text.len()
+            ));
+        }
+        let mut p = Parser { s: text.as_bytes(), pos: 0, names, depth: 0 };
         let e = p.expr()?;
         p.skip_ws();
         if p.pos != p.s.len() {
@@ -175,13 +183,34 @@ impl Expr {
     }
 }
 
+/// The longest expression text a scenario file may hold, in bytes.
+pub const MAX_EXPR_LEN: usize = 4096;
+/// The deepest nesting of parentheses, calls and unary minus.
+pub const MAX_NESTING: usize = 64;
+
 struct Parser<'a> {
     s: &'a [u8],
     pos: usize,
     names: &'a Names,
+    /// Parentheses, calls and unary minus open around the current position.
+    depth: usize,
 }
 
 impl Parser<'_> {
+    /// Runs `f` one nesting level deeper, refusing past [`MAX_NESTING`].
+    fn nested<T>(&mut self, f: impl FnOnce(&mut Self) -> Result<T, String>) -> Result<T, String> {
+        if self.depth >= MAX_NESTING {
+            return Err(format!(
+                "the expression is nested deeper than {MAX_NESTING} levels (column {})",
+                self.pos + 1
+            ));
+        }
+        self.depth += 1;
+        let out = f(self);
+        self.depth -= 1;
+        out
+    }
+
     fn skip_ws(&mut self) {
         while self.pos < self.s.len() && self.s[self.pos].is_ascii_whitespace() {
             self.pos += 1;
@@ -215,7 +244,7 @@ impl Parser<'_> {
     fn unary(&mut self) -> Result<Expr, String> {
         if self.peek() == Some(b'-') {
             self.pos += 1;
-            return Ok(Expr::Neg(Box::new(self.unary()?)));
+            return self.nested(|p| Ok(Expr::Neg(Box::new(p.unary()?))));
         }
         self.primary()
     }
@@ -223,7 +252,7 @@ impl Parser<'_> {
         match self.peek() {
             Some(b'(') => {
                 self.pos += 1;
-                let e = self.expr()?;
+                let e = self.nested(Self::expr)?;
                 if self.peek() != Some(b')') {
                     return Err(format!("missing ')' in {:?}", self.text()));
                 }
@@ -258,7 +287,7 @@ impl Parser<'_> {
                     let mut args = Vec::new();
                     if self.peek() != Some(b')') {
                         loop {
-                            args.push(self.expr()?);
+                            args.push(self.nested(Self::expr)?);
                             match self.peek() {
                                 Some(b',') => self.pos += 1,
                                 Some(b')') => break,
@@ -344,5 +373,23 @@ mod tests {
         assert!(Expr::parse("(1 + 2", &names).unwrap_err().contains("missing ')'"));
         assert!(Expr::parse("1 + ", &names).unwrap_err().contains("unexpected end"));
         assert!(Expr::parse("1 2", &names).unwrap_err().contains("column 3"));
+    }
+
+    /// Hostile depth is refused with an error instead of overflowing the stack (a scenario
+    /// file with 100 000 nested parentheses aborted the process with exit 134).
+    #[test]
+    fn nesting_and_length_are_bounded() {
+        let names = Names::default();
+        let deep = |open: &str, close: &str, n: usize| format!("{}1{}", open.repeat(n), close.repeat(n));
+        assert_eq!(eval(&deep("(", ")", MAX_NESTING), &names, &[0.0; MAX_REGISTERS]), 1.0);
+        for text in [deep("(", ")", MAX_NESTING + 1), deep("-", "", 1000), deep("max(", ", 2)", 500)] {
+            let e = Expr::parse(&text, &names).unwrap_err();
+            assert!(e.contains("nested deeper than 64 levels"), "{e}");
+        }
+        let e = Expr::parse(&deep("(", ")", 100_000), &names).unwrap_err();
+        assert!(e.contains("longer than the limit of 4096"), "{e}");
+        // A long flat chain within the limit parses and evaluates.
+        let chain = vec!["1"; 2000].join("+");
+        assert_eq!(eval(&chain, &names, &[0.0; MAX_REGISTERS]), 2000.0);
     }
 }

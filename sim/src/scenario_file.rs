@@ -910,6 +910,14 @@ mod tests {
             t.replace("heading = \"atan2(4 - ry, 10 - rx)\"", "heading = \"atan2(4 - ry, 10 - qx)\"")
         });
         assert!(e.contains("robot.heading") && e.contains("unknown name \"qx\""), "{e}");
+        // Hostile nesting is a named error at load, not a stack overflow.
+        for (depth, needle) in [(100_000, "longer than the limit"), (70, "nested deeper than 64")] {
+            let heading = format!("{}1{}", "(".repeat(depth), ")".repeat(depth));
+            let e = rejected(|t| {
+                t.replace("heading = \"atan2(4 - ry, 10 - rx)\"", &format!("heading = \"{heading}\""))
+            });
+            assert!(e.contains("robot.heading") && e.contains(needle), "{}", &e[..e.len().min(300)]);
+        }
         let e = rejected(|t| t.replacen("behaviour = \"patrol\"", "behaviour = \"stream\"", 1));
         assert!(e.contains("respawn"), "{e}");
         let e = rejected(|t| {
