@@ -90,7 +90,53 @@ pub struct PolicyHeader {
     pub weights_version: u64,
 }
 
+/// The most parameters a policy file may describe (the paper's CALF has about 236 k; the
+/// largest heads here a few million): a header asking for more is refused before anything is
+/// allocated.
+pub const MAX_POLICY_PARAMETERS: u128 = 1 << 25;
+/// Bounds on the header's plain sizes, checked before the parameter estimate.
+const MAX_OBSERVATION_LEN: usize = 1 << 16;
+const MAX_ACTIONS: usize = 16;
+const MAX_LAYERS: usize = 16;
+
 impl PolicyHeader {
+    /// Refuses headers whose sizes no simulator produces or whose network would not fit in
+    /// memory, before a tensor is made.
+    fn check_sizes(&self, what: &str) -> Result<(), CheckpointError> {
+        let refuse = |why: String| Err(CheckpointError::Header(what.into(), why));
+        if self.observation_len == 0 || self.observation_len > MAX_OBSERVATION_LEN {
+            return refuse(format!(
+                "observation_len {} is not in 1..={MAX_OBSERVATION_LEN}",
+                self.observation_len
+            ));
+        }
+        if self.action_len == 0 || self.action_len > MAX_ACTIONS {
+            return refuse(format!("action_len {} is not in 1..={MAX_ACTIONS}", self.action_len));
+        }
+        let layers = match &self.model {
+            EncoderSpec::Flat => 0,
+            EncoderSpec::Calf(c) => c.filters.len().max(c.kernels.len()).max(c.mlp.len()),
+            EncoderSpec::Tagd(c) => c.embedding.len().max(c.score.len()).max(c.feature.len()),
+        };
+        if layers.max(self.actor_hidden.len()) > MAX_LAYERS {
+            return refuse(format!("more than {MAX_LAYERS} layers in one network"));
+        }
+        let features = self.model.feature_len(self.observation_len) as u128;
+        let actor = crate::encoder::dense_parameters(
+            std::iter::once(features)
+                .chain(self.actor_hidden.iter().map(|&w| w as u128))
+                .chain([2 * self.action_len as u128]),
+        );
+        let total = self.model.parameter_bound(self.observation_len).saturating_add(actor);
+        if total > MAX_POLICY_PARAMETERS {
+            return refuse(format!(
+                "the header describes a network of about {total} parameters, more than the limit of \
+                 {MAX_POLICY_PARAMETERS}"
+            ));
+        }
+        Ok(())
+    }
+
     fn check(&self, what: &str) -> Result<(), CheckpointError> {
         if self.format != FORMAT {
             return Err(CheckpointError::Header(
@@ -101,6 +147,7 @@ impl PolicyHeader {
         if self.version != FORMAT_VERSION {
             return Err(CheckpointError::Version { what: what.into(), found: self.version });
         }
+        self.check_sizes(what)?;
         self.model.validate(self.observation_len).map_err(|e| CheckpointError::Header(what.into(), e))?;
         if !SQUASHINGS.contains(&self.action_squashing.as_str()) {
             return Err(CheckpointError::Header(
@@ -705,6 +752,41 @@ mod tests {
             serialise(&tensors, HashMap::from([(HEADER_KEY.into(), serde_json::to_string(&h).unwrap())]));
         assert!(err(&nan.unwrap()).contains("non-finite"));
         let _ = learner.policy();
+    }
+
+    /// A header asking for a 3·10⁹-wide layer (or any network beyond the limit) is refused
+    /// before anything is allocated; it once made `legnav eval` take all 24 GiB.
+    #[test]
+    fn oversized_headers_are_refused_before_allocating() {
+        let learner = small_calf_learner(5);
+        let mut tensors = Vec::new();
+        collect(&learner.nets.encoder, "encoder", &mut tensors);
+        let with = |edit: &dyn Fn(&mut PolicyHeader)| {
+            let mut h = learner.policy_header(0, None);
+            edit(&mut h);
+            let bytes =
+                serialise(&tensors, HashMap::from([(HEADER_KEY.into(), serde_json::to_string(&h).unwrap())]))
+                    .unwrap();
+            load_policy(&bytes, "big.safetensors").err().map(|e| e.to_string()).unwrap_or_default()
+        };
+        let set_mlp = |h: &mut PolicyHeader| {
+            if let EncoderSpec::Calf(c) = &mut h.model {
+                c.mlp = vec![3_000_000_000, 128];
+            }
+        };
+        let e = with(&set_mlp);
+        assert!(e.contains("big.safetensors") && e.contains("more than the limit"), "{e}");
+        let e = with(&|h| h.actor_hidden = vec![1 << 40]);
+        assert!(e.contains("more than the limit"), "{e}");
+        let e = with(&|h| h.actor_hidden = vec![8; 40]);
+        assert!(e.contains("layers"), "{e}");
+        let e = with(&|h| h.observation_len = usize::MAX);
+        assert!(e.contains("observation_len"), "{e}");
+        let e = with(&|h| h.action_len = 0);
+        assert!(e.contains("action_len"), "{e}");
+        // The paper's CALF with its SAC head is far inside the limit.
+        let calf = EncoderSpec::Calf(CalfConfig::paper(216, 3, 14));
+        assert!(calf.parameter_bound(662) < MAX_POLICY_PARAMETERS / 32);
     }
 
     #[test]

@@ -28,6 +28,43 @@ impl EncoderSpec {
         }
     }
 
+    /// An upper bound on the encoder's parameter count, from its config alone (nothing is
+    /// allocated), in u128 so that no header can overflow it.
+    pub fn parameter_bound(&self, obs_len: usize) -> u128 {
+        match self {
+            Self::Flat => 0,
+            Self::Calf(c) => {
+                let mut total = 0u128;
+                let (mut channels, mut length) = (1u128, c.rays as u128);
+                let stride = c.stride.max(1) as u128;
+                for (&f, &k) in c.filters.iter().zip(&c.kernels) {
+                    total += (channels * k as u128 + 1) * f as u128;
+                    channels = f as u128;
+                    length = length.div_ceil(stride);
+                }
+                let token = c.token as u128;
+                total += (channels * length + 1) * token; // the token projection
+                total += 4 * (token * token + token) + 4 * token; // attention and its norms
+                let fused = token * c.frames as u128 + c.global_len as u128;
+                total + dense_parameters(std::iter::once(fused).chain(c.mlp.iter().map(|&w| w as u128)))
+            }
+            Self::Tagd(c) => {
+                // Each of the two streams reads at most a sector's rays, its centroids and the
+                // waypoints, through the embedding, score and feature MLPs.
+                let input = (2 * c.scale.rays / c.sectors.max(1) + 2 * c.waypoints + 16) as u128;
+                let width = |v: &[usize]| v.iter().map(|&w| w as u128).collect::<Vec<_>>();
+                let embedding = dense_parameters(std::iter::once(input).chain(width(&c.embedding)));
+                let last = c.embedding.last().map_or(input, |&w| w as u128);
+                let score = dense_parameters(std::iter::once(last).chain(width(&c.score)).chain([1]));
+                let feature = dense_parameters(
+                    std::iter::once(last).chain(width(&c.feature)).chain([c.output as u128]),
+                );
+                let _ = obs_len;
+                2 * (embedding + score + feature)
+            }
+        }
+    }
+
     pub fn validate(&self, obs_len: usize) -> Result<(), String> {
         match self {
             Self::Flat => Ok(()),
@@ -98,4 +135,10 @@ impl Encoder {
     pub fn is_identity(&self) -> bool {
         self.calf.is_none() && self.tagd.is_none()
     }
+}
+
+/// Weights and biases of a chain of dense layers of the given widths.
+pub fn dense_parameters(widths: impl IntoIterator<Item = u128>) -> u128 {
+    let widths: Vec<u128> = widths.into_iter().collect();
+    widths.windows(2).map(|w| (w[0] + 1).saturating_mul(w[1])).fold(0, u128::saturating_add)
 }

@@ -383,7 +383,7 @@ mod tests {
         let (mu, log_std) = (values(mu), values(log_std));
         let s = actor.sample(obs.clone(), noise);
         let (action, log_prob) = (values(s.action), values(s.log_prob));
-        for row in 0..2 {
+        for (row, &got) in log_prob.iter().enumerate() {
             let mut lp = 0.0;
             for k in 0..2 {
                 let i = row * 2 + k;
@@ -391,7 +391,7 @@ mod tests {
                 assert!((action[i] - u.clamp(-1.0, 1.0)).abs() < 1e-6, "{i}: {} vs {u}", action[i]);
                 lp += -0.5 * eps[i] * eps[i] - log_std[i] - 0.5 * log_2pi();
             }
-            assert!((log_prob[row] - lp).abs() < 1e-4, "{} vs {lp}", log_prob[row]);
+            assert!((got - lp).abs() < 1e-4, "{got} vs {lp}");
         }
         assert!(action[2] == 1.0, "ε = 30 clips at the bound");
         let det = values(actor.deterministic(obs));
