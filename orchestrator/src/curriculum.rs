@@ -194,6 +194,36 @@ impl Curriculum {
         changed
     }
 
+    /// A saved curriculum (the JSON that checkpoints and the orchestrator's state file keep),
+    /// checked: a state no curriculum can reach is refused with what is wrong, never used.
+    pub fn restore(json: &str) -> Result<Self, String> {
+        let c: Self = serde_json::from_str(json).map_err(|e| format!("not a curriculum state: {e}"))?;
+        let unit = |name: &str, x: f64| {
+            if (0.0..=1.0).contains(&x) { Ok(()) } else { Err(format!("{name} {x} is not in [0, 1]")) }
+        };
+        unit("rolling", c.rolling)?;
+        unit("highest", c.highest)?;
+        unit("ghost_probability", c.ghost_probability)?;
+        unit("exploration", c.exploration)?;
+        if c.max_scenario >= TRAINING_SCENARIOS.len() {
+            return Err(format!(
+                "max_scenario {} is beyond the {} training scenarios",
+                c.max_scenario,
+                TRAINING_SCENARIOS.len()
+            ));
+        }
+        if !(c.goal_distance.is_finite() && c.goal_distance > 0.0) {
+            return Err(format!("goal_distance {} is not a positive distance", c.goal_distance));
+        }
+        if c.cfg.window_episodes == 0
+            || c.window_episodes > c.cfg.window_episodes
+            || c.window_goals > c.window_episodes
+        {
+            return Err("the episode window's counts are inconsistent".into());
+        }
+        Ok(c)
+    }
+
     pub fn to_proto(&self) -> legnav_proto::v1::CurriculumState {
         legnav_proto::v1::CurriculumState {
             version: self.version,
@@ -294,6 +324,26 @@ mod tests {
         };
         let (w200, w500) = (overshoot(200), overshoot(DEFAULT_WINDOW_EPISODES));
         assert!(w500 < 1.6 && w500 < 0.7 * w200, "ratchet: {w500:.2} points with 500, {w200:.2} with 200");
+    }
+
+    /// A saved state round-trips; one that no curriculum reaches, or that does not parse, is
+    /// an error that says what is wrong (a `max_scenario` beyond the list panicked before).
+    #[test]
+    fn saved_states_are_checked() {
+        let mut c = Curriculum::new(CurriculumConfig::default());
+        c.update(0.6);
+        assert_eq!(Curriculum::restore(&serde_json::to_string(&c).unwrap()).unwrap(), c);
+        let broken = |edit: &dyn Fn(&mut Curriculum)| {
+            let mut bad = c.clone();
+            edit(&mut bad);
+            Curriculum::restore(&serde_json::to_string(&bad).unwrap()).unwrap_err()
+        };
+        assert!(broken(&|b| b.max_scenario = 99).contains("max_scenario 99"));
+        assert!(broken(&|b| b.ghost_probability = 7.0).contains("ghost_probability"));
+        assert!(broken(&|b| b.goal_distance = -1.0).contains("goal_distance"));
+        assert!(broken(&|b| b.rolling = 2.0).contains("rolling 2"));
+        assert!(Curriculum::restore("").unwrap_err().contains("not a curriculum state"));
+        assert!(Curriculum::restore("{\"version\": 3}").unwrap_err().contains("not a curriculum state"));
     }
 
     #[test]

@@ -145,7 +145,15 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     let core = if opts.resume && has_checkpoint {
         let (core, saved) = LearnerCore::resume(settings, device, shared.clone(), run_state)
             .with_context(|| format!("resuming the learner from {}", opts.run_dir.display()))?;
-        if let (Some(o), Ok(c)) = (&embedded, serde_json::from_str::<Curriculum>(&saved)) {
+        if let Some(o) = &embedded
+            && !saved.is_empty()
+        {
+            let c = Curriculum::restore(&saved).map_err(|e| {
+                anyhow::anyhow!(
+                    "the curriculum saved in {}: {e}",
+                    legnav_learner::checkpoint_dir(&opts.run_dir).display()
+                )
+            })?;
             lock(o).curriculum = c;
         }
         core
@@ -548,8 +556,9 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
     );
     let state_file = opts.run_dir.join(ORCHESTRATOR_STATE_FILE);
     if let Ok(text) = std::fs::read_to_string(&state_file) {
-        let c: Curriculum = serde_json::from_str(&text)
-            .with_context(|| format!("{} is not an orchestrator state file", state_file.display()))?;
+        let c = Curriculum::restore(&text).map_err(|e| {
+            anyhow::anyhow!("{} is not a usable orchestrator state file: {e}", state_file.display())
+        })?;
         info!(version = c.version, "curriculum restored");
         orchestrator.curriculum = c;
     }
