@@ -273,7 +273,7 @@ fn model_summary_counts_match_the_public_code() {
     let out = legnav(&["model", "summary", "--model", "calf", "--algo", "tqc", "--json"]);
     assert!(out.status.success(), "{}", stderr(&out));
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
-    // legnav-sim-code.md §10: SharedEncoder 236,096; each TQC quantile critic 69,657.
+    // The public code's Flax summary: SharedEncoder 236,096; each TQC quantile critic 69,657.
     assert_eq!(v["encoder"], 236_096);
     assert_eq!(v["per_critic"], 69_657);
     assert_eq!(v["critics"], 5);

@@ -1,6 +1,6 @@
 //! The paper's evaluation metrics (§7), per episode and aggregated.
 //!
-//! Definitions (DECISIONS #16 and `legnav-sim-code.md` §12, with the paper winning where they
+//! Definitions (the paper's §7 and the public code's evaluators, with the paper winning where they
 //! disagree):
 //! - **success**: the last goal is reached and nothing collided on that step;
 //! - **ACR**: active human collisions plus obstacle and wall hits (the paper's ACR); the split is

@@ -287,7 +287,7 @@ mod tests {
 
     #[test]
     fn same_padding_matches_the_public_code() {
-        // legnav-sim-code.md §10: (2, 3) on 216 for k = 7, (1, 2) on 108 for k = 5, (0, 1) on 54.
+        // The public code's SAME padding: (2, 3) on 216 for k = 7, (1, 2) on 108 for k = 5, (0, 1) on 54.
         let cfg = CalfConfig::paper(216, 3, 14);
         assert_eq!(cfg.conv_geometry(), vec![(108, 2, 3), (54, 1, 2), (27, 0, 1)]);
         assert_eq!(cfg.embedding_len(), 128);

@@ -1,5 +1,5 @@
 //! PPO for continuous actions (Schulman et al. 2017) with GAE (2015), as SB3 and CleanRL do it
-//! (`rl-references.md` §3 and its bug checklist): a Gaussian policy with a state-independent
+//! (and the bug checklist of their comparisons): a Gaussian policy with a state-independent
 //! log σ whose unclipped samples are stored and scored (only the copy sent to the environment
 //! is clipped), a separate value head, TD(λ) returns computed before the per-minibatch
 //! advantage normalisation, a fresh permutation per epoch covering every sample once, the
@@ -65,7 +65,7 @@ pub struct PpoConfig {
 }
 
 impl PpoConfig {
-    /// The RL Zoo's Pendulum-v1 settings without gSDE (`rl-references.md` §4): 1024 steps per
+    /// The RL Zoo's Pendulum-v1 settings without gSDE: 1024 steps per
     /// env (with 4 envs), γ 0.9, λ 0.95, lr 1e-3, 10 epochs, minibatch 64, clip 0.2, ent 0,
     /// tanh 64-64 with orthogonal init. The initial σ is 1 N·m in Pendulum's [−2, 2] units as in
     /// SB3, which is 0.5 in the normalised actions this learner emits.
@@ -97,7 +97,7 @@ impl PpoConfig {
     }
 
     /// CALF with the paper's PPO heads (state-independent log σ, value MLP 64) and the public
-    /// code's settings (`legnav-sim-code.md` §11) except its rollout size, which is a
+    /// code's settings except its rollout size, which is a
     /// configuration of the run: γ 0.99, λ 0.95, clip 0.2, 6 epochs, value coefficient 0.25,
     /// entropy 0.02 → 0.005 with the curriculum's exploration level, global clip 0.5, Adam
     /// ε 1e-5, lr 2.5e-4 decaying, timeouts cut.

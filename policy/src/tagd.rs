@@ -1,5 +1,5 @@
 //! TAGD, the spatio-temporal attention baseline of the paper's table (de Heuvel et al., RA-L
-//! 2024), as the public LegNav code builds it (`legnav-sim-code.md` §11, `socnav-notes.md` §4.4).
+//! 2024), as the public LegNav code builds it.
 //!
 //! The scan is cut into sectors. Each sector gives two inputs:
 //! - **spatial**: its rays as points (x, y) in the robot frame, followed by the waypoints;

@@ -1,7 +1,7 @@
 //! Simulator configuration: every number of the model is data, grouped by subsystem.
 //!
 //! Two profiles ship as TOML inside the crate (`profiles/*.toml`): `paper` (default) and
-//! `legnav-sim` (the public JAX code). Each row of `DECISIONS.md` is one field here; the formula
+//! `legnav-sim` (the public JAX code). Each difference between the two (docs/model.md) is one field here; the formula
 //! variants are enum fields, so both behaviours run through the same code paths.
 
 use serde::{Deserialize, Serialize};
@@ -458,7 +458,7 @@ impl SimConfig {
 mod tests {
     use super::*;
 
-    /// Pins every value of the `paper` profile (paper Tables 3–4 and DECISIONS.md).
+    /// Pins every value of the `paper` profile (paper Tables 3–4; docs/model.md).
     #[test]
     fn paper_profile_values() {
         let c = SimConfig::profile("paper").unwrap();
@@ -571,7 +571,7 @@ mod tests {
         assert_eq!(c.metrics, MetricsConfig { yield_score_radius: 1.5, yield_score_half_angle_deg: 45.0 });
     }
 
-    /// Pins every value of the `legnav-sim` profile (legnav-sim-code.md §2–7).
+    /// Pins every value of the `legnav-sim` profile (the public code's values; docs/model.md).
     #[test]
     fn legnav_sim_profile_values() {
         let c = SimConfig::profile("legnav-sim").unwrap();

@@ -125,7 +125,7 @@ impl BatchEnv for PendulumBatch {
 mod tests {
     use super::*;
 
-    /// Gymnasium 1.4.0 golden vectors (rl-references.md §4.3), written as Gymnasium printed them.
+    /// Gymnasium 1.4.0 golden vectors, written as Gymnasium printed them.
     #[test]
     #[allow(clippy::approx_constant, clippy::excessive_precision, clippy::type_complexity)]
     fn golden_steps() {
