@@ -97,8 +97,17 @@ fn straight_collides_in_a_crowded_corridor_and_the_metrics_see_it() {
     let eps: Vec<_> = run.records.iter().map(|r| &r.metrics).collect();
     let summary = summarise(&eps);
     let collisions = summary.acr.value.unwrap() + summary.pcr.value.unwrap();
-    assert!(collisions >= 50.0, "straight into an oncoming stream collided in only {collisions:.0} %");
-    assert!(summary.mhd_m.value.unwrap() < 0.05, "a collision means a near-zero minimum human distance");
+    // People turn toward the net force (§3.2), so many step aside from a robot driving straight
+    // at them: 38 % of these 16 episodes collide (over half did while they steered toward
+    // their goal only). A controller that saw them would collide in none.
+    assert!(collisions >= 25.0, "straight into an oncoming stream collided in only {collisions:.0} %");
+    for e in eps
+        .iter()
+        .filter(|e| matches!(e.outcome, OutcomeClass::ActiveCollision | OutcomeClass::PassiveCollision))
+    {
+        let gap = e.min_human_gap.unwrap_or(f32::INFINITY);
+        assert!(gap < 0.05, "a collision means a near-zero minimum human distance, not {gap}");
+    }
 }
 
 #[test]

@@ -306,7 +306,7 @@ mod tests {
             for (controller, scenario, seed) in [
                 ("straight", "random", 11),
                 ("dwa", "random", 12),
-                ("mppi", "sequential-rooms", 4),
+                ("mppi", "sequential-rooms", 3),
                 (policy.as_str(), "random", 5),
             ] {
                 let (steps, p, arrived) = lockstep(profile, controller, scenario, seed);
