@@ -17,14 +17,13 @@ use serde::{Deserialize, Serialize};
 /// Whether `device` computes on the CPU (flex, LibTorch's CPU device), where the learner
 /// takes its fused CPU kernels instead of the tensor forms GPUs want.
 pub fn is_cpu(device: &Device) -> bool {
-    if *device == Device::flex() {
-        return true;
-    }
     #[cfg(feature = "tch")]
-    if *device == libtorch::cpu() {
-        return true;
+    {
+        if *device == libtorch::cpu() {
+            return true;
+        }
     }
-    false
+    *device == Device::flex()
 }
 
 /// A compute device by name: `flex`, `libtorch`, `cuda[:N]` (LibTorch's CUDA) or
