@@ -737,18 +737,24 @@ mod tests {
         assert!(mean > -600.0, "PPO reached only {mean} on Pendulum after 61 440 steps");
     }
 
-    /// CALF under PPO on LegNav: a rollout with episode ends, one update with finite
-    /// statistics that moves the policy.
-    #[test]
-    fn calf_ppo_updates_on_legnav() {
+    /// A small CALF-PPO (8-step rollouts, minibatch 16) begun on 4 Random envs of the paper profile.
+    fn small_calf_ppo_on_legnav(epochs: usize) -> (Ppo, legnav_sim::VecEnv) {
         let sim = legnav_sim::SimConfig::profile("paper").unwrap();
         let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(216, 3, 14) };
-        let cfg = PpoConfig { rollout_steps: 8, minibatch_size: 16, epochs: 2, ..PpoConfig::calf(calf) };
+        let cfg = PpoConfig { rollout_steps: 8, minibatch_size: 16, epochs, ..PpoConfig::calf(calf) };
         let mut ppo = Ppo::new(cfg, sim.observation_len(), 2, 3).unwrap();
         let model = legnav_sim::SimModel::new(sim).unwrap();
         let settings = model.settings_for(&["random"], 3.0).unwrap();
         let mut env = legnav_sim::VecEnv::with_model(model, 4, 9, settings).unwrap();
         ppo.begin(&mut env).unwrap();
+        (ppo, env)
+    }
+
+    /// CALF under PPO on LegNav: a rollout with episode ends, one update with finite
+    /// statistics that moves the policy.
+    #[test]
+    fn calf_ppo_updates_on_legnav() {
+        let (mut ppo, mut env) = small_calf_ppo_on_legnav(2);
         let obs = ppo.obs.clone();
         let mut rng = Pcg64Mcg::seed_from_u64(0);
         let before = ppo.policy().act(&obs, 4, crate::acting::ActMode::Deterministic, &mut rng);
@@ -767,14 +773,7 @@ mod tests {
     /// then half of it (it was one rollout late: 1/2, then 0).
     #[test]
     fn the_learning_rate_anneals_from_the_full_rate() {
-        let sim = legnav_sim::SimConfig::profile("paper").unwrap();
-        let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(216, 3, 14) };
-        let cfg = PpoConfig { rollout_steps: 8, minibatch_size: 16, epochs: 1, ..PpoConfig::calf(calf) };
-        let mut ppo = Ppo::new(cfg, sim.observation_len(), 2, 3).unwrap();
-        let model = legnav_sim::SimModel::new(sim).unwrap();
-        let settings = model.settings_for(&["random"], 3.0).unwrap();
-        let mut env = legnav_sim::VecEnv::with_model(model, 4, 9, settings).unwrap();
-        ppo.begin(&mut env).unwrap();
+        let (mut ppo, mut env) = small_calf_ppo_on_legnav(1);
         let rates: Vec<f64> = (0..2).map(|_| ppo.iterate(&mut env, 64).unwrap().learning_rate).collect();
         assert_eq!(rates, vec![2.5e-4, 1.25e-4]);
     }
