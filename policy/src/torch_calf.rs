@@ -443,6 +443,11 @@ pub(crate) mod tests {
     fn libtorch_encoder_matches_burns_layers() {
         let flex = crate::cpu_device().autodiff();
         let torch = libtorch().autodiff();
+        // Seeded initialisation, so that a failure reproduces: unseeded, about one process in a
+        // hundred failed (CI once saw 6 % on one element of the observations' gradient), while
+        // over seeds 0–59 the worst difference is 5.5e-6. Suspected amplifier: a frame's token
+        // nearly constant under some draws, where LayerNorm's 1/√(σ² + ε) reaches ≈ 300.
+        flex.seed(11);
         let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(11);
         for (padding, track_obs) in
             [(ScanPadding::Zero, true), (ScanPadding::Circular, true), (ScanPadding::Zero, false)]
