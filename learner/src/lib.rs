@@ -214,6 +214,11 @@ impl LearnerCore {
     }
 
     fn publish(&mut self) {
+        if !self.learner.parameters_finite() {
+            metrics::counter!("legnav_nonfinite_networks_total", "at" => "publish").increment(1);
+            tracing::error!("a network holds a non-finite parameter: the weights are not published");
+            return;
+        }
         if self.state.weights_version == 0 || self.learner.updates() > 0 {
             self.state.weights_version += 1;
         }
@@ -240,12 +245,17 @@ impl LearnerCore {
     pub fn checkpoint(&mut self) -> Result<(), CheckpointError> {
         self.state.run_state = (self.run_state)();
         let dir = checkpoint_dir(&self.settings.run_dir);
-        self.learner.save_trainer(
+        let saved = self.learner.save_trainer(
             &dir,
             &self.state,
             self.state.weights_version,
             Some(&self.settings.profile),
-        )?;
+        );
+        if let Err(CheckpointError::NonFiniteNetworks) = &saved {
+            // The last good checkpoint stays: overwriting it would lose the run.
+            metrics::counter!("legnav_nonfinite_networks_total", "at" => "checkpoint").increment(1);
+        }
+        saved?;
         if let Some(w) = &locked(&self.shared).weights {
             legnav_policy::checkpoint::write_atomically(
                 &self.settings.run_dir.join("policy.safetensors"),
@@ -261,7 +271,21 @@ impl LearnerCore {
         let b = cfg.batch_size;
         self.state.buffer.sample(b, &mut self.state.rng, &mut self.batch);
         let losses = self.learner.update(&self.batch);
+        // A skipped update still spends its place in the samples-per-insert budget: a batch
+        // that keeps producing non-finite losses must not make the learner spin.
         self.state.limiter.updated();
+        if let Some(step) = losses.skipped {
+            metrics::counter!("legnav_skipped_updates_total", "step" => step.label()).increment(1);
+            tracing::warn!(
+                step = step.label(),
+                critic = losses.critic,
+                actor = losses.actor,
+                skipped = self.learner.skipped_updates(),
+                "non-finite loss or gradient: update skipped"
+            );
+            locked(&self.shared).limiter = self.state.limiter.clone();
+            return;
+        }
         record_losses(&losses);
         let u = self.learner.updates();
         if u == 1 || u.is_multiple_of(self.settings.publish_every_updates) {
@@ -343,10 +367,11 @@ impl LearnerCore {
 
 /// Every reason the learner rejects a message for (the `reason` label of
 /// `legnav_rejected_messages_total`).
-pub const REJECTION_REASONS: [&str; 11] = [
+pub const REJECTION_REASONS: [&str; 12] = [
     "version",
     "shape",
     "non_finite",
+    "out_of_range",
     "flag",
     "oversize",
     "inconsistent",
@@ -371,6 +396,17 @@ pub fn describe_metrics() {
         "weights versions between a chunk's policy and the newest, per chunk"
     );
     metrics::describe_counter!("legnav_rejected_messages_total", "messages refused, by reason and process");
+    metrics::describe_counter!(
+        "legnav_skipped_updates_total",
+        "updates stopped by a non-finite loss or gradient, by the step (critic, actor)"
+    );
+    metrics::describe_counter!(
+        "legnav_nonfinite_networks_total",
+        "publications and checkpoints refused because a network held a non-finite parameter"
+    );
+    for step in ["critic", "actor"] {
+        metrics::counter!("legnav_skipped_updates_total", "step" => step).absolute(0);
+    }
     for reason in REJECTION_REASONS {
         metrics::counter!("legnav_rejected_messages_total", "reason" => reason, "process" => "learner")
             .absolute(0);

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::acting::{ActMode, Policy, matrix, normal_noise};
 use crate::calf::CalfConfig;
 use crate::encoder::{Encoder, EncoderSpec};
-use crate::grads::{add_scaled, clip_global_norm};
+use crate::grads::{add_scaled, clip_global_norm, global_norm};
 use crate::nets::{ActionHead, Actor, Critic, Critics, LogAlpha};
 use crate::quantile::{fused_quantile_huber, quantile_huber_loss};
 use crate::replay::{Batch, FramePrecision, ObsLayout, ReplayBuffer};
@@ -287,6 +287,31 @@ pub struct Losses {
     pub alpha: f32,
     /// −mean log π of the batch: the policy's entropy estimate.
     pub entropy: f32,
+    /// Set when a loss or a gradient was not finite and the update stopped short of it.
+    #[serde(default)]
+    pub skipped: Option<SkippedStep>,
+}
+
+/// The step an update stopped at because its loss or gradient norm was not finite (NaN or ±∞).
+/// Nothing of that step or after it is applied: no optimiser moves, no target moves, the
+/// update count stays.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SkippedStep {
+    /// The critics' loss or gradient: the networks are untouched.
+    Critic,
+    /// The actor's loss, its gradient or the encoder's: the critics' (finite) step is kept.
+    Actor,
+}
+
+impl SkippedStep {
+    /// A short stable label for counters.
+    pub fn label(self) -> &'static str {
+        match self {
+            Self::Critic => "critic",
+            Self::Actor => "actor",
+        }
+    }
 }
 
 /// Everything an off-policy learner trains, in one place so that checkpoints can walk it.
@@ -306,6 +331,7 @@ pub struct OffPolicy {
     pub(crate) rng: Pcg64Mcg,
     acting: Option<Policy>,
     pub(crate) updates: u64,
+    skipped_updates: u64,
 }
 
 pub(crate) struct Networks {
@@ -408,6 +434,7 @@ impl OffPolicy {
             action_len,
             acting: None,
             updates: 0,
+            skipped_updates: 0,
         })
     }
 
@@ -445,10 +472,37 @@ impl OffPolicy {
         end + self.exploration * (start - end)
     }
 
-    fn clip<M: Module>(&self, module: &M, grads: &mut GradientsParams) {
-        if let Some(max) = self.cfg.max_grad_norm {
-            clip_global_norm(module, grads, max);
+    /// Clips `grads` to the configured global norm, if any; returns their norm before clipping
+    /// (NaN or ∞ when a gradient is not finite, which skips the update).
+    fn clip<M: Module>(&self, module: &M, grads: &mut GradientsParams) -> f32 {
+        match self.cfg.max_grad_norm {
+            Some(max) => clip_global_norm(module, grads, max),
+            None => global_norm(module, grads),
         }
+    }
+
+    /// Updates that stopped at a non-finite loss or gradient since this learner was built.
+    pub fn skipped_updates(&self) -> u64 {
+        self.skipped_updates
+    }
+
+    fn skip(&mut self, step: SkippedStep, critic: f32, actor: f32, alpha: f32) -> Losses {
+        self.skipped_updates += 1;
+        Losses { critic, actor, alpha_loss: f32::NAN, alpha, entropy: f32::NAN, skipped: Some(step) }
+    }
+
+    /// Whether every parameter of every network (encoders, actor, critics, their targets and
+    /// log α) is finite: the learner publishes and checkpoints only networks that are.
+    pub fn parameters_finite(&self) -> bool {
+        let n = &self.nets;
+        let mut check = AllFinite(true);
+        n.encoder.visit(&mut check);
+        n.target_encoder.visit(&mut check);
+        n.actor.visit(&mut check);
+        n.critics.visit(&mut check);
+        n.targets.visit(&mut check);
+        n.log_alpha.visit(&mut check);
+        check.0
     }
 
     /// The current policy, as an inference copy (cached until the next update).
@@ -538,7 +592,10 @@ impl OffPolicy {
         };
         let mut grads = critic_loss.backward();
         let mut critic_grads = GradientsParams::from_module(&mut grads, &self.nets.critics);
-        self.clip(&self.nets.critics, &mut critic_grads);
+        let critic_norm = self.clip(&self.nets.critics, &mut critic_grads);
+        if !(critic_loss_value.is_finite() && critic_norm.is_finite()) {
+            return self.skip(SkippedStep::Critic, critic_loss_value, f32::NAN, alpha);
+        }
         self.nets.critics = self.optimisers.critic.step(lr, self.nets.critics.clone(), critic_grads);
         let mut encoder_grads = if has_encoder && grads_cfg.from_critic {
             GradientsParams::from_module(&mut grads, &self.nets.encoder)
@@ -565,16 +622,20 @@ impl OffPolicy {
         let actor_loss_value = scalar(actor_loss.clone());
         let mut grads = actor_loss.backward();
         let mut actor_grads = GradientsParams::from_module(&mut grads, &self.nets.actor);
-        self.clip(&self.nets.actor, &mut actor_grads);
-        self.nets.actor = self.optimisers.actor.step(lr, self.nets.actor.clone(), actor_grads);
+        let actor_norm = self.clip(&self.nets.actor, &mut actor_grads);
 
         // The encoder: one step on g_critic + s·g_actor.
         if actor_trains_encoder {
             let mut from_actor = GradientsParams::from_module(&mut grads, &self.nets.encoder);
             add_scaled(&self.nets.encoder, &mut encoder_grads, &mut from_actor, grads_cfg.actor_scale);
         }
+        let encoder_norm =
+            if encoder_grads.is_empty() { 0.0 } else { self.clip(&self.nets.encoder, &mut encoder_grads) };
+        if !(actor_loss_value.is_finite() && actor_norm.is_finite() && encoder_norm.is_finite()) {
+            return self.skip(SkippedStep::Actor, critic_loss_value, actor_loss_value, alpha);
+        }
+        self.nets.actor = self.optimisers.actor.step(lr, self.nets.actor.clone(), actor_grads);
         if !encoder_grads.is_empty() {
-            self.clip(&self.nets.encoder, &mut encoder_grads);
             self.nets.encoder = self.optimisers.encoder.step(lr, self.nets.encoder.clone(), encoder_grads);
         }
         self.acting = None;
@@ -600,6 +661,7 @@ impl OffPolicy {
             alpha_loss: alpha_loss_value,
             alpha,
             entropy,
+            skipped: None,
         }
     }
 
@@ -610,6 +672,18 @@ impl OffPolicy {
     }
     pub fn critic_count(&self) -> usize {
         self.nets.critics.nets.len()
+    }
+}
+
+/// Whether every float parameter it visits is finite.
+struct AllFinite(bool);
+
+impl ModuleVisitor for AllFinite {
+    fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+        if self.0 {
+            let values = p.val().into_data().try_to_vec::<f32>().unwrap_or_default();
+            self.0 = values.iter().all(|v| v.is_finite());
+        }
     }
 }
 
@@ -689,6 +763,43 @@ mod tests {
             let v = p.val().into_data().try_to_vec::<f32>().unwrap();
             self.0.extend(v.iter().flat_map(|x| x.to_le_bytes()));
         }
+    }
+
+    /// Every trained parameter's bytes: the encoder, the actor, the critics and their targets.
+    fn all_weights(l: &OffPolicy) -> Vec<u8> {
+        let mut t = Vec::new();
+        l.nets.encoder.visit(&mut Collect(&mut t));
+        l.nets.actor.visit(&mut Collect(&mut t));
+        l.nets.critics.visit(&mut Collect(&mut t));
+        l.nets.targets.visit(&mut Collect(&mut t));
+        l.nets.target_encoder.visit(&mut Collect(&mut t));
+        t
+    }
+
+    /// A reward of 3e38 is finite, but its squared TD error is not: the update stops before
+    /// any optimiser step, counts itself skipped and leaves every network as it was; the next
+    /// sound batch trains as usual. A NaN parameter is caught by `parameters_finite`.
+    #[test]
+    fn a_non_finite_loss_skips_the_update_and_leaves_the_networks_alone() {
+        let mut l = learner(EncoderGradients { from_critic: true, actor_scale: 0.1 });
+        let before = all_weights(&l);
+        let mut poisoned = batch();
+        poisoned.rewards[3] = 3e38;
+        let losses = l.update(&poisoned);
+        assert_eq!(losses.skipped, Some(SkippedStep::Critic), "{losses:?}");
+        assert!(!losses.critic.is_finite());
+        assert_eq!((l.updates(), l.skipped_updates()), (0, 1));
+        assert!(all_weights(&l) == before, "a skipped update moved a network");
+        assert!(l.parameters_finite());
+
+        let losses = l.update(&batch());
+        assert_eq!(losses.skipped, None);
+        assert_eq!((l.updates(), l.skipped_updates()), (1, 1));
+        assert!(all_weights(&l) != before);
+
+        let device = l.plain.clone().autodiff();
+        l.nets.log_alpha.value = Param::from_tensor(Tensor::<1>::from_floats([f32::NAN], &device));
+        assert!(!l.parameters_finite());
     }
 
     /// Which losses move the shared encoder is exactly what the config says.
