@@ -7,9 +7,9 @@
 //! - A **trainer checkpoint** is a directory: `policy.safetensors`, `networks.safetensors`
 //!   (every network, targets included, with burn's parameter ids so the optimiser states
 //!   attach again), one burnpack file per Adam state, and `state.postcard` (configuration,
-//!   counters, generator states, replay buffer). It is written into a sibling temporary
-//!   directory and renamed into place, so a crash never leaves half a checkpoint where the
-//!   last good one was.
+//!   counters, generator states, replay buffer). It is written into a sibling directory,
+//!   flushed to the disk and swapped into place atomically ([`crate::durable`]), so a complete
+//!   checkpoint is in place at every moment; loading one first puts a crashed swap back in order.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -49,6 +49,8 @@ pub enum CheckpointError {
     Shape { what: String, name: String, expected: Vec<usize>, found: Vec<usize>, dtype: String },
     #[error("{what}: tensor `{name}` holds a non-finite value")]
     NonFinite { what: String, name: String },
+    #[error("the learner's networks hold a non-finite parameter: not saved, the checkpoint on disk is kept")]
+    NonFiniteNetworks,
     #[error("{0}: checkpoint does not match: {1}")]
     Mismatch(String, String),
     #[error("{0}: corrupt trainer state: {1}")]
@@ -308,33 +310,6 @@ fn parse<'a>(bytes: &'a [u8], what: &str) -> Result<(SafeTensors<'a>, String), C
     Ok((file, header))
 }
 
-/// Writes a checkpoint directory through `fill` (given a sibling temporary directory) and swaps
-/// it in: the previous checkpoint is removed only once the new one is complete and in place.
-fn write_checkpoint_dir(
-    dir: &Path,
-    fill: impl FnOnce(&Path) -> Result<(), CheckpointError>,
-) -> Result<(), CheckpointError> {
-    let parent = dir.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).map_err(io(parent))?;
-    let name =
-        dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
-    let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
-    fill(&tmp)?;
-    let old = parent.join(format!(".{name}.old-{}", std::process::id()));
-    if dir.exists() {
-        std::fs::rename(dir, &old).map_err(io(dir))?;
-    }
-    std::fs::rename(&tmp, dir).map_err(io(dir))?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(io(&old))?;
-    }
-    Ok(())
-}
-
 fn write_optimiser(
     optimiser: &burn::optim::ModuleOptimizer,
     path: &Path,
@@ -381,7 +356,7 @@ impl crate::ppo::Ppo {
     pub fn save_trainer(&self, dir: &Path, profile: Option<&str>) -> Result<(), CheckpointError> {
         let what = dir.display().to_string();
         let fail = |e: String| CheckpointError::State(what.clone(), e);
-        write_checkpoint_dir(dir, |tmp| {
+        crate::durable::replace_dir(dir, |tmp| {
             let policy = self.policy_bytes(self.updates(), profile).map_err(fail)?;
             std::fs::write(tmp.join("policy.safetensors"), policy).map_err(io(tmp))?;
             let mut tensors = Vec::new();
@@ -414,6 +389,7 @@ impl crate::ppo::Ppo {
 
     /// Restores a PPO trainer from [`Ppo::save_trainer`]'s directory; its `resumes` counts up.
     pub fn load_trainer(dir: &Path) -> Result<Self, CheckpointError> {
+        recover_before_loading(dir)?;
         let what = dir.display().to_string();
         let state_path = dir.join("state.postcard");
         let bytes = std::fs::read(&state_path).map_err(io(&state_path))?;
@@ -524,11 +500,20 @@ pub fn load_policy_file(path: &Path) -> Result<(PolicyHeader, Policy), Checkpoin
     load_policy(&bytes, &path.display().to_string())
 }
 
-/// Writes `bytes` to `path` through a temporary file and a rename.
-pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
-    let tmp = path.with_extension(format!("partial-{}", std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io(path))
+pub use crate::durable::write_atomically;
+
+/// Whether `dir` holds a trainer checkpoint, once a crashed swap next to it is put back in
+/// order ([`crate::durable::recover`], each step logged).
+pub fn checkpoint_present(dir: &Path) -> Result<bool, CheckpointError> {
+    recover_before_loading(dir)?;
+    Ok(dir.join("state.postcard").is_file())
+}
+
+fn recover_before_loading(dir: &Path) -> Result<(), CheckpointError> {
+    for done in crate::durable::recover(dir)? {
+        tracing::warn!(checkpoint = %dir.display(), "{done}");
+    }
+    Ok(())
 }
 
 /// What a trainer checkpoint adds to the networks, serialised with postcard.
@@ -583,9 +568,12 @@ impl OffPolicy {
         weights_version: u64,
         profile: Option<&str>,
     ) -> Result<(), CheckpointError> {
+        if !self.parameters_finite() {
+            return Err(CheckpointError::NonFiniteNetworks);
+        }
         let what = dir.display().to_string();
         let fail = |e: String| CheckpointError::State(what.clone(), e);
-        write_checkpoint_dir(dir, |tmp| {
+        crate::durable::replace_dir(dir, |tmp| {
             let policy = self.policy_bytes(weights_version, profile).map_err(fail)?;
             std::fs::write(tmp.join("policy.safetensors"), policy).map_err(io(tmp))?;
             let tensors = self.all_tensors();
@@ -624,6 +612,7 @@ impl OffPolicy {
         dir: &Path,
         device: burn::prelude::Device,
     ) -> Result<(Self, S), CheckpointError> {
+        recover_before_loading(dir)?;
         let what = dir.display().to_string();
         let state_path = dir.join("state.postcard");
         let bytes = std::fs::read(&state_path).map_err(io(&state_path))?;
@@ -669,6 +658,69 @@ mod tests {
         let cfg =
             OffPolicyConfig { critic_hidden: vec![16], batch_size: 8, ..OffPolicyConfig::calf_sac(calf) };
         OffPolicy::new(cfg, 77, 2, seed).unwrap()
+    }
+
+    /// Where the crash-injection child writes its checkpoint.
+    const CHILD_DIR_ENV: &str = "LEGNAV_TEST_CRASH_CHECKPOINT_DIR";
+
+    /// The child of `a_crash_at_every_step_of_the_swap_keeps_a_complete_checkpoint`: saves a
+    /// checkpoint at update 2 over the one there, under the crash variable it was given.
+    #[test]
+    #[ignore = "a child process of the crash-injection test"]
+    fn crash_injection_child() {
+        let Some(dir) = std::env::var_os(CHILD_DIR_ENV) else { return };
+        let mut learner = small_calf_learner(2);
+        learner.updates = 2;
+        learner.save_trainer(Path::new(&dir), &(), 2, None).unwrap();
+    }
+
+    /// A real process, killed (abort: no destructor, no flush) right after each step of the
+    /// swap, on the atomic-exchange path and on the two-rename fallback: the checkpoint then
+    /// loads, complete, as the old one (update 1) before the swap and the new one (update 2)
+    /// after it, and nothing but the checkpoint is left next to it.
+    #[test]
+    fn a_crash_at_every_step_of_the_swap_keeps_a_complete_checkpoint() {
+        use crate::durable::{CRASH_AFTER_ENV, SWAP_STEPS};
+        let exe = std::env::current_exe().unwrap();
+        let mut crashes = 0;
+        for exchange in [true, false] {
+            for step in SWAP_STEPS {
+                let parent = tempfile::tempdir().unwrap();
+                let dir = parent.path().join("checkpoint");
+                let mut first = small_calf_learner(1);
+                first.updates = 1;
+                first.save_trainer(&dir, &(), 1, None).unwrap();
+                let mut child = std::process::Command::new(&exe);
+                child
+                    .args(["--exact", "checkpoint::tests::crash_injection_child", "--ignored", "--quiet"])
+                    .env(CRASH_AFTER_ENV, step)
+                    .env(CHILD_DIR_ENV, &dir)
+                    .stdout(std::process::Stdio::null())
+                    .stderr(std::process::Stdio::null());
+                if !exchange {
+                    child.env("LEGNAV_CHECKPOINT_NO_EXCHANGE", "1");
+                }
+                let status = child.status().unwrap();
+                let crashed = !status.success();
+                crashes += usize::from(crashed);
+                let swapped = !crashed || !matches!(step, "written" | "synced" | "aside");
+                let (loaded, ()) = OffPolicy::load_trainer(&dir)
+                    .unwrap_or_else(|e| panic!("exchange {exchange}, crash after {step}: {e}"));
+                assert_eq!(
+                    loaded.updates(),
+                    if swapped { 2 } else { 1 },
+                    "exchange {exchange}, crash after {step} (crashed: {crashed})"
+                );
+                let left: Vec<_> = std::fs::read_dir(parent.path())
+                    .unwrap()
+                    .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                    .collect();
+                assert_eq!(left, ["checkpoint"], "exchange {exchange}, crash after {step}");
+            }
+        }
+        // The fallback has 6 steps to crash after, the atomic path 5 (or 6 where the
+        // filesystem cannot exchange and it falls back).
+        assert!(crashes >= 11, "only {crashes} crashes happened");
     }
 
     fn obs(rows: usize) -> Vec<f32> {

@@ -19,6 +19,7 @@ pub mod acting;
 pub mod calf;
 pub mod checkpoint;
 pub mod device;
+pub mod durable;
 pub mod encoder;
 pub mod frame_tokens;
 pub mod grads;

@@ -96,7 +96,7 @@ pub(super) fn refuse_existing_run(dir: &Path) -> Result<()> {
 pub(super) fn prepare_run_dir(dir: &Path, preset_toml: &str, sim: &SimConfig) -> Result<std::fs::File> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     for (name, text) in [("config.toml", preset_toml.to_string()), ("sim.toml", sim.to_toml_string())] {
-        std::fs::write(dir.join(name), text)
+        legnav_policy::checkpoint::write_atomically(&dir.join(name), text.as_bytes())
             .with_context(|| format!("writing {}", dir.join(name).display()))?;
     }
     let path = dir.join("progress.jsonl");
