@@ -127,7 +127,7 @@ impl OrchestratorRpc for FlakyOrchestrator {
 fn an_actor_carries_on_through_failures_in_every_call() {
     let rt = tokio::runtime::Runtime::new().unwrap();
     let layout = Layout { observation_len: 662, global_len: 14, frame_len: 216 };
-    let stand_in = StandIn::new(Expect { layout, action_len: 2, max_transitions: 1 << 20 });
+    let stand_in = StandIn::new(Expect { layout, action_len: 2, max_transitions: 1 << 20, ranges: None });
     let actor_id = 3;
     stand_in.register(actor_id);
     let calls = Arc::new(Calls::default());

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use legnav_learner::RateLimiter;
 use legnav_learner::service::{LearnerService, StandIn};
-use legnav_proto::chunk::{ChunkBuilder, Expect, Layout};
+use legnav_proto::chunk::{ChunkBuilder, Expect, Layout, ValueRanges};
 use legnav_proto::v1 as pb;
 use legnav_transport::grpc::GrpcDataPlane;
 use legnav_transport::shm::{ShmDataPlane, ShmServer, service_prefix};
@@ -20,7 +20,15 @@ use legnav_transport::{DataPlane, TransportError, TransportKind};
 const KINDS: [TransportKind; 2] = [TransportKind::Grpc, TransportKind::Shm];
 const LAYOUT: Layout = Layout { observation_len: 662, global_len: 14, frame_len: 216 };
 
-const EXPECT: Expect = Expect { layout: LAYOUT, action_len: 2, max_transitions: 1 << 16 };
+/// The layout, limits and value ranges the stand-in learner checks chunks against.
+fn expect() -> Expect {
+    let ranges = ValueRanges {
+        observation: vec![[-1.0, 1.0]; LAYOUT.observation_len],
+        action: [-1.0, 1.0],
+        reward: [-100.0, 100.0],
+    };
+    Expect { layout: LAYOUT, action_len: 2, max_transitions: 1 << 16, ranges: Some(ranges.into()) }
+}
 
 struct Harness {
     rt: tokio::runtime::Runtime,
@@ -39,7 +47,7 @@ impl Harness {
     fn start() -> Self {
         let dir = tempfile::tempdir().unwrap();
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-        let stand_in = StandIn::new(EXPECT);
+        let stand_in = StandIn::new(expect());
         let prefix = service_prefix("conformance", dir.path());
         let (grpc_addr, shm) = stand_in.serve_both(&rt, &prefix).unwrap();
         Self { rt, stand_in, grpc_addr, prefix, shm: Some(shm), _dir: dir }
@@ -122,10 +130,14 @@ fn bad_chunks_are_rejected_with_the_same_reasons_on_both() {
     let good = chunk(1, 0, 2);
     let mut nan = good.rewards.to_vec();
     nan[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+    // Finite, but no simulator writes it: it made the critic's loss infinite.
+    let mut huge = good.rewards.to_vec();
+    huge[..4].copy_from_slice(&3e38f32.to_le_bytes());
     let bad = [
         ("version", pb::TrajectoryChunk { protocol_version: 7, ..good.clone() }),
         ("shape", pb::TrajectoryChunk { observation_len: 100, ..good.clone() }),
         ("non_finite", pb::TrajectoryChunk { rewards: nan.into(), ..good.clone() }),
+        ("out_of_range", pb::TrajectoryChunk { rewards: huge.into(), ..good.clone() }),
         ("oversize", pb::TrajectoryChunk { num_envs: 5000, steps: 5000, ..good.clone() }),
         ("unknown_actor", pb::TrajectoryChunk { actor_id: 999, ..good.clone() }),
     ];
@@ -144,7 +156,8 @@ fn bad_chunks_are_rejected_with_the_same_reasons_on_both() {
     }
     assert_eq!(reasons[0], reasons[1], "the transports disagree on why");
     assert!(reasons[0][0].contains("protocol version"), "{}", reasons[0][0]);
-    assert!(reasons[0][4].contains("not registered"), "{}", reasons[0][4]);
+    assert!(reasons[0][3].contains("outside [-100, 100]"), "{}", reasons[0][3]);
+    assert!(reasons[0][5].contains("not registered"), "{}", reasons[0][5]);
     for (label, _) in &bad {
         assert_eq!(h.rejected(label), 2, "{label} counted once per transport");
     }
@@ -281,7 +294,7 @@ fn a_vanished_server_is_reported_and_a_new_one_reached() {
 
 fn restarted_service(h: &Harness) -> LearnerService {
     let s = &h.stand_in;
-    StandIn::sharing(EXPECT, s.shared.clone(), s.registered.clone(), s.inserted.clone()).service
+    StandIn::sharing(expect(), s.shared.clone(), s.registered.clone(), s.inserted.clone()).service
 }
 
 /// A gRPC client that sends arbitrary bytes as a `TrajectoryChunk` frame.

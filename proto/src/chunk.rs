@@ -6,6 +6,8 @@
 //! The learner rebuilds every (s, a, r, s′, terminated) from that, after [`validate`] has
 //! checked every length, every flag byte and that every float is finite.
 
+use std::sync::Arc;
+
 use bytes::Bytes;
 use half::f16;
 
@@ -26,6 +28,8 @@ pub enum ChunkError {
     TooLarge(usize, usize),
     #[error("{0}")]
     Inconsistent(String),
+    #[error("{field}[{index}] = {value} is outside [{low}, {high}], the range the simulator writes it in")]
+    OutOfRange { field: &'static str, index: usize, value: f32, low: f32, high: f32 },
 }
 
 impl ChunkError {
@@ -38,6 +42,7 @@ impl ChunkError {
             Self::Flag { .. } => "flag",
             Self::TooLarge(..) => "oversize",
             Self::Inconsistent(_) => "inconsistent",
+            Self::OutOfRange { .. } => "out_of_range",
         }
     }
 }
@@ -279,11 +284,35 @@ pub struct DecodedChunk {
 }
 
 /// What the receiver expects.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct Expect {
     pub layout: Layout,
     pub action_len: usize,
     pub max_transitions: usize,
+    /// The ranges every value must lie in (`None`: finite is enough).
+    pub ranges: Option<Arc<ValueRanges>>,
+}
+
+/// The closed range of each value a chunk carries: per index of an observation row, and one
+/// for every action value and one for the rewards.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ValueRanges {
+    pub observation: Vec<[f32; 2]>,
+    pub action: [f32; 2],
+    pub reward: [f32; 2],
+}
+
+/// Checks that `values`, rows of `ranges.len()` values each, lie in `ranges` index by index.
+fn check_rows(values: &[f32], ranges: &[[f32; 2]], field: &'static str) -> Result<(), ChunkError> {
+    if ranges.is_empty() {
+        return Ok(());
+    }
+    for (k, (&value, [low, high])) in values.iter().zip(ranges.iter().cycle()).enumerate() {
+        if !(*low..=*high).contains(&value) {
+            return Err(ChunkError::OutOfRange { field, index: k, value, low: *low, high: *high });
+        }
+    }
+    Ok(())
 }
 
 /// Checks a chunk against the receiver's layout and limits and decodes it.
@@ -343,6 +372,21 @@ pub fn validate(chunk: &TrajectoryChunk, expect: &Expect) -> Result<DecodedChunk
         return Err(ChunkError::Inconsistent(format!("row {k} is both terminated and truncated")));
     }
     let reset_obs = unpack(&chunk.reset_observations, encoding, "reset_observations", ended.len() * o)?;
+    if let Some(r) = &expect.ranges {
+        if r.observation.len() != o {
+            return Err(ChunkError::Shape(format!(
+                "the receiver has ranges for {} observation values, the layout has {o}",
+                r.observation.len()
+            )));
+        }
+        check_rows(&initial, &r.observation, "initial_observations")?;
+        // Each step records the next observation's global part and its newest frame.
+        check_rows(&next_globals, &r.observation[..layout.step_global()], "next_globals")?;
+        check_rows(&next_frames, &r.observation[o - frames..], "next_frames")?;
+        check_rows(&reset_obs, &r.observation, "reset_observations")?;
+        check_rows(&actions, &[r.action], "actions")?;
+        check_rows(&rewards, &[r.reward], "rewards")?;
+    }
     Ok(DecodedChunk {
         actor_id: chunk.actor_id,
         seq: chunk.seq,
@@ -459,7 +503,7 @@ mod tests {
     }
 
     fn expect() -> Expect {
-        Expect { layout: LAYOUT, action_len: 1, max_transitions: 64 }
+        Expect { layout: LAYOUT, action_len: 1, max_transitions: 64, ranges: None }
     }
 
     #[test]
@@ -498,6 +542,41 @@ mod tests {
         assert_eq!(check(TrajectoryChunk { num_envs: 1000, steps: 1000, ..good.clone() }), "oversize");
         assert_eq!(check(TrajectoryChunk { env_ids: vec![1], ..good.clone() }), "shape");
         assert_eq!(check(TrajectoryChunk { encoding: 5, ..good }), "shape");
+    }
+
+    /// With ranges, a finite value the simulator cannot write (a reward of 3e38) is refused as
+    /// `out_of_range`, naming the field, the index and the range.
+    #[test]
+    fn values_outside_their_ranges_are_refused_as_out_of_range() {
+        let (good, _) = recorded();
+        let wide =
+            ValueRanges { observation: vec![[-1e4, 1e4]; 8], action: [-5.0, 5.0], reward: [-5.0, 5.0] };
+        let with = |r: ValueRanges| Expect { ranges: Some(Arc::new(r)), ..expect() };
+        assert!(validate(&good, &with(wide.clone())).is_ok());
+        let refused = |c: &TrajectoryChunk, r: ValueRanges| match validate(c, &with(r)) {
+            Err(e @ ChunkError::OutOfRange { field, .. }) => (e.label(), field, e.to_string()),
+            other => panic!("{other:?}"),
+        };
+        let mut huge = good.rewards.to_vec();
+        huge[4..8].copy_from_slice(&3e38f32.to_le_bytes());
+        let poisoned = TrajectoryChunk { rewards: huge.into(), ..good.clone() };
+        let (label, field, text) = refused(&poisoned, wide.clone());
+        assert_eq!((label, field), ("out_of_range", "rewards"));
+        assert!(text.contains("rewards[1] = 300000000000000000000000000000000000000"), "{text}");
+        // Actions t and t + 0.5 for t < 3: 2.5 is beyond ±2.
+        assert_eq!(refused(&good, ValueRanges { action: [-2.0, 2.0], ..wide.clone() }).1, "actions");
+        // Index 7 holds 3 and 103 in the first observations, 600 + t in the newest frames.
+        let mut obs = wide.observation.clone();
+        obs[7] = [0.0, 200.0];
+        assert_eq!(refused(&good, ValueRanges { observation: obs.clone(), ..wide.clone() }).1, "next_frames");
+        obs[7] = [0.0, 50.0];
+        assert_eq!(
+            refused(&good, ValueRanges { observation: obs, ..wide.clone() }).1,
+            "initial_observations"
+        );
+        // Ranges for another layout are a shape error, not a silent pass.
+        let short = ValueRanges { observation: vec![[-1e4, 1e4]; 5], ..wide };
+        assert_eq!(validate(&good, &with(short)).unwrap_err().label(), "shape");
     }
 
     #[test]

@@ -439,10 +439,12 @@ impl SimConfig {
             problems.push("episode.ghost_probability must be in [0, 1]".into());
         }
         if let Some([lo, hi]) = self.episode.vmax_override
-            && !(lo > 0.0 && lo <= hi && hi.is_finite())
+            && !(lo > 0.0 && lo <= hi && hi <= crate::envelope::MAX_SPEED_LIMIT)
         {
-            problems
-                .push(format!("episode.vmax_override must be [lo, hi] with 0 < lo ≤ hi (got [{lo}, {hi}])"));
+            problems.push(format!(
+                "episode.vmax_override must be [lo, hi] with 0 < lo ≤ hi ≤ {} m/s (got [{lo}, {hi}])",
+                crate::envelope::MAX_SPEED_LIMIT
+            ));
         }
         if let ObstacleForce::AverageOverSlots { slots: 0 } = self.hsfm.obstacle_force {
             problems.push("hsfm.obstacle_force average-over-slots needs slots ≥ 1".into());

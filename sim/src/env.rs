@@ -260,7 +260,8 @@ impl Env {
         self.robot = RobotState {
             x: self.spec.robot.x,
             y: self.spec.robot.y,
-            theta: self.spec.robot_theta,
+            // Scenario expressions may give any angle; the observation carries θ/π in (−1, 1].
+            theta: wrap_angle(self.spec.robot_theta),
             v: 0.0,
             omega: 0.0,
             v_max,

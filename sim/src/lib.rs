@@ -14,6 +14,7 @@ pub mod batch;
 pub mod config;
 pub mod crowd;
 pub mod env;
+pub mod envelope;
 pub mod expr;
 pub mod gait;
 pub mod geometry;

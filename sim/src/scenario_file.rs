@@ -323,12 +323,16 @@ impl FileScenario {
             return Err(format!("name {:?} must be letters, digits, '-' and '_'", file.name));
         }
         let [w, h] = file.room;
-        if !(w > 1.0 && h > 1.0 && w <= 200.0 && h <= 200.0) {
-            return Err(format!("room {w} × {h}: sides must be in (1, 200] m"));
+        let side = crate::envelope::MAX_ROOM_SIDE;
+        if !(w > 1.0 && h > 1.0 && w <= side && h <= side) {
+            return Err(format!("room {w} × {h}: sides must be in (1, {side}] m"));
         }
         let [lo, hi] = file.vmax;
-        if !(lo > 0.0 && lo <= hi && hi.is_finite()) {
-            return Err(format!("vmax [{lo}, {hi}] must satisfy 0 < lo ≤ hi"));
+        if !(lo > 0.0 && lo <= hi && hi <= crate::envelope::MAX_SPEED_LIMIT) {
+            return Err(format!(
+                "vmax [{lo}, {hi}] must satisfy 0 < lo ≤ hi ≤ {} m/s",
+                crate::envelope::MAX_SPEED_LIMIT
+            ));
         }
         let total: u32 = file.pedestrians.iter().map(|g| g.count).sum();
         if total as usize > MAX_PEDESTRIANS {

@@ -82,7 +82,7 @@ impl Servers {
     fn start(max_transitions: usize) -> Result<Self> {
         let dir = tempfile::tempdir()?;
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-        let stand_in = StandIn::new(Expect { layout: LAYOUT, action_len: 2, max_transitions });
+        let stand_in = StandIn::new(Expect { layout: LAYOUT, action_len: 2, max_transitions, ranges: None });
         let prefix = service_prefix("bench-transport", dir.path());
         let (grpc_addr, shm) = stand_in.serve_both(&rt, &prefix)?;
         Ok(Self { rt, stand_in, grpc_addr, prefix, _shm: shm, _dir: dir })
