@@ -548,6 +548,22 @@ fn train_single_process_writes_a_run_and_resumes_it() {
     assert!(stderr(&out).contains("bad.toml") && stderr(&out).contains("batch_sise"), "{}", stderr(&out));
 }
 
+/// `legnav train --resume` on a run that never wrote a checkpoint is an error naming it; it
+/// used to start over at step 0 silently.
+#[test]
+fn resuming_a_run_without_a_checkpoint_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let preset =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../policy/presets/smoke.toml"))
+            .expect("the smoke preset");
+    write(dir.path(), "config.toml", &preset);
+    let run = dir.path().to_str().unwrap();
+    let out = legnav(&["train", "--resume", run]);
+    assert!(!out.status.success(), "{}", stderr(&out));
+    assert!(stderr(&out).contains("holds no checkpoint to resume"), "{}", stderr(&out));
+    assert!(!dir.path().join("checkpoint").exists());
+}
+
 /// `--log-format json` makes every log line a JSON object with its level and fields.
 #[test]
 fn json_logs_are_one_object_per_line() {

@@ -598,7 +598,9 @@ fn a_restarted_learner_removes_what_a_killed_one_left_in_shared_memory() {
         let _ = p.wait();
     }
     let _ = std::fs::remove_file(run.join("learner.addr"));
-    procs.0 = vec![learner(true, "second")];
+    // `--resume` only where the killed learner got to write a checkpoint (it is an error
+    // without one).
+    procs.0 = vec![learner(run.join("checkpoint/state.postcard").exists(), "second")];
     let addr = wait_addr(&run);
     let before = u(&status(&addr).unwrap_or(Value::Null), "env_steps");
     procs.0.push(actor(&addr));

@@ -12,7 +12,7 @@ use legnav_learner::{LearnerCore, LearnerSettings, Shared};
 use legnav_orchestrator::{Curriculum, CurriculumConfig, LearnerSnapshot, Orchestrator, OrchestratorService};
 use legnav_policy::offpolicy::OffPolicy;
 use legnav_policy::preset::TrainPreset;
-use legnav_proto::chunk::{Expect, Layout};
+use legnav_proto::chunk::{Expect, Layout, ValueRanges};
 use legnav_proto::v1 as pb;
 use legnav_sim::SimConfig;
 use legnav_transport::TransportKind;
@@ -92,8 +92,9 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     let preset = opts.preset;
     std::fs::create_dir_all(&opts.run_dir).with_context(|| format!("creating {}", opts.run_dir.display()))?;
     let sim = SimConfig::profile(&preset.sim.profile)?;
-    std::fs::write(opts.run_dir.join("config.toml"), preset.to_toml())?;
-    std::fs::write(opts.run_dir.join("sim.toml"), sim.to_toml_string())?;
+    for (name, text) in [("config.toml", preset.to_toml()), ("sim.toml", sim.to_toml_string())] {
+        legnav_policy::checkpoint::write_atomically(&opts.run_dir.join(name), text.as_bytes())?;
+    }
     let run_id = run_id_of(&opts.run_dir);
     // The orchestrator lives in this process unless one elsewhere is named.
     let embedded = opts.orchestrator.is_none().then(|| {
@@ -139,10 +140,17 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         seed: preset.seed,
         token: opts.token.clone(),
     };
-    let has_checkpoint = legnav_learner::checkpoint_dir(&opts.run_dir).join("state.postcard").exists();
+    let has_checkpoint = checkpoint_present(&opts.run_dir)?;
+    if opts.resume && !has_checkpoint {
+        bail!(
+            "{} holds no learner checkpoint to resume ({} is missing)",
+            opts.run_dir.display(),
+            legnav_learner::checkpoint_dir(&opts.run_dir).join("state.postcard").display()
+        );
+    }
     let device = preset.run.device.device()?;
     info!(device = %preset.run.device, "learner networks on this device");
-    let core = if opts.resume && has_checkpoint {
+    let core = if opts.resume {
         let (core, saved) = LearnerCore::resume(settings, device, shared.clone(), run_state)
             .with_context(|| format!("resuming the learner from {}", opts.run_dir.display()))?;
         if let Some(o) = &embedded
@@ -176,6 +184,13 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         },
         action_len: 2,
         max_transitions: 1 << 16,
+        // Only what the simulator can write is accepted: a finite but absurd value (a reward of
+        // 3e38) would make the critic's loss infinite.
+        ranges: Some(Arc::new(ValueRanges {
+            observation: legnav_sim::envelope::observation_ranges(&sim),
+            action: legnav_sim::envelope::action_range(),
+            reward: legnav_sim::envelope::reward_range(&sim),
+        })),
     };
     if let (Some(o), Some(_)) = (&embedded, opts.metrics_addr) {
         let (w, o) = (shared.clone(), o.clone());
@@ -458,6 +473,7 @@ async fn run_ticks(t: Ticks) -> &'static str {
             alpha_loss: stats.alpha_loss,
             alpha: stats.alpha,
             entropy: stats.entropy,
+            skipped: None,
         };
         let status = {
             let o = lock(orchestrator);
@@ -546,7 +562,10 @@ pub struct OrchestratorOptions {
 pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
     let preset = opts.preset;
     std::fs::create_dir_all(&opts.run_dir).with_context(|| format!("creating {}", opts.run_dir.display()))?;
-    std::fs::write(opts.run_dir.join("config.toml"), preset.to_toml())?;
+    legnav_policy::checkpoint::write_atomically(
+        &opts.run_dir.join("config.toml"),
+        preset.to_toml().as_bytes(),
+    )?;
     let sim = SimConfig::profile(&preset.sim.profile)?;
     let mut orchestrator = Orchestrator::new(
         run_id_of(&opts.run_dir),
@@ -555,7 +574,12 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
         Curriculum::new(curriculum_config(&preset)),
     );
     let state_file = opts.run_dir.join(ORCHESTRATOR_STATE_FILE);
-    if let Ok(text) = std::fs::read_to_string(&state_file) {
+    let saved_state = match std::fs::read_to_string(&state_file) {
+        Ok(text) => Some(text),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+        Err(e) => bail!("reading the orchestrator state {}: {e}", state_file.display()),
+    };
+    if let Some(text) = saved_state {
         let c = Curriculum::restore(&text).map_err(|e| {
             anyhow::anyhow!("{} is not a usable orchestrator state file: {e}", state_file.display())
         })?;
@@ -855,6 +879,13 @@ fn exe() -> Result<PathBuf> {
     std::env::current_exe().context("locating the legnav binary")
 }
 
+/// Whether the run directory holds a learner checkpoint, after a swap a crash interrupted is
+/// put back in order (each step logged).
+fn checkpoint_present(run_dir: &std::path::Path) -> Result<bool> {
+    let dir = legnav_learner::checkpoint_dir(run_dir);
+    legnav_policy::checkpoint::checkpoint_present(&dir).with_context(|| format!("checking {}", dir.display()))
+}
+
 fn spawn_learner(o: &TrainServiceOptions, resume: bool) -> Result<Child> {
     let _ = std::fs::remove_file(o.run_dir.join(ADDR_FILE));
     let mut cmd = Command::new(exe()?);
@@ -936,12 +967,22 @@ struct Supervised {
 /// SIGTERM asks the learner for a final checkpoint, then stops everything.
 pub fn run_train(o: TrainServiceOptions) -> Result<()> {
     std::fs::create_dir_all(&o.run_dir).with_context(|| format!("creating {}", o.run_dir.display()))?;
-    let has_checkpoint = legnav_learner::checkpoint_dir(&o.run_dir).join("state.postcard").exists();
+    let has_checkpoint = checkpoint_present(&o.run_dir)?;
     if has_checkpoint && !o.resume {
         bail!("{} already holds a run; continue it with --resume {0}", o.run_dir.display());
     }
+    if o.resume && !has_checkpoint {
+        bail!(
+            "{} holds no checkpoint to resume: the run stopped before its first one; start it \
+             again without --resume",
+            o.run_dir.display()
+        );
+    }
     if !o.resume {
-        std::fs::write(o.run_dir.join("config.toml"), o.preset.to_toml())?;
+        legnav_policy::checkpoint::write_atomically(
+            &o.run_dir.join("config.toml"),
+            o.preset.to_toml().as_bytes(),
+        )?;
     }
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
@@ -1012,7 +1053,8 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
             }
             tracing::warn!(%status, "the learner died; restarting it from its checkpoint");
             metrics::counter!("legnav_supervisor_restarts_total", "process" => "learner").increment(1);
-            learner = spawn_learner(&o, true)?;
+            // A learner that died before its first checkpoint starts afresh.
+            learner = spawn_learner(&o, checkpoint_present(&o.run_dir)?)?;
             addr = wait_for_addr(&o.run_dir, &mut learner)?;
             // Actors reconnect on their own, but to the new port: restart them against it.
             for a in &mut actors {
