@@ -30,6 +30,9 @@ fn percent_encode(q: &str) -> String {
         .collect()
 }
 
+/// An actor name that is script when a page inserts it as HTML (it ran in the dashboard once).
+const XSS_NAME: &str = "<img src=x onerror=document.title='pwned'>";
+
 #[test]
 fn service_metrics_scraped_directly_and_by_prometheus() {
     let dir = tempfile::tempdir().unwrap();
@@ -47,6 +50,8 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
     let actor = legnav()
         .args(["actor", "--learner", &grpc, "--envs", "4", "--chunk-steps", "16", "--id", "0"])
         .args(["--metrics-addr", &format!("127.0.0.1:{actor_port}")])
+        // A client-chosen name the dashboard must show as text, never run as markup.
+        .args(["--name", XSS_NAME])
         .spawn()
         .unwrap();
     procs.0.push(actor);
@@ -161,7 +166,14 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
                     "empty {series} line"
                 );
             }
-            assert!(first.contains("<td>0 actor</td>"), "no actor row:\n{first}");
+            assert!(
+                first.contains("<td>0 &lt;img src=x onerror=document.title='pwned'&gt;</td>"),
+                "no actor row with the name as text:\n{first}"
+            );
+            assert!(
+                !first.contains("<img src=\"x\"") && !first.contains("<title>pwned"),
+                "markup ran:\n{first}"
+            );
             assert!(first.contains("src=\"frame.png?t="), "no frame image");
             let steps = counter(&first);
             std::thread::sleep(Duration::from_secs(4));

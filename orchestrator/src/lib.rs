@@ -19,7 +19,11 @@ pub use curriculum::{Curriculum, CurriculumConfig};
 pub const LIVENESS_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// Every reason the orchestrator rejects a message for.
-pub const REJECTION_REASONS: [&str; 5] = ["auth", "version", "unknown_actor", "bad_episode", "rate_limited"];
+pub const REJECTION_REASONS: [&str; 6] =
+    ["auth", "version", "unknown_actor", "bad_episode", "rate_limited", "bad_name"];
+
+/// The longest actor name the registry keeps, in bytes (names label metrics and the dashboard).
+pub const MAX_ACTOR_NAME: usize = 64;
 
 /// Describes the orchestrator's metrics and sets its rejection counters to zero.
 pub fn describe_metrics() {
@@ -196,6 +200,13 @@ impl Orchestrator {
             )));
         }
         self.check_token(&req.token)?;
+        if req.name.len() > MAX_ACTOR_NAME || req.name.chars().any(char::is_control) {
+            self.reject("bad_name");
+            return Err(Status::invalid_argument(format!(
+                "an actor name has at most {MAX_ACTOR_NAME} bytes and no control characters (got {} bytes)",
+                req.name.len()
+            )));
+        }
         let id = if req.requested_id >= 0 && req.requested_id <= i64::from(u32::MAX) {
             req.requested_id as u32
         } else {
@@ -429,6 +440,26 @@ mod tests {
         assert_eq!(s.rejected_by_reason.get("auth"), Some(&1));
         assert_eq!(s.rejected_by_reason.get("unknown_actor"), Some(&1));
         assert_eq!(s.actors.len(), 2);
+    }
+
+    #[test]
+    fn actor_names_are_bounded() {
+        let mut o = orch(None);
+        let named = |o: &mut Orchestrator, name: String| {
+            o.register(&pb::RegisterRequest {
+                protocol_version: 1,
+                name,
+                requested_id: -1,
+                token: String::new(),
+            })
+        };
+        assert!(named(&mut o, "x".repeat(MAX_ACTOR_NAME)).is_ok());
+        let e = named(&mut o, "x".repeat(MAX_ACTOR_NAME + 1)).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().contains("at most 64 bytes"), "{}", e.message());
+        assert!(named(&mut o, "a\nb".into()).is_err());
+        let s = o.status(&LearnerSnapshot::default());
+        assert_eq!((s.rejected_by_reason.get("bad_name"), s.actors.len()), (Some(&2), 1));
     }
 
     #[test]
