@@ -339,8 +339,15 @@ pub fn run_driver(
                     tracing::warn!(frame = %goal.header.frame_id, "ignored a goal: {why}");
                     continue;
                 }
-                driver.set_goals(vec![Vec2::new(p.x as f32, p.y as f32)], WaypointFrame::Odom)?;
-                tracing::info!(x = p.x, y = p.y, "new goal");
+                // A goal from the network never ends the node: refused, it is counted and the
+                // robot goes on (stopping, if it was idle) as before.
+                match driver.set_goals(vec![Vec2::new(p.x as f32, p.y as f32)], WaypointFrame::Odom) {
+                    Ok(()) => tracing::info!(x = p.x, y = p.y, "new goal"),
+                    Err(e) => {
+                        summary.goals_rejected += 1;
+                        tracing::warn!("ignored a goal: {e}");
+                    }
+                }
             }
         }
 
@@ -484,9 +491,16 @@ pub(crate) fn wait_for_messages(
 /// Why a `PoseStamped` goal cannot be used, if it cannot: there is no TF here, so it must be
 /// in the odometry frame (an empty frame is taken to mean that one), and that frame must be
 /// known.
+/// The farthest a goal may be from the odometry origin, in metres: far beyond any room, and
+/// well inside f32 (a goal at 1e300 m was finite as f64 and infinite once the driver's f32).
+pub const MAX_GOAL_COORDINATE: f64 = 1.0e6;
+
 fn goal_refusal(goal_frame: &str, odom_frame: Option<&str>, [x, y]: [f64; 2]) -> Option<String> {
     if !(x.is_finite() && y.is_finite()) {
         return Some(format!("its position ({x}, {y}) is not finite"));
+    }
+    if x.abs() > MAX_GOAL_COORDINATE || y.abs() > MAX_GOAL_COORDINATE {
+        return Some(format!("its position ({x}, {y}) is beyond ±{MAX_GOAL_COORDINATE} m"));
     }
     match odom_frame {
         None => Some("no odometry has arrived yet, so its frame cannot be checked; send it again".into()),
@@ -599,6 +613,10 @@ mod tests {
         assert!(e.contains("`map`") && e.contains("`odom`"), "{e}");
         assert!(goal_refusal("odom", None, [1.0, 2.0]).expect("refused").contains("no odometry"));
         assert!(goal_refusal("odom", Some("odom"), [f64::NAN, 0.0]).expect("refused").contains("not finite"));
+        // Finite as f64, infinite as the driver's f32.
+        assert!(goal_refusal("odom", Some("odom"), [1e300, 0.0]).expect("refused").contains("beyond"));
+        assert!(goal_refusal("odom", Some("odom"), [0.0, -1e39]).expect("refused").contains("beyond"));
+        assert_eq!(goal_refusal("odom", Some("odom"), [-999_999.0, 5.0]), None);
     }
 
     #[test]
