@@ -741,3 +741,43 @@ fn an_actor_takes_its_batch_from_the_preset() {
     let s = wait_status(&addr, 10, "the actor's steps", |s| u(s, "env_steps") > 0);
     assert_eq!(u(&s, "env_steps"), 48, "{s}");
 }
+
+/// A learner thread that panics (injected after 3 updates) ends its process with an error
+/// instead of leaving a server that acknowledges nothing; the supervisor (tested with a killed
+/// learner) then restarts it from its checkpoint.
+#[test]
+fn a_panicked_learner_thread_ends_the_process_with_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let learner = legnav()
+        .args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
+        .args(["--metrics-addr", "off"])
+        .env(legnav_learner::PANIC_AT_UPDATE_ENV, "3")
+        .stderr(std::fs::File::create(dir.path().join("learner.err")).unwrap())
+        .spawn()
+        .unwrap();
+    let mut procs = Killed(vec![learner]);
+    let addr = wait_addr(&run);
+    let actor = legnav()
+        .args(["actor", "--learner", &addr, "--envs", "4", "--chunk-steps", "16", "--id", "0"])
+        .args(["--metrics-addr", "off", "--connect-timeout", "5"])
+        .spawn()
+        .unwrap();
+    procs.0.push(actor);
+    let start = Instant::now();
+    let status = loop {
+        if let Some(status) = procs.0[0].try_wait().unwrap() {
+            break status;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "the learner outlived its panicked thread:\n{}",
+            std::fs::read_to_string(dir.path().join("learner.err")).unwrap_or_default()
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    let err = std::fs::read_to_string(dir.path().join("learner.err")).unwrap();
+    assert!(!status.success(), "exit status {status}");
+    assert!(err.contains("learner thread panicked"), "{err}");
+    assert!(!run.join("learner.addr").exists(), "the address file outlived the learner");
+}

@@ -127,6 +127,16 @@ pub struct LearnerCore {
     shared: Arc<Mutex<Shared>>,
     run_state: Arc<dyn Fn() -> String + Send + Sync>,
     batch: Batch,
+    /// Fault injection ([`PANIC_AT_UPDATE_ENV`]): panic once this many updates are done.
+    panic_at_update: Option<u64>,
+}
+
+/// The environment variable that makes the learner thread panic once it has done that many
+/// updates: the test that a panicked learner thread ends its process sets it.
+pub const PANIC_AT_UPDATE_ENV: &str = "LEGNAV_PANIC_LEARNER_AT_UPDATE";
+
+fn panic_at_update() -> Option<u64> {
+    std::env::var(PANIC_AT_UPDATE_ENV).ok().and_then(|v| v.parse().ok())
 }
 
 fn locked(shared: &Mutex<Shared>) -> std::sync::MutexGuard<'_, Shared> {
@@ -157,7 +167,15 @@ impl LearnerCore {
             run_state: String::new(),
         };
         locked(&shared).limiter = state.limiter.clone();
-        Self { learner, state, settings, shared, run_state, batch: Batch::default() }
+        Self {
+            learner,
+            state,
+            settings,
+            shared,
+            run_state,
+            batch: Batch::default(),
+            panic_at_update: panic_at_update(),
+        }
     }
 
     /// Continues from `run_dir/checkpoint`; returns the orchestrator state it saved.
@@ -173,7 +191,15 @@ impl LearnerCore {
         // The limiter's slack is a setting, not state.
         state.limiter.tolerance = settings.tolerance_updates;
         let saved = std::mem::take(&mut state.run_state);
-        let mut core = Self { learner, state, settings, shared, run_state, batch: Batch::default() };
+        let mut core = Self {
+            learner,
+            state,
+            settings,
+            shared,
+            run_state,
+            batch: Batch::default(),
+            panic_at_update: panic_at_update(),
+        };
         core.publish();
         {
             let mut s = locked(&core.shared);
@@ -267,6 +293,9 @@ impl LearnerCore {
     }
 
     fn update(&mut self) {
+        if self.panic_at_update.is_some_and(|u| self.learner.updates() >= u) {
+            panic!("{PANIC_AT_UPDATE_ENV} reached: the learner thread panics as asked");
+        }
         let cfg = self.learner.config();
         let b = cfg.batch_size;
         self.state.buffer.sample(b, &mut self.state.rng, &mut self.batch);

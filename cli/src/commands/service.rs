@@ -204,6 +204,10 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         crate::dashboard::spawn_viewer(dashboard.clone(), sim.clone(), sources)?;
     }
     let (commands, learner_thread) = legnav_learner::spawn(core)?;
+    // Watched by the server loop: a learner thread that ends on its own (a panic) ends the
+    // process with an error, so that the supervisor restarts it from its checkpoint.
+    let learner_thread = Arc::new(learner_thread);
+    let learner_died = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let stopped = Arc::new(tokio::sync::Notify::new());
     let (registered, registration_grace): (Arc<dyn Fn(u32) -> bool + Send + Sync>, Duration) = match &embedded
@@ -253,6 +257,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     let budget = preset.service.total_env_steps;
     let supervisor = opts.supervisor_pid;
     let stop_commands = commands.clone();
+    let (thread_watch, died_watch) = (learner_thread.clone(), learner_died.clone());
     let result: Result<()> = rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind(&opts.listen)
             .await
@@ -265,6 +270,22 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         let shutdown = {
             let stopped = stopped.clone();
             let commands = stop_commands;
+            let (thread, died, learner_state) = (thread_watch, died_watch, shared.clone());
+            let thread_ended = async move {
+                while !thread.is_finished() {
+                    tokio::time::sleep(Duration::from_millis(200)).await;
+                }
+                // A thread that ran to its end marks the shared state stopped; one that
+                // panicked never gets there.
+                let mut state = lock(&learner_state);
+                if !state.stopped {
+                    // Stopped from now on: chunk handlers waiting for room give up.
+                    state.stopped = true;
+                    died.store(true, std::sync::atomic::Ordering::SeqCst);
+                    SERVING.store(false, std::sync::atomic::Ordering::Relaxed);
+                    tracing::error!("the learner thread stopped unexpectedly (it panicked): ending the process");
+                }
+            };
             let ticks = Ticks {
                 orchestrator: embedded.clone(),
                 stats: stats.clone(),
@@ -279,6 +300,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                 let reason = tokio::select! {
                     _ = stopped.notified() => None,
                     reason = run_ticks(ticks) => Some(reason),
+                    () = thread_ended => None,
                 };
                 if let Some(reason) = reason {
                     info!(reason, "stopping: writing the final checkpoint");
@@ -319,8 +341,13 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         server.stop();
     }
     drop(commands);
-    let _ = learner_thread.join();
+    if let Ok(handle) = Arc::try_unwrap(learner_thread) {
+        let _ = handle.join();
+    }
     let _ = std::fs::remove_file(opts.run_dir.join(ADDR_FILE));
+    if learner_died.load(std::sync::atomic::Ordering::SeqCst) {
+        bail!("the learner thread panicked (see the log above); the last checkpoint is intact");
+    }
     result
 }
 
