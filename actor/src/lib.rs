@@ -50,7 +50,7 @@ pub struct ActorConfig {
     pub chunk_steps: usize,
     pub profile: String,
     /// The run's shared token, presented on every call (`None`: the run has none).
-    pub token: Option<String>,
+    pub token: Option<legnav_proto::Secret>,
     /// The data plane for chunks and weights; the control plane is always gRPC.
     pub transport: TransportKind,
     /// Give up when the learner has been unreachable this long.
@@ -223,7 +223,7 @@ fn register(
         protocol_version: legnav_proto::PROTOCOL_VERSION,
         name: cfg.name.clone(),
         requested_id: id.map_or(-1, i64::from),
-        token: cfg.token.clone().unwrap_or_default(),
+        token: cfg.token.as_deref().unwrap_or_default().to_string(),
     };
     Ok(rt.block_on(orchestrator.register(request))?.into_inner())
 }

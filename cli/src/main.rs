@@ -964,7 +964,8 @@ fn run(cli: Cli) -> Result<()> {
                 envs,
                 chunk_steps,
                 profile,
-                token: legnav_transport::auth::load_token(token_file.as_deref())?,
+                token: legnav_transport::auth::load_token(token_file.as_deref())?
+                    .map(legnav_proto::Secret::new),
                 transport,
                 connect_timeout: std::time::Duration::from_secs(connect_timeout),
                 max_env_steps: max_steps,

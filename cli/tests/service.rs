@@ -781,3 +781,32 @@ fn a_panicked_learner_thread_ends_the_process_with_an_error() {
     assert!(err.contains("learner thread panicked"), "{err}");
     assert!(!run.join("learner.addr").exists(), "the address file outlived the learner");
 }
+
+/// SIGTERM to `legnav train` run with a token: the supervisor's shutdown call carries the token
+/// (it was refused without, the learner was killed 30 s later and the final checkpoint lost,
+/// with exit status 0), the learner confirms its final checkpoint and the run exits cleanly.
+#[test]
+fn sigterm_with_a_token_gets_a_final_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let token = dir.path().join("token");
+    std::fs::write(&token, "tok-0123456789abcdef").unwrap();
+    let log = dir.path().join("train.err");
+    let train = legnav()
+        .args(["train", "--preset", "smoke", "--run-dir", run.to_str().unwrap()])
+        .args(["--token-file", token.to_str().unwrap()])
+        .env("NO_COLOR", "1")
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let mut procs = Killed(vec![train]);
+    wait_addr(&run);
+    std::thread::sleep(Duration::from_secs(3));
+    terminate(&mut procs.0[0]);
+    let status = procs.0[0].wait().unwrap();
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "exit {status}:\n{text}");
+    assert!(text.contains("learner stopped") && text.contains("checkpoint=true"), "{text}");
+    assert!(!text.contains("did not confirm"), "{text}");
+    assert!(run.join("checkpoint/state.postcard").exists());
+}

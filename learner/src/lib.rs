@@ -45,7 +45,7 @@ pub struct LearnerSettings {
     pub max_policy_lag: u64,
     pub replay_capacity: usize,
     pub seed: u64,
-    pub token: Option<String>,
+    pub token: Option<legnav_proto::Secret>,
 }
 
 /// Counters shared by the learner thread and the gRPC handlers.

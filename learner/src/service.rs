@@ -311,7 +311,7 @@ impl Learner for LearnerService {
         request: Request<pb::ShutdownRequest>,
     ) -> Result<Response<pb::ShutdownReply>, Status> {
         if let Some(t) = &self.token
-            && &request.get_ref().token != t
+            && !legnav_proto::same_secret(request.get_ref().token.as_bytes(), t.as_bytes())
         {
             locked(&self.shared).reject("auth");
             return Err(Status::unauthenticated("wrong or missing run token"));

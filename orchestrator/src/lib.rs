@@ -180,7 +180,7 @@ impl Orchestrator {
 
     fn check_token(&mut self, token: &str) -> Result<(), Status> {
         match &self.token {
-            Some(t) if t != token => {
+            Some(t) if !legnav_proto::same_secret(t.as_bytes(), token.as_bytes()) => {
                 self.reject("auth");
                 tracing::warn!("rejected a registration with a wrong token");
                 Err(Status::unauthenticated("wrong or missing run token"))

@@ -16,3 +16,50 @@ pub const PROTOCOL_VERSION: u32 = 1;
 /// gRPC message-size limit both ends set (weights blobs are 1–3 MB; chunks of 64 envs × 16
 /// steps are about 1 MB in f32).
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
+
+/// A run token held in a config: it derefs to the text, and its `Debug` never shows it, so
+/// configs can derive `Debug` and be logged.
+#[derive(Clone, PartialEq, Eq)]
+pub struct Secret(String);
+
+impl Secret {
+    pub fn new(text: impl Into<String>) -> Self {
+        Self(text.into())
+    }
+}
+
+impl std::ops::Deref for Secret {
+    type Target = str;
+    fn deref(&self) -> &str {
+        &self.0
+    }
+}
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Secret(<redacted>)")
+    }
+}
+
+/// Whether two secrets (run tokens) are equal, in time independent of where they first
+/// differ: every role compares tokens with this, never with `==`.
+pub fn same_secret(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn secrets_compare_and_never_print() {
+        let s = Secret::new("hunter2-token");
+        assert_eq!(&*s, "hunter2-token");
+        assert_eq!(format!("{:?}", Some(s.clone())), "Some(Secret(<redacted>))");
+        assert!(same_secret(s.as_bytes(), b"hunter2-token") && !same_secret(s.as_bytes(), b"hunter2-tokeN"));
+        assert!(!same_secret(b"abc", b"ab"));
+    }
+}

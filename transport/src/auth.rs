@@ -10,6 +10,8 @@
 use std::path::Path;
 use std::sync::Arc;
 
+use legnav_proto::same_secret as same;
+
 use tonic::metadata::MetadataValue;
 use tonic::service::Interceptor;
 use tonic::{Request, Status};
@@ -49,14 +51,6 @@ pub fn load_token(file: Option<&Path>) -> Result<Option<String>, TokenError> {
         Ok(t) if !t.trim().is_empty() => checked(&t, TOKEN_ENV).map(Some),
         _ => Ok(None),
     }
-}
-
-/// Compares in time independent of where the inputs first differ.
-fn same(a: &[u8], b: &[u8]) -> bool {
-    if a.len() != b.len() {
-        return false;
-    }
-    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 /// A client interceptor that presents the token (or nothing, for runs without one).

@@ -138,7 +138,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         max_policy_lag: preset.service.max_policy_lag,
         replay_capacity: preset.run.replay_capacity,
         seed: preset.seed,
-        token: opts.token.clone(),
+        token: opts.token.clone().map(legnav_proto::Secret::new),
     };
     let has_checkpoint = checkpoint_present(&opts.run_dir)?;
     if opts.resume && !has_checkpoint {
@@ -1060,7 +1060,9 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
         if stop.load(std::sync::atomic::Ordering::SeqCst) {
             info!("stopping: asking the learner for a final checkpoint");
             let reply = rt.block_on(async {
-                let mut c = pb::learner_client::LearnerClient::connect(addr.clone()).await?;
+                let channel = legnav_transport::grpc::connect_channel(&addr, Duration::from_secs(5)).await?;
+                // The call carries the run's token like every other (it was refused without).
+                let mut c = legnav_transport::grpc::learner_client(channel, o.token.as_deref());
                 anyhow::Ok(
                     c.shutdown(pb::ShutdownRequest { token: o.token.clone().unwrap_or_default() })
                         .await?
@@ -1068,10 +1070,18 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
                 )
             });
             match reply {
-                Ok(r) => info!(checkpoint = r.checkpoint_written, "learner stopped"),
-                Err(e) => tracing::warn!(error = %e, "the learner did not confirm its final checkpoint"),
+                Ok(r) => {
+                    info!(checkpoint = r.checkpoint_written, "learner stopped");
+                    break Ok(());
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, "the learner did not confirm its final checkpoint");
+                    break Err(anyhow::anyhow!(
+                        "stopping: the learner did not confirm its final checkpoint ({e}); the run \
+                         resumes from its last periodic one"
+                    ));
+                }
             }
-            break Ok(());
         }
         if let Some(status) = learner.try_wait()? {
             if status.success() {
