@@ -268,9 +268,17 @@ impl Orchestrator {
             return Err(Status::failed_precondition("protocol version"));
         }
         self.known(batch.actor_id)?.last_seen = Instant::now();
+        // The scenario labels a metric series: only names the curriculum knows, so that a
+        // client cannot mint series without end.
+        let unlocked = self.curriculum.unlocked();
+        let known_scenario =
+            |name: &str| curriculum::TRAINING_SCENARIOS.contains(&name) || unlocked.iter().any(|u| u == name);
         for e in &batch.episodes {
             let outcome = pb::Outcome::try_from(e.outcome).unwrap_or(pb::Outcome::Unspecified);
-            if outcome == pb::Outcome::Unspecified || !e.episode_return.is_finite() {
+            if outcome == pb::Outcome::Unspecified
+                || !e.episode_return.is_finite()
+                || !known_scenario(&e.scenario)
+            {
                 self.reject("bad_episode");
                 continue;
             }
@@ -486,6 +494,7 @@ mod tests {
             .map(|k| pb::EpisodeReport {
                 outcome: if k < 7 { pb::Outcome::Goal as i32 } else { pb::Outcome::Timeout as i32 },
                 episode_return: 1.0,
+                scenario: "random".into(),
                 ..Default::default()
             })
             .collect();
@@ -504,10 +513,22 @@ mod tests {
             .map(|_| pb::EpisodeReport {
                 outcome: pb::Outcome::Timeout as i32,
                 episode_return: -1.0,
+                scenario: "random".into(),
                 ..Default::default()
             })
             .collect();
         o.report(&pb::EpisodeBatch { protocol_version: 1, actor_id: 0, episodes: timeouts }).unwrap();
+        // A scenario no curriculum knows is refused (it would label a new metric series).
+        let unknown = vec![pb::EpisodeReport {
+            outcome: pb::Outcome::Goal as i32,
+            episode_return: 1.0,
+            scenario: "x<script>".repeat(40),
+            ..Default::default()
+        }];
+        o.report(&pb::EpisodeBatch { protocol_version: 1, actor_id: 0, episodes: unknown }).unwrap();
+        let s = o.status(&LearnerSnapshot::default());
+        assert_eq!(s.rejected_by_reason.get("bad_episode"), Some(&1));
+        assert_eq!(s.recent_outcomes.unwrap().episodes, 10, "the refused episode was counted");
         let r = o.status(&LearnerSnapshot::default()).recent_outcomes.unwrap();
         assert_eq!(r.episodes, 10);
         assert!((r.goal - 0.2).abs() < 1e-12 && (r.timeout - 0.8).abs() < 1e-12, "{r:?}");
