@@ -564,6 +564,35 @@ fn resuming_a_run_without_a_checkpoint_is_an_error() {
     assert!(!dir.path().join("checkpoint").exists());
 }
 
+/// An orchestrator state file that exists but cannot be read (here a directory) stops the
+/// orchestrator with the path named; it used to start a fresh curriculum at level 0.
+#[test]
+fn an_unreadable_orchestrator_state_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::create_dir(dir.path().join("orchestrator-state.json")).unwrap();
+    let run = dir.path().to_str().unwrap();
+    let out = legnav(&[
+        "orchestrator",
+        "--preset",
+        "smoke",
+        "--run-dir",
+        run,
+        "--listen",
+        "127.0.0.1:0",
+        "--learner",
+        "http://127.0.0.1:9",
+        "--metrics-addr",
+        "off",
+    ]);
+    assert!(!out.status.success(), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("reading the orchestrator state")
+            && stderr(&out).contains("orchestrator-state.json"),
+        "{}",
+        stderr(&out)
+    );
+}
+
 /// `--log-format json` makes every log line a JSON object with its level and fields.
 #[test]
 fn json_logs_are_one_object_per_line() {
