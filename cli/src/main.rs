@@ -936,9 +936,8 @@ fn run(cli: Cli) -> Result<()> {
             if envs == 0 || chunk_steps == 0 {
                 anyhow::bail!("--envs and --chunk-steps must be at least 1");
             }
-            let max_name = legnav_orchestrator::MAX_ACTOR_NAME;
-            if name.len() > max_name || name.chars().any(char::is_control) {
-                anyhow::bail!("--name: at most {max_name} bytes and no control characters");
+            if let Some(problem) = legnav_orchestrator::actor_name_problem(&name) {
+                anyhow::bail!("--name: {problem}");
             }
             // An actor only dials out: the client side of its TLS.
             tls.apply()?;

@@ -167,15 +167,18 @@ impl LearnerCore {
             run_state: String::new(),
         };
         locked(&shared).limiter = state.limiter.clone();
-        Self {
-            learner,
-            state,
-            settings,
-            shared,
-            run_state,
-            batch: Batch::default(),
-            panic_at_update: panic_at_update(),
-        }
+        Self::assemble(learner, state, settings, shared, run_state)
+    }
+
+    fn assemble(
+        learner: OffPolicy,
+        state: LearnerState,
+        settings: LearnerSettings,
+        shared: Arc<Mutex<Shared>>,
+        run_state: Arc<dyn Fn() -> String + Send + Sync>,
+    ) -> Self {
+        let panic_at_update = panic_at_update();
+        Self { learner, state, settings, shared, run_state, batch: Batch::default(), panic_at_update }
     }
 
     /// Continues from `run_dir/checkpoint`; returns the orchestrator state it saved.
@@ -191,15 +194,7 @@ impl LearnerCore {
         // The limiter's slack is a setting, not state.
         state.limiter.tolerance = settings.tolerance_updates;
         let saved = std::mem::take(&mut state.run_state);
-        let mut core = Self {
-            learner,
-            state,
-            settings,
-            shared,
-            run_state,
-            batch: Batch::default(),
-            panic_at_update: panic_at_update(),
-        };
+        let mut core = Self::assemble(learner, state, settings, shared, run_state);
         core.publish();
         {
             let mut s = locked(&core.shared);

@@ -25,6 +25,17 @@ pub const REJECTION_REASONS: [&str; 6] =
 /// The longest actor name the registry keeps, in bytes (names label metrics and the dashboard).
 pub const MAX_ACTOR_NAME: usize = 64;
 
+/// Why `name` cannot name an actor: longer than [`MAX_ACTOR_NAME`] bytes or holding a control
+/// character. The registry and `legnav actor --name` both check with this.
+pub fn actor_name_problem(name: &str) -> Option<String> {
+    (name.len() > MAX_ACTOR_NAME || name.chars().any(char::is_control)).then(|| {
+        format!(
+            "an actor name has at most {MAX_ACTOR_NAME} bytes and no control characters (got {} bytes)",
+            name.len()
+        )
+    })
+}
+
 /// Describes the orchestrator's metrics and sets its rejection counters to zero.
 pub fn describe_metrics() {
     metrics::describe_gauge!("legnav_curriculum_level", "highest unlocked training scenario (0-6)");
@@ -200,12 +211,9 @@ impl Orchestrator {
             )));
         }
         self.check_token(&req.token)?;
-        if req.name.len() > MAX_ACTOR_NAME || req.name.chars().any(char::is_control) {
+        if let Some(problem) = actor_name_problem(&req.name) {
             self.reject("bad_name");
-            return Err(Status::invalid_argument(format!(
-                "an actor name has at most {MAX_ACTOR_NAME} bytes and no control characters (got {} bytes)",
-                req.name.len()
-            )));
+            return Err(Status::invalid_argument(problem));
         }
         let id = if req.requested_id >= 0 && req.requested_id <= i64::from(u32::MAX) {
             req.requested_id as u32

@@ -57,7 +57,7 @@ pub enum CheckpointError {
     State(String, String),
 }
 
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io { path: path.to_path_buf(), source }
 }
 
@@ -166,6 +166,10 @@ struct NamedTensor {
     id: u64,
     shape: Vec<usize>,
     values: Vec<f32>,
+}
+
+fn all_finite(tensors: &[NamedTensor]) -> bool {
+    tensors.iter().all(|t| t.values.iter().all(|v| v.is_finite()))
 }
 
 /// Collects every float parameter with its module path.
@@ -532,6 +536,12 @@ pub struct TrainerState<S> {
 }
 
 impl OffPolicy {
+    /// Whether every parameter of every network (encoders, actor, critics, their targets and
+    /// log α) is finite: the learner publishes and checkpoints only networks that are.
+    pub fn parameters_finite(&self) -> bool {
+        all_finite(&self.all_tensors())
+    }
+
     fn all_tensors(&self) -> Vec<NamedTensor> {
         let mut t = Vec::new();
         collect(&self.nets.encoder, "encoder", &mut t);
@@ -568,7 +578,9 @@ impl OffPolicy {
         weights_version: u64,
         profile: Option<&str>,
     ) -> Result<(), CheckpointError> {
-        if !self.parameters_finite() {
+        // One read of every parameter: checked, then written.
+        let tensors = self.all_tensors();
+        if !all_finite(&tensors) {
             return Err(CheckpointError::NonFiniteNetworks);
         }
         let what = dir.display().to_string();
@@ -576,7 +588,6 @@ impl OffPolicy {
         crate::durable::replace_dir(dir, |tmp| {
             let policy = self.policy_bytes(weights_version, profile).map_err(fail)?;
             std::fs::write(tmp.join("policy.safetensors"), policy).map_err(io(tmp))?;
-            let tensors = self.all_tensors();
             let param_ids: BTreeMap<String, u64> = tensors.iter().map(|t| (t.name.clone(), t.id)).collect();
             let header = serde_json::to_string(&self.policy_header(weights_version, profile))
                 .map_err(|e| fail(e.to_string()))?;

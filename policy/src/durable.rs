@@ -14,7 +14,7 @@ use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use crate::checkpoint::CheckpointError;
+use crate::checkpoint::{CheckpointError, io};
 
 /// The environment variable that makes a process abort right after the named step of a
 /// checkpoint swap ([`SWAP_STEPS`]): the crash-injection tests set it on a child process.
@@ -24,10 +24,6 @@ pub const CRASH_AFTER_ENV: &str = "LEGNAV_CRASH_AFTER_CHECKPOINT_STEP";
 /// `exchanged` on the atomic one).
 pub const SWAP_STEPS: [&str; 7] =
     ["written", "synced", "exchanged", "aside", "renamed-in", "parent-synced", "old-removed"];
-
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
-    move |source| CheckpointError::Io { path: path.to_path_buf(), source }
-}
 
 /// Aborts the process (no destructor, no flush) if the crash-injection variable names `step`.
 fn crash_point(step: &str) {

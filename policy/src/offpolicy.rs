@@ -491,20 +491,6 @@ impl OffPolicy {
         Losses { critic, actor, alpha_loss: f32::NAN, alpha, entropy: f32::NAN, skipped: Some(step) }
     }
 
-    /// Whether every parameter of every network (encoders, actor, critics, their targets and
-    /// log α) is finite: the learner publishes and checkpoints only networks that are.
-    pub fn parameters_finite(&self) -> bool {
-        let n = &self.nets;
-        let mut check = AllFinite(true);
-        n.encoder.visit(&mut check);
-        n.target_encoder.visit(&mut check);
-        n.actor.visit(&mut check);
-        n.critics.visit(&mut check);
-        n.targets.visit(&mut check);
-        n.log_alpha.visit(&mut check);
-        check.0
-    }
-
     /// The current policy, as an inference copy (cached until the next update).
     pub fn policy(&mut self) -> &Policy {
         self.acting.get_or_insert_with(|| {
@@ -672,18 +658,6 @@ impl OffPolicy {
     }
     pub fn critic_count(&self) -> usize {
         self.nets.critics.nets.len()
-    }
-}
-
-/// Whether every float parameter it visits is finite.
-struct AllFinite(bool);
-
-impl ModuleVisitor for AllFinite {
-    fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
-        if self.0 {
-            let values = p.val().into_data().try_to_vec::<f32>().unwrap_or_default();
-            self.0 = values.iter().all(|v| v.is_finite());
-        }
     }
 }
 
