@@ -249,10 +249,9 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     let sim = SimConfig::profile(&cfg.profile)?;
     let model = SimModel::new(sim.clone())?;
-    let frames = sim.observation.frames;
     let layout = Layout {
         observation_len: sim.observation_len(),
-        global_len: 3 * frames + 5,
+        global_len: sim.global_len(),
         frame_len: sim.lidar.rays,
     };
     let (o, n) = (layout.observation_len, cfg.envs);
@@ -292,9 +291,11 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
         loop {
             match link.data.newer_weights(weights_version) {
                 Ok(Some(w)) => {
-                    let (_, p) =
-                        legnav_policy::checkpoint::load_policy(&w.policy, &format!("weights v{}", w.version))
-                            .map_err(|e| ActorError::Weights(e.to_string()))?;
+                    let (_, p) = legnav_policy::policy_file::load_policy(
+                        &w.policy,
+                        &format!("weights v{}", w.version),
+                    )
+                    .map_err(|e| ActorError::Weights(e.to_string()))?;
                     policy = Some(p);
                     weights_version = w.version;
                     cache.invalidate();

@@ -123,7 +123,7 @@ fn view(state: &DashboardState, sim: SimConfig, sources: &ViewerSources) -> anyh
                 last_load = Instant::now();
                 if let Some((v, bytes)) = (sources.weights)()
                     && v != version
-                    && let Ok((_, p)) = legnav_policy::checkpoint::load_policy(&bytes, "dashboard weights")
+                    && let Ok((_, p)) = legnav_policy::policy_file::load_policy(&bytes, "dashboard weights")
                 {
                     policy = Some(p);
                     version = v;

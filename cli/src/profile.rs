@@ -57,7 +57,7 @@ pub struct ScenarioArgs {
 impl ScenarioArgs {
     /// The model with the built-in and user scenarios, and the name to run.
     pub fn model(&self, cfg: SimConfig) -> Result<(std::sync::Arc<legnav_sim::SimModel>, String)> {
-        let mut scenarios = legnav_sim::scenario::builtin_scenarios();
+        let mut scenarios = legnav_sim::scenario_file::builtin_scenarios();
         let mut first_user = None;
         for path in &self.scenario_file {
             let text = std::fs::read_to_string(path)

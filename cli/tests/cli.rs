@@ -436,7 +436,7 @@ fn train_single_process_ppo_writes_a_run_and_resumes_it() {
         assert!(run.join(f).exists(), "{f} missing");
     }
     let policy = std::fs::read(run.join("policy.safetensors")).unwrap();
-    let header = legnav_policy::checkpoint::read_policy_header(&policy, "policy").unwrap();
+    let header = legnav_policy::policy_file::read_policy_header(&policy, "policy").unwrap();
     assert_eq!((header.algo.as_str(), header.updates), ("ppo", 3));
     let out = legnav(&["train", "--single-process", "--resume", run_s, "--steps", "160"]);
     assert!(out.status.success(), "{}", stderr(&out));

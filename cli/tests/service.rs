@@ -354,7 +354,7 @@ fn supervisor_restarts_a_killed_learner_and_no_child_outlives_it() {
     // Its final checkpoint holds the weights of (nearly) its last update: they are published
     // every 4 updates, while the periodic checkpoints come every 100.
     let policy = std::fs::read(run.join("policy.safetensors")).unwrap();
-    let header = legnav_policy::checkpoint::read_policy_header(&policy, "policy").unwrap();
+    let header = legnav_policy::policy_file::read_policy_header(&policy, "policy").unwrap();
     assert!(
         header.updates + 4 >= updates,
         "last checkpoint at {} updates, the learner had {updates}",
@@ -412,7 +412,7 @@ fn lock_step_service_reproduces_the_single_process_learner() {
     assert_eq!(u(&s, "env_steps"), (envs * steps) as u64);
     assert_eq!(u(&s, "learner_updates"), updates, "strict lock-step took other updates: {s}");
     terminate(&mut procs.0[0]);
-    let (_, service_policy) = legnav_policy::checkpoint::load_policy(
+    let (_, service_policy) = legnav_policy::policy_file::load_policy(
         &std::fs::read(run.join("policy.safetensors")).unwrap(),
         "service",
     )

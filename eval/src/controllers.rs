@@ -11,7 +11,7 @@ mod mppi;
 use std::path::{Path, PathBuf};
 
 use legnav_policy::acting::{ActMode, Policy, TokenCache};
-use legnav_policy::checkpoint::{PolicyHeader, load_policy_file};
+use legnav_policy::policy_file::{PolicyHeader, load_policy_file};
 use legnav_sim::SimConfig;
 use legnav_sim::geometry::Vec2;
 use legnav_sim::observation::{ObservationView, decode, ray_angle};
@@ -308,7 +308,7 @@ pub fn check_compatible(header: &PolicyHeader, cfg: &SimConfig) -> Result<(), St
             legnav_sim::observation::ObservationScale::of(cfg)
         ));
     }
-    if !legnav_policy::checkpoint::SQUASHINGS.contains(&header.action_squashing.as_str()) {
+    if !legnav_policy::policy_file::SQUASHINGS.contains(&header.action_squashing.as_str()) {
         return Err(format!("unknown action squashing `{}`", header.action_squashing));
     }
     Ok(())

@@ -25,7 +25,7 @@ pub enum EvalError {
     #[error("simulator: {0}")]
     Sim(#[from] legnav_sim::SimError),
     #[error("policy {path}: {source}")]
-    Policy { path: String, source: Box<legnav_policy::checkpoint::CheckpointError> },
+    Policy { path: String, source: Box<legnav_policy::policy_file::CheckpointError> },
     #[error("policy {0}: {1}")]
     Incompatible(String, String),
     #[error("controller spec {0:?}: {1}")]

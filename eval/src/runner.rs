@@ -215,7 +215,7 @@ fn cell_model(
     cell: &Cell,
     files: &[(String, String)],
 ) -> Result<(std::sync::Arc<SimModel>, legnav_sim::EpisodeSettings), EvalError> {
-    let mut scenarios = legnav_sim::scenario::builtin_scenarios();
+    let mut scenarios = legnav_sim::scenario_file::builtin_scenarios();
     for (origin, text) in files {
         let parsed = legnav_sim::scenario_file::FileScenario::from_toml(text, origin)
             .map_err(|e| EvalError::Spec(origin.clone(), e.to_string()))?;

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use legnav_eval::Controller;
 use legnav_eval::controllers::{Learned, check_compatible};
-use legnav_policy::checkpoint::read_policy_header;
+use legnav_policy::policy_file::read_policy_header;
 use legnav_sim::{Env, EpisodeSettings, SimConfig, SimModel};
 
 fn models_dir() -> PathBuf {

@@ -24,8 +24,8 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use legnav_policy::checkpoint::CheckpointError;
 use legnav_policy::offpolicy::OffPolicy;
+use legnav_policy::policy_file::CheckpointError;
 use legnav_policy::replay::{Batch, ReplayBuffer};
 use legnav_proto::chunk::DecodedChunk;
 use legnav_proto::v1 as pb;
@@ -278,7 +278,7 @@ impl LearnerCore {
         }
         saved?;
         if let Some(w) = &locked(&self.shared).weights {
-            legnav_policy::checkpoint::write_atomically(
+            legnav_policy::durable::write_atomically(
                 &self.settings.run_dir.join("policy.safetensors"),
                 &w.policy,
             )?;

@@ -7,21 +7,13 @@ use rand_distr::{Distribution, StandardNormal};
 
 use crate::encoder::Encoder;
 use crate::nets::{Actor, GaussianActor};
+use crate::tensors::{matrix, to_vec};
 
 /// Standard-normal noise from our own generator (not the device's), so that a run can be
 /// checkpointed and resumed bit for bit.
 pub fn normal_noise<R: Rng + ?Sized>(rng: &mut R, rows: usize, cols: usize, device: &Device) -> Tensor<2> {
     let values: Vec<f32> = (0..rows * cols).map(|_| StandardNormal.sample(rng)).collect();
     Tensor::<2>::from_data(TensorData::new(values, [rows, cols]), device)
-}
-
-pub(crate) fn matrix(values: &[f32], rows: usize, cols: usize, device: &Device) -> Tensor<2> {
-    Tensor::<2>::from_data(TensorData::new(values.to_vec(), [rows, cols]), device)
-}
-
-pub(crate) fn to_vec(t: Tensor<2>) -> Vec<f32> {
-    let n = t.shape().num_elements();
-    t.into_data().try_to_vec::<f32>().unwrap_or_else(|_| vec![f32::NAN; n])
 }
 
 /// Deterministic (tanh μ) or stochastic (tanh of a Gaussian sample) actions.

@@ -9,9 +9,10 @@ use burn::module::Module;
 use burn::nn::conv::{Conv1d, Conv1dConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig1d};
 use burn::prelude::*;
-use burn::tensor::activation::{relu, softmax};
+use burn::tensor::activation::relu;
 use serde::{Deserialize, Serialize};
 
+use crate::attention::FrameAttention;
 use crate::frame_tokens::frame_tokens;
 use crate::nets::Mlp;
 
@@ -104,56 +105,6 @@ impl CalfConfig {
                 (out, low, total - low)
             })
             .collect()
-    }
-}
-
-/// One temporal self-attention layer: bias-free Q, K, V and output projections, softmax over
-/// the N frames without positional encoding, residual and LayerNorm (no feed-forward block).
-#[derive(Module, Debug)]
-pub struct FrameAttention {
-    query: Linear,
-    key: Linear,
-    value: Linear,
-    output: Linear,
-    norm: LayerNorm,
-    heads: usize,
-}
-
-impl FrameAttention {
-    fn new(width: usize, heads: usize, epsilon: f64, device: &Device) -> Self {
-        let proj = || LinearConfig::new(width, width).with_bias(false).init(device);
-        Self {
-            query: proj(),
-            key: proj(),
-            value: proj(),
-            output: proj(),
-            norm: LayerNormConfig::new(width).with_epsilon(epsilon).init(device),
-            heads,
-        }
-    }
-
-    /// The query, key, value and output projections.
-    pub fn projections(&self) -> [&Linear; 4] {
-        [&self.query, &self.key, &self.value, &self.output]
-    }
-    pub fn norm(&self) -> &LayerNorm {
-        &self.norm
-    }
-    pub fn heads(&self) -> usize {
-        self.heads
-    }
-
-    /// [B, N, W] → [B, N, W].
-    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let [b, n, w] = x.dims();
-        let (h, d) = (self.heads, w / self.heads);
-        let split = |t: Tensor<3>| t.reshape([b, n, h, d]).swap_dims(1, 2); // [B, H, N, d]
-        let q = split(self.query.forward(x.clone()));
-        let k = split(self.key.forward(x.clone()));
-        let v = split(self.value.forward(x.clone()));
-        let scores = q.matmul(k.swap_dims(2, 3)).div_scalar((d as f32).sqrt());
-        let context = softmax(scores, 3).matmul(v).swap_dims(1, 2).reshape([b, n, w]);
-        self.norm.forward(x + self.output.forward(context))
     }
 }
 
@@ -253,6 +204,24 @@ impl Calf {
         self.layer_norm_epsilon
     }
 
+    /// The layers torch's fast path reads.
+    #[cfg(feature = "tch")]
+    pub(crate) fn layers(&self) -> crate::torch_calf::CalfLayers<'_> {
+        crate::torch_calf::CalfLayers {
+            convs: &self.convs,
+            circular: &self.circular,
+            token: &self.token,
+            token_norm: &self.token_norm,
+            attention: &self.attention,
+            fusion: &self.fusion,
+            frames: self.frames,
+            rays: self.rays,
+            global_len: self.global_len,
+            token_len: self.token_len,
+            layer_norm_epsilon: self.layer_norm_epsilon,
+        }
+    }
+
     /// The embedding from the frame tokens [B, N, token] (oldest first) and the global state.
     pub fn embed_tokens(&self, tokens: Tensor<3>, global: Tensor<2>) -> Tensor<2> {
         let [b, n, w] = tokens.dims();
@@ -264,7 +233,7 @@ impl Calf {
     /// The full forward pass on observations [B, g + N·R].
     pub fn forward(&self, obs: Tensor<2>) -> Tensor<2> {
         #[cfg(feature = "tch")]
-        if let Some(embedding) = crate::torch_calf::embedding(self, &obs) {
+        if let Some(embedding) = crate::torch_calf::embedding(&self.layers(), &obs) {
             return embedding;
         }
         let [b, _] = obs.dims();

@@ -14,7 +14,7 @@ use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use crate::checkpoint::{CheckpointError, io};
+use crate::policy_file::{CheckpointError, io};
 
 /// The environment variable that makes a process abort right after the named step of a
 /// checkpoint swap ([`SWAP_STEPS`]): the crash-injection tests set it on a child process.

@@ -1,23 +1,10 @@
 //! CALF's per-frame stack, scan → convolutions → token: burn's layers, or on a LibTorch device
 //! one operation whose gradient comes from torch's own autograd (`torch_calf.rs`, which says why).
 
+use burn::nn::Linear;
 use burn::nn::conv::Conv1d;
-use burn::nn::{Linear, PaddingConfig1d};
 use burn::prelude::*;
 use burn::tensor::activation::relu;
-
-/// One convolution as torch runs it: its shape, its stride, and `(low, high)` padding, of zeros
-/// or (`circular`) wrapped from the other end of the scan.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct ConvGeometry {
-    pub channels_in: usize,
-    pub channels_out: usize,
-    pub kernel: usize,
-    pub stride: usize,
-    pub low: usize,
-    pub high: usize,
-    pub circular: bool,
-}
 
 /// The per-frame token of each scan: [M, R] → [M, token], `relu(token(flatten(relu(conv_L(…
 /// relu(conv_1(pad(x))))))))`. `circular[i]` is layer i's wrap-around padding (valid convolutions
@@ -58,35 +45,6 @@ pub fn wrap(x: Tensor<3>, low: usize, high: usize) -> Tensor<3> {
     Tensor::cat(parts, 2)
 }
 
-/// Each layer's geometry, if torch can run every one of them as burn would: a bias, unit
-/// dilation, one group, and explicit or valid padding.
-#[cfg_attr(not(feature = "tch"), allow(dead_code))]
-pub(crate) fn geometry(convs: &[Conv1d], circular: &[(usize, usize)]) -> Option<Vec<ConvGeometry>> {
-    convs
-        .iter()
-        .enumerate()
-        .map(|(i, conv)| {
-            let (low, high) = match (circular.get(i), &conv.padding) {
-                (Some(&wrapped), PaddingConfig1d::Valid) => wrapped,
-                (None, PaddingConfig1d::Valid) => (0, 0),
-                (None, PaddingConfig1d::Explicit(low, high)) => (*low, *high),
-                _ => return None,
-            };
-            let plain = conv.bias.is_some() && conv.dilation == 1 && conv.groups == 1;
-            let [channels_out, channels_in, kernel] = conv.weight.dims();
-            plain.then_some(ConvGeometry {
-                channels_in,
-                channels_out,
-                kernel,
-                stride: conv.stride,
-                low,
-                high,
-                circular: circular.get(i).is_some(),
-            })
-        })
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -95,6 +53,7 @@ mod tests {
     #[cfg(feature = "tch")]
     use crate::torch_calf::tests::{assert_close, libtorch};
     use burn::module::Param;
+    use burn::nn::PaddingConfig1d;
     use burn::nn::conv::Conv1dConfig;
 
     fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -228,41 +187,5 @@ mod tests {
         let calf = crate::calf::Calf::new(cfg, device);
         let (convs, circular, token) = calf.frame_stack();
         (convs.to_vec(), circular.to_vec(), token.clone())
-    }
-
-    #[test]
-    fn only_plain_convolutions_run_in_torch() {
-        let device = crate::cpu_device();
-        let conv = |padding| Conv1dConfig::new(2, 3, 3).with_stride(2).with_padding(padding).init(&device);
-        let zero = conv(PaddingConfig1d::Explicit(1, 2));
-        assert_eq!(
-            geometry(std::slice::from_ref(&zero), &[]),
-            Some(vec![ConvGeometry {
-                channels_in: 2,
-                channels_out: 3,
-                kernel: 3,
-                stride: 2,
-                low: 1,
-                high: 2,
-                circular: false
-            }])
-        );
-        let valid = conv(PaddingConfig1d::Valid);
-        assert_eq!(
-            geometry(std::slice::from_ref(&valid), &[(3, 1)]),
-            Some(vec![ConvGeometry {
-                channels_in: 2,
-                channels_out: 3,
-                kernel: 3,
-                stride: 2,
-                low: 3,
-                high: 1,
-                circular: true
-            }])
-        );
-        // Wrapped padding on top of the convolution's own zeros, and no bias, stay with burn.
-        assert_eq!(geometry(std::slice::from_ref(&zero), &[(1, 1)]), None);
-        let unbiased = Conv1d { bias: None, ..valid };
-        assert_eq!(geometry(&[unbiased], &[]), None);
     }
 }

@@ -16,8 +16,10 @@
 //! - [`train`]: the single-process off-policy loop over any [`legnav_sim::batch::BatchEnv`].
 
 pub mod acting;
+pub mod attention;
 pub mod calf;
 pub mod checkpoint;
+mod conv_geometry;
 pub mod device;
 pub mod durable;
 pub mod encoder;
@@ -25,11 +27,13 @@ pub mod frame_tokens;
 pub mod grads;
 pub mod nets;
 pub mod offpolicy;
+pub mod policy_file;
 pub mod ppo;
 pub mod preset;
 pub mod quantile;
 pub mod replay;
 pub mod tagd;
+pub mod tensors;
 #[cfg(feature = "tch")]
 mod torch_calf;
 pub mod train;

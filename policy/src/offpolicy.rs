@@ -14,13 +14,14 @@ use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 
-use crate::acting::{ActMode, Policy, matrix, normal_noise};
+use crate::acting::{ActMode, Policy, normal_noise};
 use crate::calf::CalfConfig;
 use crate::encoder::{Encoder, EncoderSpec};
 use crate::grads::{add_scaled, clip_global_norm, global_norm};
 use crate::nets::{ActionHead, Actor, Critic, Critics, LogAlpha};
 use crate::quantile::{fused_quantile_huber, quantile_huber_loss};
 use crate::replay::{Batch, FramePrecision, ObsLayout, ReplayBuffer};
+use crate::tensors::matrix;
 
 /// Which critics the learner trains.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

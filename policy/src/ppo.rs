@@ -18,12 +18,13 @@ use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 
-use crate::acting::{Policy, PolicyHead, matrix, to_vec};
+use crate::acting::{Policy, PolicyHead};
 use crate::calf::CalfConfig;
-use crate::checkpoint::{FORMAT, FORMAT_VERSION, PolicyHeader, policy_file_bytes};
 use crate::encoder::{Encoder, EncoderSpec};
 use crate::grads::clip_global_norm;
 use crate::nets::{Activation, GaussianActor, Mlp, linear, log_2pi};
+use crate::policy_file::{FORMAT, FORMAT_VERSION, PolicyHeader, policy_file_bytes};
+use crate::tensors::{matrix, to_vec};
 use legnav_sim::batch::BatchEnv;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -842,7 +843,7 @@ mod tests {
         use crate::acting::ActMode;
         let ppo = Ppo::new(PpoConfig::pendulum(), 3, 1, 5).unwrap();
         let bytes = ppo.policy_bytes(1, None).unwrap();
-        let (header, loaded) = crate::checkpoint::load_policy(&bytes, "mem").unwrap();
+        let (header, loaded) = crate::policy_file::load_policy(&bytes, "mem").unwrap();
         assert_eq!((header.algo.as_str(), header.action_squashing.as_str()), ("ppo", "clipped-gaussian"));
         let obs = [0.3, -0.2, 0.7, 1.0, 0.0, -1.0];
         let mut rng = Pcg64Mcg::seed_from_u64(0);

@@ -26,8 +26,8 @@ use legnav_sim::robot::unicycle_step;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::acting::{matrix, to_vec};
 use crate::nets::Mlp;
+use crate::tensors::{matrix, to_vec};
 
 /// How the previous scan is moved into the current robot frame.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -478,7 +478,7 @@ mod tests {
         let after = learner.policy().act(&batch.obs, 4, ActMode::Deterministic, &mut r);
         assert_ne!(before, after, "five updates moved nothing");
         let bytes = learner.policy_bytes(2, Some("paper")).unwrap();
-        let (header, loaded) = crate::checkpoint::load_policy(&bytes, "mem").unwrap();
+        let (header, loaded) = crate::policy_file::load_policy(&bytes, "mem").unwrap();
         assert_eq!(header.model.name(), "tagd");
         assert_eq!(loaded.act(&batch.obs, 4, ActMode::Deterministic, &mut r), after);
         let cached = loaded.act_cached(

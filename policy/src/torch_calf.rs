@@ -30,9 +30,9 @@ use burn::nn::conv::Conv1d;
 use burn::nn::{LayerNorm, Linear};
 use burn::prelude::*;
 
-use crate::calf::Calf;
-use crate::frame_tokens::{ConvGeometry, geometry};
-use crate::nets::Activation;
+use crate::attention::FrameAttention;
+use crate::conv_geometry::{ConvGeometry, geometry};
+use crate::nets::{Activation, Mlp};
 
 /// The stack's shape: its convolutions, then the token projection's input and output widths.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -149,15 +149,30 @@ fn layer_norm_params(norm: &LayerNorm, params: &mut Vec<Tensor<1>>) -> Option<()
     Some(())
 }
 
-/// [`Calf::forward`] on a LibTorch device; `None` elsewhere, or for an encoder torch cannot run
+/// What the fast path reads of a CALF encoder (`Calf::layers` fills it in), so that this module
+/// does not depend on the encoder it accelerates.
+pub(crate) struct CalfLayers<'a> {
+    pub convs: &'a [Conv1d],
+    pub circular: &'a [(usize, usize)],
+    pub token: &'a Linear,
+    pub token_norm: &'a LayerNorm,
+    pub attention: &'a FrameAttention,
+    pub fusion: &'a Mlp,
+    pub frames: usize,
+    pub rays: usize,
+    pub global_len: usize,
+    pub token_len: usize,
+    pub layer_norm_epsilon: f64,
+}
+
+/// `Calf::forward` on a LibTorch device; `None` elsewhere, or for an encoder torch cannot run
 /// as burn's layers do.
-pub(crate) fn embedding(calf: &Calf, obs: &Tensor<2>) -> Option<Tensor<2>> {
+pub(crate) fn embedding(calf: &CalfLayers<'_>, obs: &Tensor<2>) -> Option<Tensor<2>> {
     if !on_libtorch(obs) {
         return None;
     }
-    let (convs, circular, token) = calf.frame_stack();
-    let (stack, mut params) = stack_params(convs, circular, token)?;
-    let (norm, attention, fusion) = (calf.token_norm(), calf.attention(), calf.fusion());
+    let (stack, mut params) = stack_params(calf.convs, calf.circular, calf.token)?;
+    let (norm, attention, fusion) = (calf.token_norm, calf.attention, calf.fusion);
     layer_norm_params(norm, &mut params)?;
     for projection in attention.projections() {
         if projection.bias.is_some() {
@@ -169,7 +184,7 @@ pub(crate) fn embedding(calf: &Calf, obs: &Tensor<2>) -> Option<Tensor<2>> {
     if fusion.activation() != Activation::Relu {
         return None;
     }
-    let mut widths = vec![calf.frames() * calf.token_len() + calf.global_len()];
+    let mut widths = vec![calf.frames * calf.token_len + calf.global_len];
     for layer in fusion.layers() {
         let [input, output] = layer.weight.dims();
         if input != *widths.last()? {
@@ -181,11 +196,11 @@ pub(crate) fn embedding(calf: &Calf, obs: &Tensor<2>) -> Option<Tensor<2>> {
     }
     let shape = EncoderShape {
         stack,
-        frames: calf.frames(),
-        rays: calf.rays(),
-        global_len: calf.global_len(),
+        frames: calf.frames,
+        rays: calf.rays,
+        global_len: calf.global_len,
         heads: attention.heads(),
-        layer_norm_epsilon: calf.layer_norm_epsilon(),
+        layer_norm_epsilon: calf.layer_norm_epsilon,
         fusion: widths,
     };
     Some(Tensor::from_dispatch(<Dispatch as TorchCalf>::embedding(
@@ -491,9 +506,9 @@ pub(crate) mod tests {
         let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(12);
         let obs = random(&mut rng, [3, cfg.observation_len()], &flex);
         let expected = values(calf.forward(obs.clone()));
-        assert!(super::embedding(&calf, &obs).is_none(), "flex runs burn's layers");
+        assert!(super::embedding(&calf.layers(), &obs).is_none(), "flex runs burn's layers");
         let on_torch = calf.fork(&libtorch());
-        assert!(super::embedding(&on_torch, &obs.clone().to_device(&libtorch())).is_some());
+        assert!(super::embedding(&on_torch.layers(), &obs.clone().to_device(&libtorch())).is_some());
         assert_close(&expected, &values(on_torch.forward(obs.to_device(&libtorch()))), 1e-5, "embedding");
     }
 }

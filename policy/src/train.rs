@@ -10,8 +10,8 @@ use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 
 use crate::acting::{ActMode, TokenCache};
-use crate::checkpoint::CheckpointError;
 use crate::offpolicy::{Losses, OffPolicy};
+use crate::policy_file::CheckpointError;
 use crate::replay::{Batch, ReplayBuffer};
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]

@@ -297,7 +297,7 @@ mod tests {
             // An untrained CALF-SAC policy: the token cache and the v_max decoding take part.
             let cfg = SimConfig::profile(profile).expect("profile");
             let (frames, len) = (cfg.observation.frames, cfg.observation_len());
-            let calf = CalfConfig::paper(cfg.lidar.rays, frames, 3 * frames + 5);
+            let calf = CalfConfig::paper(cfg.lidar.rays, frames, cfg.global_len());
             let learner = OffPolicy::new(OffPolicyConfig::calf_sac(calf), len, 2, 5).expect("learner");
             let policy = dir.path().join(format!("{profile}.safetensors"));
             std::fs::write(&policy, learner.policy_bytes(0, Some(profile)).expect("bytes")).expect("write");

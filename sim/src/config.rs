@@ -16,6 +16,25 @@ pub const PROFILE_NAMES: [&str; 2] = ["paper", "legnav-sim"];
 
 /// Fixed capacity of pedestrian slots per environment (paper and code: 24).
 pub const MAX_PEDESTRIANS: usize = 24;
+/// Values per frame of the goal stack: the goal in the robot frame (x, y) and an angle.
+pub const GOAL_VALUES_PER_FRAME: usize = 3;
+/// Values of the kin vector: v, ω, v_max, the goal distance and an angle.
+pub const KIN_VALUES: usize = 5;
+
+/// Values before the first scan of an observation row: the goal stack and the kin vector.
+/// The one place the layout `[goals | kin | scans]` is spelled.
+pub const fn global_len(frames: usize) -> usize {
+    GOAL_VALUES_PER_FRAME * frames + KIN_VALUES
+}
+
+/// Values per observation row: [`global_len`] and one scan of `rays` values per frame.
+pub const fn observation_len(frames: usize, rays: usize) -> usize {
+    global_len(frames) + frames * rays
+}
+/// The largest side of a scenario's room, in metres.
+pub const MAX_ROOM_SIDE: f32 = 200.0;
+/// The highest robot speed limit a scenario or a config may set, in m/s.
+pub const MAX_SPEED_LIMIT: f32 = 10.0;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -362,7 +381,12 @@ impl SimConfig {
 
     /// Length of the stacked observation vector (662 for the defaults).
     pub fn observation_len(&self) -> usize {
-        self.observation.frames * (3 + self.lidar.rays) + 5
+        observation_len(self.observation.frames, self.lidar.rays)
+    }
+
+    /// Values before the first scan (the goal stack and the kin vector).
+    pub fn global_len(&self) -> usize {
+        global_len(self.observation.frames)
     }
 
     /// Checks ranges that would make the model meaningless or divide by zero.
@@ -439,11 +463,11 @@ impl SimConfig {
             problems.push("episode.ghost_probability must be in [0, 1]".into());
         }
         if let Some([lo, hi]) = self.episode.vmax_override
-            && !(lo > 0.0 && lo <= hi && hi <= crate::envelope::MAX_SPEED_LIMIT)
+            && !(lo > 0.0 && lo <= hi && hi <= MAX_SPEED_LIMIT)
         {
             problems.push(format!(
                 "episode.vmax_override must be [lo, hi] with 0 < lo ≤ hi ≤ {} m/s (got [{lo}, {hi}])",
-                crate::envelope::MAX_SPEED_LIMIT
+                MAX_SPEED_LIMIT
             ));
         }
         if let ObstacleForce::AverageOverSlots { slots: 0 } = self.hsfm.obstacle_force {

@@ -14,7 +14,8 @@ use crate::lidar::{Lidar, LidarScene, RayCorruption, apply_noise};
 use crate::observation::{EgoState, FrameStack};
 use crate::reward::{self, Events, Outcome, PedView, RewardInputs, RewardParts};
 use crate::robot::{clip_action, unicycle_step};
-use crate::scenario::{EpisodeSettings, EpisodeSpec, Scenario, builtin_scenarios};
+use crate::scenario::{EpisodeSettings, EpisodeSpec, Scenario};
+use crate::scenario_file::builtin_scenarios;
 
 /// Everything shared, read-only, by all environments of a batch.
 pub struct SimModel {

@@ -9,13 +9,9 @@
 //! Every bound carries a small slack for rounding (chunks may travel as f16).
 
 use crate::SimConfig;
-use crate::config::{MAX_PEDESTRIANS, YieldModel};
+use crate::config::{MAX_PEDESTRIANS, MAX_ROOM_SIDE, MAX_SPEED_LIMIT, YieldModel};
 use crate::observation::ObservationScale;
 
-/// The largest side of a scenario's room, in metres.
-pub const MAX_ROOM_SIDE: f32 = 200.0;
-/// The highest robot speed limit a scenario or a config may set, in m/s.
-pub const MAX_SPEED_LIMIT: f32 = 10.0;
 /// Relative and absolute slack on every bound (f16 keeps 11 significant bits: 5e-4).
 const SLACK: f32 = 2e-3;
 

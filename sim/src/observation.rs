@@ -164,12 +164,12 @@ impl ObservationScale {
 
     /// Values per observation row: the goal stack, the kin vector and the scans.
     pub fn observation_len(&self) -> usize {
-        self.frames * (3 + self.rays) + 5
+        crate::config::observation_len(self.frames, self.rays)
     }
 
     /// Values before the first scan (goal stack + kin vector).
     pub fn global_len(&self) -> usize {
-        3 * self.frames + 5
+        crate::config::global_len(self.frames)
     }
 
     /// The goal in the robot frame of frame `k` (0 the oldest, `frames − 1` the newest).
@@ -188,7 +188,7 @@ impl ObservationScale {
 
     /// The newest frame's goal and the kin vector.
     pub fn view(&self, obs: &[f32]) -> ObservationView {
-        let kin = &obs[3 * self.frames..3 * self.frames + 5];
+        let kin = &obs[3 * self.frames..self.global_len()];
         let v_max = kin[2] * self.vmax_span + self.vmax_offset;
         ObservationView {
             goal: self.frame_goal(obs, self.frames - 1),

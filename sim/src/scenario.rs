@@ -134,16 +134,3 @@ impl ScenarioKind {
         }
     }
 }
-
-/// The scenarios built into the simulator, in registry order: the 7 training scenarios
-/// (0–6), then the 6 test scenarios (7–12), each from its embedded file.
-pub fn builtin_scenarios() -> Vec<Box<dyn Scenario>> {
-    crate::scenario_file::BUILTIN_FILES
-        .iter()
-        .map(|(file, text)| {
-            let s = crate::scenario_file::FileScenario::from_toml_unvalidated(text, file)
-                .unwrap_or_else(|e| panic!("built-in scenario {file} is broken: {e}"));
-            Box::new(s) as Box<dyn Scenario>
-        })
-        .collect()
-}

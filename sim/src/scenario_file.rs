@@ -323,15 +323,15 @@ impl FileScenario {
             return Err(format!("name {:?} must be letters, digits, '-' and '_'", file.name));
         }
         let [w, h] = file.room;
-        let side = crate::envelope::MAX_ROOM_SIDE;
+        let side = crate::config::MAX_ROOM_SIDE;
         if !(w > 1.0 && h > 1.0 && w <= side && h <= side) {
             return Err(format!("room {w} × {h}: sides must be in (1, {side}] m"));
         }
         let [lo, hi] = file.vmax;
-        if !(lo > 0.0 && lo <= hi && hi <= crate::envelope::MAX_SPEED_LIMIT) {
+        if !(lo > 0.0 && lo <= hi && hi <= crate::config::MAX_SPEED_LIMIT) {
             return Err(format!(
                 "vmax [{lo}, {hi}] must satisfy 0 < lo ≤ hi ≤ {} m/s",
-                crate::envelope::MAX_SPEED_LIMIT
+                crate::config::MAX_SPEED_LIMIT
             ));
         }
         let total: u32 = file.pedestrians.iter().map(|g| g.count).sum();
@@ -719,6 +719,19 @@ pub const BUILTIN_FILES: [(&str, &str); 13] = [
     ("u-turn-corridor.toml", include_str!("../scenarios/u-turn-corridor.toml")),
 ];
 
+/// The scenarios built into the simulator, in registry order: the 7 training scenarios
+/// (0–6), then the 6 test scenarios (7–12), each from its embedded file.
+pub fn builtin_scenarios() -> Vec<Box<dyn Scenario>> {
+    BUILTIN_FILES
+        .iter()
+        .map(|(file, text)| {
+            let s = FileScenario::from_toml_unvalidated(text, file)
+                .unwrap_or_else(|e| panic!("built-in scenario {file} is broken: {e}"));
+            Box::new(s) as Box<dyn Scenario>
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -740,8 +753,7 @@ mod tests {
         }
         assert_eq!(kinds.iter().filter(|k| **k == ScenarioKind::Train).count(), 7);
         assert!(kinds[..7].iter().all(|k| *k == ScenarioKind::Train), "training scenarios come first");
-        let names: Vec<String> =
-            crate::scenario::builtin_scenarios().iter().map(|s| s.name().to_string()).collect();
+        let names: Vec<String> = super::builtin_scenarios().iter().map(|s| s.name().to_string()).collect();
         assert_eq!(names[0], "random");
         assert_eq!(names[7], "s-corridor");
     }

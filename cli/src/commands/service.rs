@@ -93,7 +93,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     std::fs::create_dir_all(&opts.run_dir).with_context(|| format!("creating {}", opts.run_dir.display()))?;
     let sim = SimConfig::profile(&preset.sim.profile)?;
     for (name, text) in [("config.toml", preset.to_toml()), ("sim.toml", sim.to_toml_string())] {
-        legnav_policy::checkpoint::write_atomically(&opts.run_dir.join(name), text.as_bytes())?;
+        legnav_policy::durable::write_atomically(&opts.run_dir.join(name), text.as_bytes())?;
     }
     let run_id = run_id_of(&opts.run_dir);
     // The orchestrator lives in this process unless one elsewhere is named.
@@ -115,7 +115,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         if embedded.is_some() {
             legnav_orchestrator::describe_metrics();
         }
-        legnav_policy::checkpoint::write_atomically(
+        legnav_policy::durable::write_atomically(
             &opts.run_dir.join(METRICS_ADDR_FILE),
             bound.to_string().as_bytes(),
         )?;
@@ -263,7 +263,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
             .await
             .with_context(|| format!("binding the learner to {}", opts.listen))?;
         let addr = listener.local_addr()?;
-        legnav_policy::checkpoint::write_atomically(&run_dir.join(ADDR_FILE), addr.to_string().as_bytes())?;
+        legnav_policy::durable::write_atomically(&run_dir.join(ADDR_FILE), addr.to_string().as_bytes())?;
         SERVING.store(true, std::sync::atomic::Ordering::Relaxed);
         info!(%addr, run_dir = %run_dir.display(), embedded_orchestrator = embedded.is_some(), "learner listening");
         let max = legnav_proto::MAX_MESSAGE_BYTES;
@@ -516,7 +516,7 @@ async fn run_ticks(t: Ticks) -> &'static str {
         }
         if let Some(path) = &t.state_file {
             let state = lock(orchestrator).curriculum_json();
-            if let Err(e) = legnav_policy::checkpoint::write_atomically(path, state.as_bytes()) {
+            if let Err(e) = legnav_policy::durable::write_atomically(path, state.as_bytes()) {
                 tracing::error!(error = %e, path = %path.display(), "could not save the orchestrator state");
             }
         }
@@ -589,10 +589,7 @@ pub struct OrchestratorOptions {
 pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
     let preset = opts.preset;
     std::fs::create_dir_all(&opts.run_dir).with_context(|| format!("creating {}", opts.run_dir.display()))?;
-    legnav_policy::checkpoint::write_atomically(
-        &opts.run_dir.join("config.toml"),
-        preset.to_toml().as_bytes(),
-    )?;
+    legnav_policy::durable::write_atomically(&opts.run_dir.join("config.toml"), preset.to_toml().as_bytes())?;
     let sim = SimConfig::profile(&preset.sim.profile)?;
     let mut orchestrator = Orchestrator::new(
         run_id_of(&opts.run_dir),
@@ -621,7 +618,7 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
         let bound =
             crate::telemetry::serve(addr, Some(crate::dashboard::router(dashboard.clone())), serving())?;
         legnav_orchestrator::describe_metrics();
-        legnav_policy::checkpoint::write_atomically(
+        legnav_policy::durable::write_atomically(
             &opts.run_dir.join(METRICS_ADDR_FILE),
             bound.to_string().as_bytes(),
         )?;
@@ -651,7 +648,7 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
             .await
             .with_context(|| format!("binding the orchestrator to {}", opts.listen))?;
         let addr = listener.local_addr()?;
-        legnav_policy::checkpoint::write_atomically(
+        legnav_policy::durable::write_atomically(
             &run_dir.join(ORCHESTRATOR_ADDR_FILE),
             addr.to_string().as_bytes(),
         )?;
@@ -671,10 +668,9 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
         let shutdown = async move {
             let reason = run_ticks(ticks).await;
             info!(reason, "orchestrator stopping");
-            if let Err(e) = legnav_policy::checkpoint::write_atomically(
-                &state_file,
-                lock(&o).curriculum_json().as_bytes(),
-            ) {
+            if let Err(e) =
+                legnav_policy::durable::write_atomically(&state_file, lock(&o).curriculum_json().as_bytes())
+            {
                 tracing::error!(error = %e, "could not save the orchestrator state");
             }
             if reason == "budget spent" {
@@ -1006,7 +1002,7 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
         );
     }
     if !o.resume {
-        legnav_policy::checkpoint::write_atomically(
+        legnav_policy::durable::write_atomically(
             &o.run_dir.join("config.toml"),
             o.preset.to_toml().as_bytes(),
         )?;
@@ -1029,7 +1025,7 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
     if let Some(mut a) = o.metrics_addr {
         a.set_port(0);
         let bound = crate::telemetry::serve(a, None, Arc::new(|| true))?;
-        legnav_policy::checkpoint::write_atomically(
+        legnav_policy::durable::write_atomically(
             &o.run_dir.join(SUPERVISOR_METRICS_ADDR_FILE),
             bound.to_string().as_bytes(),
         )?;

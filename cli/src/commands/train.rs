@@ -96,7 +96,7 @@ pub(super) fn refuse_existing_run(dir: &Path) -> Result<()> {
 pub(super) fn prepare_run_dir(dir: &Path, preset_toml: &str, sim: &SimConfig) -> Result<std::fs::File> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     for (name, text) in [("config.toml", preset_toml.to_string()), ("sim.toml", sim.to_toml_string())] {
-        legnav_policy::checkpoint::write_atomically(&dir.join(name), text.as_bytes())
+        legnav_policy::durable::write_atomically(&dir.join(name), text.as_bytes())
             .with_context(|| format!("writing {}", dir.join(name).display()))?;
     }
     let path = dir.join("progress.jsonl");
@@ -282,7 +282,7 @@ fn save(trainer: &OffPolicyTrainer, run_dir: &Path, profile: Option<&str>) -> Re
     trainer.save(&run_dir.join("checkpoint"), profile)?;
     let bytes =
         trainer.learner.policy_bytes(trainer.learner.updates(), profile).map_err(anyhow::Error::msg)?;
-    legnav_policy::checkpoint::write_atomically(&run_dir.join("policy.safetensors"), &bytes)?;
+    legnav_policy::durable::write_atomically(&run_dir.join("policy.safetensors"), &bytes)?;
     info!(updates = trainer.learner.updates(), "checkpoint written");
     Ok(())
 }

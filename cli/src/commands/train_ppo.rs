@@ -206,7 +206,7 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
 fn save(ppo: &Ppo, run_dir: &Path, profile: Option<&str>) -> Result<()> {
     ppo.save_trainer(&run_dir.join("checkpoint"), profile)?;
     let bytes = ppo.policy_bytes(ppo.updates(), profile).map_err(anyhow::Error::msg)?;
-    legnav_policy::checkpoint::write_atomically(&run_dir.join("policy.safetensors"), &bytes)?;
+    legnav_policy::durable::write_atomically(&run_dir.join("policy.safetensors"), &bytes)?;
     info!(updates = ppo.updates(), "checkpoint written");
     Ok(())
 }
