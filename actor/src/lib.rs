@@ -259,7 +259,7 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
     let (mut link, reply) = Link::open(cfg, &rt)?;
     let id = link.id;
     let mut curriculum = reply.curriculum.unwrap_or_default();
-    let (env_seed, act_seed) = legnav_policy::train::actor_seeds(reply.run_seed, id);
+    let (env_seed, act_seed) = legnav_policy::trainer::actor_seeds(reply.run_seed, id);
     let mut venv = VecEnv::with_model(model.clone(), n, env_seed, settings_for(&model, &curriculum)?)?;
     venv.reset()?;
     tracing::info!(actor = id, envs = n, transport = link.data.kind().name(), "actor started");

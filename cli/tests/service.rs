@@ -372,7 +372,7 @@ fn lock_step_service_reproduces_the_single_process_learner() {
     use legnav_policy::acting::ActMode;
     use legnav_policy::offpolicy::OffPolicy;
     use legnav_policy::preset::TrainPreset;
-    use legnav_policy::train::{OffPolicyTrainer, actor_seeds};
+    use legnav_policy::trainer::{OffPolicyTrainer, actor_seeds};
     use legnav_sim::batch::BatchEnv;
     use legnav_sim::{SimConfig, SimModel, VecEnv};
     use rand::SeedableRng;

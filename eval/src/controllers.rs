@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 
 use legnav_policy::acting::{ActMode, Policy, TokenCache};
 use legnav_policy::policy_file::{PolicyHeader, load_policy_file};
+use legnav_policy::run_dir::RunDir;
 use legnav_sim::SimConfig;
 use legnav_sim::geometry::Vec2;
 use legnav_sim::observation::{ObservationView, decode, ray_angle};
@@ -34,9 +35,6 @@ pub trait Controller: Send {
     /// `obs.len() / active.len()` values); other rows of `out` are left as they are.
     fn act(&mut self, obs: &[f32], active: &[bool], out: &mut [[f32; 2]]);
 }
-
-/// The latest policy file inside a training run directory (`legnav train --run-dir`).
-pub const RUN_POLICY_FILE: &str = "policy.safetensors";
 
 /// Which controller, as written on the command line: `zero`, `straight`, `dwa[:FILE.toml]`,
 /// `mppi[:FILE.toml]` or the path of a policy file; `LABEL=SPEC` names its table row.
@@ -81,13 +79,14 @@ impl ControllerSpec {
             "mppi" => ControllerKind::Mppi(load(file, &bad)?),
             path if Path::new(path).is_file() => ControllerKind::Learned(PathBuf::from(path)),
             // A training run directory: its latest policy file.
-            path if Path::new(path).join(RUN_POLICY_FILE).is_file() => {
-                ControllerKind::Learned(Path::new(path).join(RUN_POLICY_FILE))
+            path if RunDir::new(path).policy().is_file() => {
+                ControllerKind::Learned(RunDir::new(path).policy())
             }
             other => {
                 return Err(bad(format!(
                     "not a controller name (zero, straight, dwa, mppi), an existing policy file nor a \
-                     training run directory holding {RUN_POLICY_FILE}: {other}"
+                     training run directory holding {}: {other}",
+                    RunDir::POLICY_FILE
                 )));
             }
         };

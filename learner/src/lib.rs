@@ -117,7 +117,7 @@ pub struct LearnerState {
 
 /// Where a run keeps its learner checkpoint.
 pub fn checkpoint_dir(run_dir: &std::path::Path) -> PathBuf {
-    run_dir.join("checkpoint")
+    legnav_policy::run_dir::RunDir::new(run_dir).checkpoint()
 }
 
 pub struct LearnerCore {
@@ -279,7 +279,7 @@ impl LearnerCore {
         saved?;
         if let Some(w) = &locked(&self.shared).weights {
             legnav_policy::durable::write_atomically(
-                &self.settings.run_dir.join("policy.safetensors"),
+                &legnav_policy::run_dir::RunDir::new(&self.settings.run_dir).policy(),
                 &w.policy,
             )?;
         }

@@ -65,7 +65,7 @@ impl crate::ppo::Ppo {
         let fail = |e: String| CheckpointError::State(what.clone(), e);
         crate::durable::replace_dir(dir, |tmp| {
             let policy = self.policy_bytes(self.updates(), profile).map_err(fail)?;
-            std::fs::write(tmp.join("policy.safetensors"), policy).map_err(io(tmp))?;
+            std::fs::write(tmp.join(crate::run_dir::RunDir::POLICY_FILE), policy).map_err(io(tmp))?;
             let mut tensors = Vec::new();
             collect(&self.model, "model", &mut tensors);
             let param_ids = tensors.iter().map(|t| (t.name.clone(), t.id)).collect();
@@ -207,7 +207,7 @@ impl OffPolicy {
         let fail = |e: String| CheckpointError::State(what.clone(), e);
         crate::durable::replace_dir(dir, |tmp| {
             let policy = self.policy_bytes(weights_version, profile).map_err(fail)?;
-            std::fs::write(tmp.join("policy.safetensors"), policy).map_err(io(tmp))?;
+            std::fs::write(tmp.join(crate::run_dir::RunDir::POLICY_FILE), policy).map_err(io(tmp))?;
             let param_ids: BTreeMap<String, u64> = tensors.iter().map(|t| (t.name.clone(), t.id)).collect();
             let header = serde_json::to_string(&self.policy_header(weights_version, profile))
                 .map_err(|e| fail(e.to_string()))?;

@@ -32,11 +32,12 @@ pub mod ppo;
 pub mod preset;
 pub mod quantile;
 pub mod replay;
+pub mod run_dir;
 pub mod tagd;
 pub mod tensors;
 #[cfg(feature = "tch")]
 mod torch_calf;
-pub mod train;
+pub mod trainer;
 
 /// The default device, and the one every acting copy and policy file uses: burn's pure-Rust
 /// `flex` backend (chosen by measurement, README "Backends": fastest pure-Rust backend, and

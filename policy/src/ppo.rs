@@ -731,9 +731,12 @@ mod tests {
     fn ppo_learns_pendulum() {
         let ppo = train_pendulum(61_440, 1).unwrap();
         let mut env = legnav_sim::pendulum::PendulumBatch::new(30, 1_000_004);
-        let returns =
-            crate::train::evaluate_policy(&mut env, &ppo.policy(), legnav_sim::pendulum::TIME_LIMIT as usize)
-                .unwrap();
+        let returns = crate::trainer::evaluate_policy(
+            &mut env,
+            &ppo.policy(),
+            legnav_sim::pendulum::TIME_LIMIT as usize,
+        )
+        .unwrap();
         let mean = returns.iter().sum::<f32>() / returns.len() as f32;
         assert!(mean > -600.0, "PPO reached only {mean} on Pendulum after 61 440 steps");
     }

@@ -1,186 +1,292 @@
-//! `legnav bench sim`: environment steps per second of the batched simulator.
+//! `legnav bench …`: the benchmarks, each measured in its `bench_*.rs` and printed here.
 
-use std::time::{Duration, Instant};
+use anyhow::Result;
+use legnav_transport::TransportKind;
 
-use anyhow::{Result, bail};
-use legnav_sim::{SimConfig, VecEnv};
-use serde::Serialize;
+use crate::profile::{ConfigArgs, ScenarioArgs};
 
-use super::step::{ActionMode, ActionSampler};
+use super::bench_rl::{RlAlgo, RlBenchAlgo, RlEnv, run_rl};
+use super::bench_sim::run_sim;
 
-#[derive(Debug, Serialize)]
-pub struct SimBenchResult {
-    pub envs: usize,
-    pub threads: usize,
-    pub env_steps_per_s: f64,
-    pub steps_timed: u64,
-    pub seconds: f64,
-    pub pedestrians: usize,
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(subcommand)]
+    pub what: BenchCommand,
 }
 
-#[derive(Debug, Serialize)]
-pub struct SimBench {
-    pub bench: &'static str,
-    pub profile: String,
-    pub scenario: String,
-    pub results: Vec<SimBenchResult>,
+#[derive(clap::Subcommand)]
+pub enum BenchCommand {
+    /// The data plane alone: chunk throughput and round trips, weight broadcast delays, for
+    /// iceoryx2 shared memory and gRPC on loopback.
+    Transport {
+        #[arg(long, value_delimiter = ',', default_value = "shm,grpc")]
+        transport: Vec<TransportKind>,
+        /// Comma-separated numbers of actor threads pushing chunks.
+        #[arg(long, value_delimiter = ',', default_value = "1,4")]
+        clients: Vec<usize>,
+        /// Comma-separated numbers of weight subscribers.
+        #[arg(long, value_delimiter = ',', default_value = "1,4")]
+        subscribers: Vec<usize>,
+        /// Envs per chunk.
+        #[arg(long, default_value_t = 64)]
+        envs: usize,
+        /// Steps per chunk.
+        #[arg(long, default_value_t = 16)]
+        steps: usize,
+        /// Size of the weight blob in bytes.
+        #[arg(long, default_value_t = 1_500_000)]
+        weights_bytes: usize,
+        /// Seconds per chunk measurement (the weights run publishes every 20 ms as long).
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Gradient steps/s of the learner and acting passes/s, on LegNav observations.
+    Learner {
+        #[arg(long, value_enum, default_value = "calf")]
+        model: crate::commands::bench_learner::ModelKind,
+        /// Comma-separated algorithms.
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "sac")]
+        algo: Vec<RlAlgo>,
+        /// Comma-separated training batch sizes.
+        #[arg(long, value_delimiter = ',', default_value = "256")]
+        batch: Vec<usize>,
+        /// Comma-separated acting batch sizes (timed with and without the token cache).
+        #[arg(long, value_delimiter = ',', default_value = "1,256")]
+        act_batch: Vec<usize>,
+        /// Time the gradient steps only, without the acting windows.
+        #[arg(long, conflicts_with = "act_batch")]
+        no_acting: bool,
+        /// Seconds timed per measurement window.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        /// Timed windows per measurement; the reported rate is their median (all are in `rounds`).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+        rounds: u32,
+        /// The learner's device: `flex`, or with the `tch` / `cuda` features `libtorch`, `cuda:N`.
+        #[arg(long, default_value = "flex")]
+        device: legnav_policy::device::ComputeDevice,
+        #[command(flatten)]
+        config: ConfigArgs,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Train a learner from scratch on a small problem and evaluate it.
+    Rl {
+        #[arg(long, value_enum, default_value = "pendulum")]
+        env: RlEnv,
+        #[arg(long, value_enum, default_value = "sac")]
+        algo: RlBenchAlgo,
+        /// Env steps of training (PPO rounds up to whole rollouts).
+        #[arg(long, default_value_t = 20_000)]
+        steps: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Deterministic evaluation episodes after training.
+        #[arg(long, default_value_t = 30)]
+        episodes: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// End-to-end env-steps/s of `legnav train` (learner + N actor processes) against the
+    /// single-process loop with the same preset, env count and samples-per-insert ratio.
+    Train {
+        #[arg(long, default_value = "smoke")]
+        preset: String,
+        /// Comma-separated actor counts (each compared with a single process of as many envs).
+        #[arg(long, value_delimiter = ',', default_value = "1,2")]
+        actors: Vec<usize>,
+        /// Comma-separated data planes to time the service with.
+        #[arg(long, value_delimiter = ',', default_value = "shm,grpc")]
+        transport: Vec<TransportKind>,
+        /// Seconds timed per run, after its warm-up.
+        #[arg(long, default_value_t = 30.0)]
+        seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Env-steps/s of the batched simulator with random actions.
+    Sim {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Comma-separated batch sizes.
+        #[arg(long, value_delimiter = ',', default_value = "1,64,1024,4096")]
+        envs: Vec<usize>,
+        #[command(flatten)]
+        scenario: ScenarioArgs,
+        /// Seconds timed per batch size.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
-/// Number of pre-drawn action batches cycled through, so that drawing actions is not timed.
-const ACTION_BATCHES: usize = 16;
-
-pub fn run_sim(
-    cfg: &SimConfig,
-    scenarios: &crate::profile::ScenarioArgs,
-    env_counts: &[usize],
-    seconds: f64,
-    seed: u64,
-) -> Result<SimBench> {
-    if env_counts.is_empty() {
-        bail!("--envs needs at least one batch size");
-    }
-    let mut results = Vec::new();
-    let (model, scenario) = scenarios.model(cfg.clone())?;
-    for &n in env_counts {
-        let settings = model.settings_for(&[scenario.as_str()], 9.0)?;
-        let model = model.clone();
-        let mut venv = VecEnv::with_model(model, n, seed, settings)?;
-        venv.reset()?;
-        let omega_max = cfg.robot.omega_max;
-        let batches: Vec<Vec<f32>> = (0..ACTION_BATCHES)
-            .map(|b| {
-                let mut a = Vec::with_capacity(2 * n);
-                for (i, env) in venv.envs().iter().enumerate() {
-                    let mut s = ActionSampler::new(ActionMode::Random, seed + b as u64, i as u64);
-                    a.extend_from_slice(&s.sample(env.robot().v_max, omega_max));
+pub fn run(args: Args) -> Result<()> {
+    match args.what {
+        BenchCommand::Rl { env, algo, steps, seed, episodes, json } => {
+            let r = run_rl(env, algo, steps, seed, episodes)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{} {} steps {} seed {}: mean return {:.1} ± {:.1} over {} episodes, {:.0} env-steps/s",
+                    r.algo,
+                    r.env,
+                    r.steps,
+                    r.seed,
+                    r.mean_return,
+                    r.std_return,
+                    r.episodes,
+                    r.env_steps_per_s
+                );
+            }
+            Ok(())
+        }
+        BenchCommand::Learner {
+            model,
+            algo,
+            batch,
+            act_batch,
+            no_acting,
+            seconds,
+            rounds,
+            device,
+            config,
+            json,
+        } => {
+            let r = crate::commands::bench_learner::bench(
+                model,
+                &algo,
+                &batch,
+                if no_acting { &[] } else { &act_batch },
+                crate::commands::bench_learner::Windows { seconds, rounds: rounds as usize },
+                device,
+                &config.load()?,
+            )?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("backend {} threads {}", r.backend, r.threads);
+                for x in &r.results {
+                    match x {
+                        crate::commands::bench_learner::LearnerResult::Update {
+                            algo,
+                            model,
+                            batch,
+                            grad_steps_per_s,
+                            ..
+                        } => {
+                            println!(
+                                "{model} {algo} batch {batch:>4}: {grad_steps_per_s:>8.2} gradient steps/s"
+                            )
+                        }
+                        crate::commands::bench_learner::LearnerResult::Act {
+                            act_batch,
+                            token_cache,
+                            obs_per_s,
+                            ..
+                        } => println!(
+                            "act batch {act_batch:>4} token cache {:<5}: {obs_per_s:>10.0} observations/s",
+                            token_cache
+                        ),
+                    }
                 }
-                a
-            })
-            .collect();
-        for b in batches.iter().take(4) {
-            venv.step(b)?;
+            }
+            Ok(())
         }
-        let pedestrians = venv.envs().iter().map(|e| e.crowd().n).max().unwrap_or(0);
-        let budget = Duration::from_secs_f64(seconds);
-        let start = Instant::now();
-        let mut iterations = 0u64;
-        while iterations < 3 || start.elapsed() < budget {
-            venv.step(&batches[iterations as usize % ACTION_BATCHES])?;
-            iterations += 1;
+        BenchCommand::Transport {
+            transport,
+            clients,
+            subscribers,
+            envs,
+            steps,
+            weights_bytes,
+            seconds,
+            json,
+        } => {
+            let r = crate::commands::bench_transport::run(
+                &crate::commands::bench_transport::TransportBenchOptions {
+                    transports: transport,
+                    clients,
+                    subscribers,
+                    envs,
+                    steps,
+                    weights_bytes,
+                    seconds,
+                },
+            )?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+                return Ok(());
+            }
+            use crate::commands::bench_transport::TransportResult as R;
+            for x in &r.results {
+                match x {
+                    R::Chunks {
+                        transport,
+                        clients,
+                        chunk_bytes,
+                        chunks_per_s,
+                        mb_per_s,
+                        p50_ms,
+                        p99_ms,
+                        ..
+                    } => {
+                        println!(
+                            "{transport:>4} chunks  {clients} clients  {:.2} MB each: {chunks_per_s:>8.1} chunks/s {mb_per_s:>8.1} MB/s  round trip p50 {p50_ms:.2} ms p99 {p99_ms:.2} ms",
+                            *chunk_bytes as f64 / 1e6
+                        );
+                    }
+                    R::Weights { transport, subscribers, blob_bytes, versions, p50_ms, p99_ms, .. } => {
+                        println!(
+                            "{transport:>4} weights {subscribers} subscribers {:.2} MB × {versions}: delay p50 {p50_ms:.2} ms p99 {p99_ms:.2} ms",
+                            *blob_bytes as f64 / 1e6
+                        );
+                    }
+                }
+            }
+            Ok(())
         }
-        let elapsed = start.elapsed().as_secs_f64();
-        let steps = iterations * n as u64;
-        results.push(SimBenchResult {
-            envs: n,
-            threads: rayon::current_num_threads(),
-            env_steps_per_s: steps as f64 / elapsed,
-            steps_timed: steps,
-            seconds: elapsed,
-            pedestrians,
-        });
+        BenchCommand::Train { preset, actors, transport, seconds, json } => {
+            let preset = legnav_service::presets::load_preset(Some(&preset), None)?;
+            let r = crate::commands::bench_train::run(preset, &actors, &transport, seconds)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("preset {} threads {}", r.preset, r.threads);
+                for x in &r.results {
+                    println!(
+                        "{:>14} {:>4} actors {} envs {:>3}: {:>7.0} env-steps/s {:>6.2} gradient steps/s{}",
+                        x.mode,
+                        x.transport.unwrap_or(""),
+                        x.actors,
+                        x.envs,
+                        x.env_steps_per_s,
+                        x.grad_steps_per_s,
+                        x.overhead.map_or(String::new(), |o| format!("  overhead {:+.1} %", 100.0 * o))
+                    );
+                }
+            }
+            Ok(())
+        }
+        BenchCommand::Sim { config, envs, scenario, seconds, seed, json } => {
+            let cfg = config.load()?;
+            let report = run_sim(&cfg, &scenario, &envs, seconds, seed)?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!("profile {} scenario {}", report.profile, report.scenario);
+                println!("{:>8} {:>8} {:>16}", "envs", "threads", "env-steps/s");
+                for r in &report.results {
+                    println!("{:>8} {:>8} {:>16.0}", r.envs, r.threads, r.env_steps_per_s);
+                }
+            }
+            Ok(())
+        }
     }
-    Ok(SimBench { bench: "sim", profile: cfg.profile.clone(), scenario, results })
-}
-
-/// Which learner `legnav bench rl` runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum RlAlgo {
-    Sac,
-    Tqc,
-}
-
-impl RlAlgo {
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Sac => "sac",
-            Self::Tqc => "tqc",
-        }
-    }
-}
-
-/// Which learner `legnav bench rl` trains.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum RlBenchAlgo {
-    Sac,
-    Tqc,
-    Ppo,
-}
-
-impl RlBenchAlgo {
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Sac => "sac",
-            Self::Tqc => "tqc",
-            Self::Ppo => "ppo",
-        }
-    }
-}
-
-/// Environments `legnav bench rl` knows.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum RlEnv {
-    Pendulum,
-}
-
-#[derive(Debug, Serialize)]
-pub struct RlBench {
-    pub bench: &'static str,
-    pub env: &'static str,
-    pub algo: &'static str,
-    pub steps: usize,
-    pub seed: u64,
-    pub mean_return: f32,
-    pub std_return: f32,
-    pub episodes: usize,
-    /// Env steps per second of training, each with its gradient step (wall clock).
-    pub env_steps_per_s: f64,
-    /// Gradient steps (PPO: minibatches).
-    pub updates: u64,
-    /// SAC / TQC: the entropy coefficient at the end.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub final_alpha: Option<f32>,
-}
-
-/// Trains from scratch for `steps` env steps, then evaluates the deterministic policy.
-pub fn run_rl(env: RlEnv, algo: RlBenchAlgo, steps: usize, seed: u64, episodes: usize) -> Result<RlBench> {
-    use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
-    use legnav_policy::train::{evaluate_policy, train_off_policy};
-    use legnav_sim::pendulum::{PendulumBatch, TIME_LIMIT};
-    if steps <= 100 || episodes == 0 {
-        bail!("--steps must exceed the 100 warm-up steps and --episodes must be at least 1");
-    }
-    let RlEnv::Pendulum = env;
-    let start = Instant::now();
-    let (policy, env_steps, updates, final_alpha) = match algo {
-        RlBenchAlgo::Sac | RlBenchAlgo::Tqc => {
-            let cfg = if algo == RlBenchAlgo::Sac { OffPolicyConfig::sac() } else { OffPolicyConfig::tqc() };
-            let learner = OffPolicy::new(cfg, 3, 1, seed).map_err(anyhow::Error::msg)?;
-            let mut train_env = PendulumBatch::new(1, seed);
-            let (mut learner, progress) = train_off_policy(&mut train_env, learner, steps, seed)?;
-            let alpha = learner.alpha();
-            (learner.policy().clone(), progress.env_steps, progress.updates, Some(alpha))
-        }
-        RlBenchAlgo::Ppo => {
-            let ppo = legnav_policy::ppo::train_pendulum(steps, seed)?;
-            (ppo.policy(), ppo.env_steps, ppo.grad_steps(), None)
-        }
-    };
-    let elapsed = start.elapsed().as_secs_f64();
-    let mut eval_env = PendulumBatch::new(episodes, seed.wrapping_add(1_000_003));
-    let returns = evaluate_policy(&mut eval_env, &policy, TIME_LIMIT as usize)?;
-    let mean = returns.iter().sum::<f32>() / returns.len() as f32;
-    let var = returns.iter().map(|r| (r - mean).powi(2)).sum::<f32>() / returns.len() as f32;
-    Ok(RlBench {
-        bench: "rl",
-        env: "pendulum",
-        algo: algo.name(),
-        steps,
-        seed,
-        mean_return: mean,
-        std_return: var.sqrt(),
-        episodes,
-        env_steps_per_s: env_steps as f64 / elapsed,
-        updates,
-        final_alpha,
-    })
 }

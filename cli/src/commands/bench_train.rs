@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use legnav_policy::offpolicy::OffPolicy;
 use legnav_policy::preset::TrainPreset;
-use legnav_policy::train::OffPolicyTrainer;
+use legnav_policy::trainer::OffPolicyTrainer;
 use legnav_sim::{SimConfig, SimModel, VecEnv};
 use legnav_transport::TransportKind;
 use serde::Serialize;
@@ -67,7 +67,7 @@ fn single_process(preset: &TrainPreset, envs: usize, seconds: f64) -> Result<Win
     let names: Vec<&str> = preset.sim.scenarios.iter().map(String::as_str).collect();
     let mut settings = model.settings_for(&names, preset.sim.max_goal_distance)?;
     settings.ghost_probability = preset.sim.ghost_probability;
-    let env_seed = legnav_policy::train::actor_seeds(preset.seed, 0).0;
+    let env_seed = legnav_policy::trainer::actor_seeds(preset.seed, 0).0;
     let mut venv = VecEnv::with_model(model, envs, env_seed, settings)?;
     trainer.begin(&mut venv)?;
     while trainer.progress().env_steps <= preset.learner.learning_starts {
@@ -111,7 +111,7 @@ fn service(
     let measured = (|| -> Result<Window> {
         let started = Instant::now();
         let addr = loop {
-            if let Ok(a) = std::fs::read_to_string(run.join(super::service::ADDR_FILE)) {
+            if let Ok(a) = std::fs::read_to_string(legnav_policy::run_dir::RunDir::new(&run).learner_addr()) {
                 break format!("http://{}", a.trim());
             }
             if child.try_wait()?.is_some() {
@@ -123,7 +123,7 @@ fn service(
             std::thread::sleep(Duration::from_millis(100));
         };
         let warm = loop {
-            if let Ok(s) = super::service::fetch_status(&addr, None)
+            if let Ok(s) = legnav_service::status::fetch_status(&addr, None)
                 && s.transitions_inserted > preset.learner.learning_starts as u64
                 && s.actors.iter().filter(|a| a.alive).count() == actors
             {
@@ -136,7 +136,7 @@ fn service(
         };
         let t0 = Instant::now();
         std::thread::sleep(Duration::from_secs_f64(seconds));
-        let s = super::service::fetch_status(&addr, None)?;
+        let s = legnav_service::status::fetch_status(&addr, None)?;
         Ok(Window {
             env_steps: s.transitions_inserted - warm.transitions_inserted,
             grad_steps: s.learner_updates - warm.learner_updates,

@@ -1,6 +1,8 @@
 //! `legnav eval`: policies and planners over an evaluation suite, into the paper's table and
 //! dashboard.
 
+use crate::profile::ConfigArgs;
+
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
@@ -31,7 +33,7 @@ pub struct EvalOutput {
     pub files: Vec<PathBuf>,
 }
 
-pub fn run(opts: &EvalOptions) -> Result<EvalOutput> {
+pub fn evaluate(opts: &EvalOptions) -> Result<EvalOutput> {
     if opts.policies.is_empty() {
         bail!("give at least one --policy (zero, straight, dwa, mppi, or a policy file)");
     }
@@ -148,4 +150,83 @@ fn write_outputs(out: &Path, suite: &Suite, runs: &[ControllerRun]) -> Result<Ve
 
 fn file_safe(label: &str) -> String {
     label.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum SuiteArg {
+    Table,
+    Dashboard,
+    Custom,
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// `zero`, `straight`, `dwa[:FILE.toml]`, `mppi[:FILE.toml]`, a policy file or a run directory; `LABEL=SPEC`
+    /// names the row. Give it once per method.
+    #[arg(long = "policy", required = true)]
+    pub policies: Vec<String>,
+    #[arg(long, value_enum, default_value = "table")]
+    pub suite: SuiteArg,
+    /// Episodes per cell (per scenario for the table, per scenario and v_max for the dashboard).
+    #[arg(long, default_value_t = 32)]
+    pub episodes: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Scenarios (default: the six test scenarios).
+    #[arg(long, value_delimiter = ',')]
+    pub scenarios: Vec<String>,
+    /// Fixed v_max values for `--suite custom` (default: U[0.2, 2.0] per episode).
+    #[arg(long, value_delimiter = ',')]
+    pub vmax: Vec<f32>,
+    /// Evaluate only the first waypoint of multi-waypoint scenarios (the public code's table).
+    #[arg(long)]
+    pub first_waypoint: bool,
+    /// Extra scenario files (TOML) to evaluate on.
+    #[arg(long, value_name = "FILE")]
+    pub scenario_file: Vec<PathBuf>,
+    /// Environments stepped together.
+    #[arg(long, default_value_t = 64)]
+    pub batch: usize,
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let Args {
+        config,
+        policies,
+        suite,
+        episodes,
+        seed,
+        scenarios,
+        vmax,
+        first_waypoint,
+        scenario_file,
+        batch,
+        out,
+    } = args;
+    let suite = match suite {
+        SuiteArg::Table => legnav_eval::SuiteKind::Table,
+        SuiteArg::Dashboard => legnav_eval::SuiteKind::Dashboard,
+        SuiteArg::Custom => legnav_eval::SuiteKind::Custom,
+    };
+    let result = evaluate(&EvalOptions {
+        cfg: config.load()?,
+        policies,
+        suite,
+        scenarios,
+        vmax,
+        episodes,
+        seed,
+        first_waypoint,
+        scenario_files: scenario_file,
+        batch,
+        out,
+    })?;
+    for f in &result.files {
+        println!("{}", f.display());
+    }
+    Ok(())
 }

@@ -1,6 +1,8 @@
 //! `legnav render`: an episode (live, replayed from a `legnav step` trace, or re-run from an
 //! evaluation's records with its controller) as a GIF, one PNG frame, or a PNG sequence.
 
+use crate::profile::ConfigArgs;
+
 use std::io::{BufRead, BufReader, BufWriter};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -103,7 +105,7 @@ impl Output {
     }
 }
 
-pub fn run(opts: &RenderOptions) -> Result<()> {
+pub fn render(opts: &RenderOptions) -> Result<()> {
     let start = Instant::now();
     let mut renderer = Renderer::new(opts.width, opts.height)?;
     let mut out = Output::new(opts)?;
@@ -420,4 +422,86 @@ fn replay(
         out.add(renderer, delay)?;
     }
     Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// The robot's policy (trained checkpoints come with the learner).
+    #[arg(long, value_enum, default_value = "random")]
+    pub policy: crate::commands::step::ActionMode,
+    #[arg(long, default_value_t = 200)]
+    pub steps: u64,
+    #[arg(long, default_value_t = 9.0)]
+    pub max_goal_distance: f32,
+    /// Replay this trace instead of simulating.
+    #[arg(long, value_name = "FILE")]
+    pub trace: Option<PathBuf>,
+    /// Re-run an evaluated episode from this `legnav eval --out` directory, with its
+    /// controller (pick it with --controller, --cell and --episode as in episodes.jsonl).
+    #[arg(long, value_name = "DIR", conflicts_with = "trace")]
+    pub eval: Option<PathBuf>,
+    /// With --eval: the controller's label (default: the first evaluated).
+    #[arg(long, requires = "eval")]
+    pub controller: Option<String>,
+    /// With --eval: the cell (`cell` in episodes.jsonl).
+    #[arg(long, default_value_t = 0, requires = "eval")]
+    pub cell: usize,
+    /// With --eval: the episode within the cell (`episode` in episodes.jsonl).
+    #[arg(long, default_value_t = 0, requires = "eval")]
+    pub episode: u64,
+    /// `.gif` for the animation, `.png` for the last frame.
+    #[arg(long, value_name = "FILE")]
+    pub out: Option<PathBuf>,
+    /// Also write every frame as DIR/frame_NNNNN.png.
+    #[arg(long, value_name = "DIR")]
+    pub frames: Option<PathBuf>,
+    #[arg(long, default_value_t = 720)]
+    pub width: u32,
+    #[arg(long, default_value_t = 480)]
+    pub height: u32,
+    /// Hide the pedestrians' body rings and headings.
+    #[arg(long)]
+    pub no_bodies: bool,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let Args {
+        config,
+        scenario,
+        seed,
+        policy,
+        steps,
+        max_goal_distance,
+        trace,
+        eval,
+        controller,
+        cell,
+        episode,
+        out,
+        frames,
+        width,
+        height,
+        no_bodies,
+    } = args;
+    render(&RenderOptions {
+        cfg: config.load()?,
+        scenarios: scenario,
+        seed,
+        policy,
+        steps,
+        max_goal_distance,
+        trace,
+        eval: eval.map(|dir| EvalEpisode { dir, controller, cell, episode }),
+        out,
+        frames,
+        width,
+        height,
+        bodies: !no_bodies,
+    })
 }

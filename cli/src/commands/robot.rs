@@ -1,6 +1,8 @@
 //! `legnav robot drive` (a controller on a ROS 2 robot) and `legnav robot sim` (a LegNav
 //! episode posing as one).
 
+use crate::profile::ConfigArgs;
+
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -261,6 +263,163 @@ pub fn ros_domain_id() -> Result<Option<u16>> {
             v.trim().parse().map(Some).with_context(|| format!("ROS_DOMAIN_ID={v:?} is not a domain id"))
         }
         Err(_) => Ok(None),
+    }
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(subcommand)]
+    pub what: RobotCommand,
+}
+
+#[derive(clap::Subcommand)]
+pub enum RobotCommand {
+    /// Subscribe to the robot's LaserScan and Odometry, publish Twist (or TwistStamped) from a
+    /// policy or planner every control period. Ctrl-C stops the robot and the node.
+    Drive {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// `zero`, `straight`, `dwa[:FILE.toml]`, `mppi[:FILE.toml]`, a policy file or a run directory.
+        #[arg(long)]
+        policy: String,
+        /// The robot's topics, LiDAR mounting, limits and goals (TOML; see deploy/robot/).
+        #[arg(long, value_name = "FILE")]
+        robot: Option<PathBuf>,
+        /// A waypoint X,Y (metres); repeat for a chain, the last is the goal.
+        #[arg(long = "goal", value_name = "X,Y", value_parser = parse_point)]
+        goals: Vec<[f32; 2]>,
+        /// Waypoints from a JSON file (`legnav robot sim --waypoints-out` writes one).
+        #[arg(long, value_name = "FILE", conflicts_with = "goals")]
+        waypoints: Option<PathBuf>,
+        /// The frame of --goal: `start` (relative to the robot's pose at the first control step) or `odom`.
+        #[arg(long, value_enum)]
+        waypoint_frame: Option<FrameArg>,
+        /// The speed limit the policy is conditioned on, m/s.
+        #[arg(long)]
+        vmax: Option<f32>,
+        /// Act every control period (`timer`) or on every new scan (`scan`).
+        #[arg(long, value_enum)]
+        tick: Option<TickArg>,
+        #[command(flatten)]
+        link: LinkArgs,
+        /// End once the last waypoint is reached.
+        #[arg(long)]
+        exit_on_arrival: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Write one JSON line per control step, and the resolved configs beside it.
+        #[arg(long, value_name = "FILE")]
+        record: Option<PathBuf>,
+    },
+    /// Run one LegNav episode as a ROS 2 robot: publish /scan and /odom, obey /cmd_vel, until
+    /// the episode ends.
+    Sim {
+        #[command(flatten)]
+        config: ConfigArgs,
+        #[command(flatten)]
+        scenario: ScenarioArgs,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Which episode of the seed's stream (as `legnav eval` numbers them within a cell).
+        #[arg(long, default_value_t = 0)]
+        episode: u64,
+        #[arg(long, default_value_t = 0.9)]
+        vmax: f32,
+        #[arg(long, default_value_t = 9.0)]
+        max_goal_distance: f32,
+        /// Topics and frames of the simulated robot (TOML).
+        #[arg(long, value_name = "FILE")]
+        robot: Option<PathBuf>,
+        /// Step only when the TwistStamped answering the current scan arrives (implies --stamped).
+        #[arg(long)]
+        lockstep: bool,
+        #[command(flatten)]
+        link: LinkArgs,
+        /// Write the episode's waypoints (odometry frame) as JSON for `legnav robot drive --waypoints`.
+        #[arg(long, value_name = "FILE")]
+        waypoints_out: Option<PathBuf>,
+        /// Write one JSON line per step (pose, command, outcome).
+        #[arg(long, value_name = "FILE")]
+        record: Option<PathBuf>,
+    },
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let what = args.what;
+    match what {
+        RobotCommand::Drive {
+            config,
+            policy,
+            robot: robot_file,
+            goals,
+            waypoints,
+            waypoint_frame,
+            vmax,
+            tick,
+            link,
+            exit_on_arrival,
+            seed,
+            record,
+        } => {
+            let mut cfg = load_robot_config(robot_file.as_deref())?;
+            if let Some(file) = waypoints {
+                let w = read_waypoints(&file)?;
+                cfg.waypoints = w.waypoints;
+                cfg.waypoint_frame = w.frame;
+            } else if !goals.is_empty() {
+                cfg.waypoints = goals;
+            }
+            if let Some(f) = waypoint_frame {
+                cfg.waypoint_frame = f.into();
+            }
+            cfg.v_max = vmax.unwrap_or(cfg.v_max);
+            cfg.tick = tick.map(Into::into).unwrap_or(cfg.tick);
+            cfg.stamped |= link.stamped;
+            cfg.lidar_yaw = link.lidar_yaw.unwrap_or(cfg.lidar_yaw);
+            cfg.domain_id = link.domain_id.unwrap_or(cfg.domain_id);
+            cfg.exit_on_arrival |= exit_on_arrival;
+            drive(DriveOptions { sim: config.load()?, controller: policy, robot: cfg, seed, record })
+        }
+        RobotCommand::Sim {
+            config,
+            scenario,
+            seed,
+            episode,
+            vmax,
+            max_goal_distance,
+            robot: robot_file,
+            lockstep,
+            link,
+            waypoints_out,
+            record,
+        } => {
+            let mut cfg = match &robot_file {
+                Some(p) => {
+                    let text =
+                        std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+                    toml::from_str(&text).with_context(|| format!("simulated robot file {}", p.display()))?
+                }
+                None => legnav_robot::sim_robot::SimRobotConfig {
+                    domain_id: ros_domain_id()?.unwrap_or(0),
+                    ..Default::default()
+                },
+            };
+            cfg.lockstep |= lockstep;
+            cfg.stamped |= link.stamped || lockstep;
+            cfg.lidar_yaw = link.lidar_yaw.unwrap_or(cfg.lidar_yaw);
+            cfg.domain_id = link.domain_id.unwrap_or(cfg.domain_id);
+            sim(SimRobotOptions {
+                sim: config.load()?,
+                scenarios: scenario,
+                seed,
+                episode,
+                v_max: vmax,
+                max_goal_distance,
+                robot: cfg,
+                waypoints_out,
+                record,
+            })
+        }
     }
 }
 

@@ -1,5 +1,7 @@
 //! `legnav scan`: noiseless LiDAR ranges for a scene described in JSON.
 
+use std::path::PathBuf;
+
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
@@ -107,9 +109,20 @@ impl SceneFile {
     }
 }
 
-pub fn run(path: &Path) -> Result<()> {
+pub fn print_ranges(path: &Path) -> Result<()> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading scene {}", path.display()))?;
     let scene = SceneFile::parse(&text).with_context(|| format!("in scene file {}", path.display()))?;
     println!("{}", serde_json::to_string(&scene.scan())?);
     Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(long, value_name = "FILE")]
+    pub scene: PathBuf,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let Args { scene } = args;
+    print_ranges(&scene)
 }

@@ -25,3 +25,30 @@ pub fn show(name: &str) -> Result<&'static str> {
         }
     }
 }
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(subcommand)]
+    pub what: ScenariosCommand,
+}
+
+#[derive(clap::Subcommand)]
+pub enum ScenariosCommand {
+    /// One line per scenario: name, kind (train/test), registry index, summary.
+    List,
+    /// Print a scenario's file.
+    Show { name: String },
+}
+
+pub fn run(args: Args) -> Result<()> {
+    match args.what {
+        ScenariosCommand::List => {
+            print!("{}", list()?);
+            Ok(())
+        }
+        ScenariosCommand::Show { name } => {
+            print!("{}", show(&name)?);
+            Ok(())
+        }
+    }
+}

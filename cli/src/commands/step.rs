@@ -1,5 +1,7 @@
 //! `legnav step`: run one environment and write a JSON-lines trace of every step.
 
+use crate::profile::{ConfigArgs, ScenarioArgs};
+
 use std::io::{BufWriter, Write};
 use std::path::PathBuf;
 
@@ -122,7 +124,7 @@ fn finite_or_null(x: f32) -> Value {
 
 /// Runs the episode(s) and writes `steps + 1` records: the reset state (t = 0), then one per
 /// step. An ended episode is followed by a reset, whose record carries `"layout"` again.
-pub fn run(opts: &StepOptions) -> Result<()> {
+pub fn write_trace(opts: &StepOptions) -> Result<()> {
     let (model, scenario) = opts.scenarios.model(opts.cfg.clone())?;
     let settings = model.settings_for(&[scenario.as_str()], opts.max_goal_distance)?;
     let mut env = Env::new(model.clone(), opts.seed, 0);
@@ -155,4 +157,36 @@ fn write_line(out: &mut impl Write, v: &Value) -> Result<()> {
     serde_json::to_writer(&mut *out, v)?;
     out.write_all(b"\n")?;
     Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 200)]
+    pub steps: u64,
+    #[arg(long, value_enum, default_value = "random")]
+    pub actions: ActionMode,
+    /// Upper end of the goal distance for scenarios that use the curriculum distance.
+    #[arg(long, default_value_t = 9.0)]
+    pub max_goal_distance: f32,
+    #[arg(long, value_name = "FILE", default_value = "trace.jsonl")]
+    pub trace: PathBuf,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let Args { config, scenario, seed, steps, actions, max_goal_distance, trace } = args;
+    write_trace(&StepOptions {
+        cfg: config.load()?,
+        scenarios: scenario,
+        seed,
+        steps,
+        actions,
+        max_goal_distance,
+        trace,
+    })
 }

@@ -1,288 +1,141 @@
-//! `legnav train --single-process`: CALF + SAC/TQC on LegNav in one process, the reference
-//! loop the distributed service has to reproduce (PPO presets: `train_ppo.rs`).
-//!
-//! A run directory holds `config.toml` (the resolved preset), `sim.toml` (the resolved
-//! simulator configuration), `progress.jsonl` (one line per log interval), `checkpoint/`
-//! (the latest trainer checkpoint) and `policy.safetensors` (the latest policy).
+//! `legnav train`: the service (a learner and N actors under the local supervisor) or, with
+//! `--single-process`, the reference loop in this process (`train_offpolicy.rs`, `train_ppo.rs`).
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::path::PathBuf;
 
-use anyhow::{Context, Result, bail};
-use legnav_policy::device::ComputeDevice;
-use legnav_policy::offpolicy::OffPolicy;
-use legnav_policy::preset::TrainPreset;
-use legnav_policy::train::OffPolicyTrainer;
-use legnav_sim::reward::Outcome;
-use legnav_sim::{SimConfig, VecEnv};
-use serde::Serialize;
-use tracing::info;
+use anyhow::{Context, Result};
+use legnav_transport::TransportKind;
 
-pub struct TrainOptions {
+use super::single_run::TrainOptions;
+use super::{train_offpolicy, train_ppo};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Run everything in this process (the reference the service is checked against).
+    #[arg(long)]
+    pub single_process: bool,
+    /// A built-in preset: smoke, sac-quick, tqc-quick.
+    #[arg(long, conflicts_with = "config")]
     pub preset: Option<String>,
+    /// A preset file (TOML; see `policy/presets/`).
+    #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
+    /// Where checkpoints, logs and the resolved config go (default runs/<preset>-<time>).
+    #[arg(long, value_name = "DIR")]
     pub run_dir: Option<PathBuf>,
+    /// Continue the run in DIR from its checkpoint.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["preset", "config", "run_dir"])]
     pub resume: Option<PathBuf>,
+    /// Override the preset's total env steps.
+    #[arg(long)]
     pub steps: Option<usize>,
+    #[arg(long)]
     pub seed: Option<u64>,
+    /// Single-process: override the number of environments.
+    #[arg(long)]
     pub envs: Option<usize>,
-    /// Overrides the preset's `run.device`.
-    pub device: Option<ComputeDevice>,
+    /// Where the learner's networks run: `flex` (pure-Rust CPU), or with the `tch` / `cuda`
+    /// cargo features `libtorch` and `cuda:N` (default: the preset's `run.device`).
+    #[arg(long, value_name = "DEVICE")]
+    pub device: Option<legnav_policy::device::ComputeDevice>,
+    /// Service: number of actor processes.
+    #[arg(long)]
+    pub actors: Option<usize>,
+    /// Service: environments per actor.
+    #[arg(long)]
+    pub envs_per_actor: Option<usize>,
+    /// Service data plane for chunks and weights: `shm` (iceoryx2 shared memory, the local
+    /// default) or `grpc`. The control plane is gRPC either way.
+    #[arg(long, default_value = "shm")]
+    pub transport: TransportKind,
+    /// File holding the run's shared token (else $LEGNAV_TOKEN; never a command-line
+    /// value, which every user can read in the process list).
+    #[arg(long, value_name = "FILE")]
+    pub token_file: Option<PathBuf>,
+    /// The learner's Prometheus `/metrics` (port 0: any free port, written to
+    /// RUN_DIR/metrics.addr; `off`: none). With a fixed port P, actor i serves on P + 1 + i.
+    #[arg(long, default_value = "127.0.0.1:0")]
+    pub metrics_addr: String,
 }
 
-/// Outcome counts of the episodes that ended since the last log line.
-#[derive(Clone, Debug, Default, Serialize)]
-pub struct OutcomeCounts {
-    pub episodes: usize,
-    pub goal: usize,
-    pub obstacle: usize,
-    pub wall: usize,
-    pub active_collision: usize,
-    pub passive_collision: usize,
-    pub timeout: usize,
-}
-
-impl OutcomeCounts {
-    pub fn add(&mut self, outcome: Outcome) {
-        self.episodes += 1;
-        match outcome {
-            Outcome::Goal => self.goal += 1,
-            Outcome::Obstacle => self.obstacle += 1,
-            Outcome::Wall => self.wall += 1,
-            Outcome::ActiveCollision => self.active_collision += 1,
-            Outcome::PassiveCollision => self.passive_collision += 1,
-            Outcome::Timeout => self.timeout += 1,
-        }
+pub fn run(args: Args) -> Result<()> {
+    let Args {
+        single_process,
+        preset,
+        config,
+        run_dir,
+        resume,
+        steps,
+        seed,
+        envs,
+        device,
+        actors,
+        envs_per_actor,
+        transport,
+        token_file,
+        metrics_addr,
+    } = args;
+    if single_process {
+        return in_this_process(&TrainOptions { preset, config, run_dir, resume, steps, seed, envs, device });
     }
-    pub fn success_rate(&self) -> f64 {
-        if self.episodes == 0 { f64::NAN } else { self.goal as f64 / self.episodes as f64 }
-    }
-
-    /// The TensorBoard scalars of a log window's episodes, with the mean training return.
-    pub fn scalars(&self, mean_return: f32) -> Vec<(&'static str, f64)> {
-        let share = |k: usize| if self.episodes == 0 { f64::NAN } else { k as f64 / self.episodes as f64 };
-        vec![
-            ("episode/return_mean", f64::from(mean_return)),
-            ("episode/success_rate", self.success_rate()),
-            ("episode/outcome/obstacle", share(self.obstacle)),
-            ("episode/outcome/wall", share(self.wall)),
-            ("episode/outcome/active_collision", share(self.active_collision)),
-            ("episode/outcome/passive_collision", share(self.passive_collision)),
-            ("episode/outcome/timeout", share(self.timeout)),
-        ]
-    }
-}
-
-/// `runs/<name>-<unix seconds>`.
-pub(super) fn default_run_dir(name: &str) -> PathBuf {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-    PathBuf::from("runs").join(format!("{name}-{secs}"))
-}
-
-/// Refuses to start a new run where one already is.
-pub(super) fn refuse_existing_run(dir: &Path) -> Result<()> {
-    if dir.join("checkpoint").exists() {
-        bail!(
-            "{} already holds a run; continue it with --resume {0}, or pick another --run-dir",
-            dir.display()
-        );
-    }
-    Ok(())
-}
-
-/// Creates the run directory with its resolved preset and simulator configuration, and opens
-/// its `progress.jsonl` for appending.
-pub(super) fn prepare_run_dir(dir: &Path, preset_toml: &str, sim: &SimConfig) -> Result<std::fs::File> {
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    for (name, text) in [("config.toml", preset_toml.to_string()), ("sim.toml", sim.to_toml_string())] {
-        legnav_policy::durable::write_atomically(&dir.join(name), text.as_bytes())
-            .with_context(|| format!("writing {}", dir.join(name).display()))?;
-    }
-    let path = dir.join("progress.jsonl");
-    std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&path)
-        .with_context(|| format!("opening {}", path.display()))
-}
-
-#[derive(Debug, Serialize)]
-struct ProgressLine<'a> {
-    env_steps: usize,
-    updates: u64,
-    episodes: usize,
-    env_steps_per_s: f64,
-    grad_steps_per_s: f64,
-    success_rate: f64,
-    outcomes: &'a OutcomeCounts,
-    mean_train_return: f32,
-    critic_loss: f32,
-    actor_loss: f32,
-    alpha: f32,
-    entropy: f32,
-    replay: usize,
-}
-
-fn load_preset(opts: &TrainOptions) -> Result<TrainPreset> {
-    let mut preset = match (&opts.config, &opts.preset) {
-        (None, None) => TrainPreset::builtin("sac-quick")?,
-        (config, preset) => super::service::load_preset(preset.as_deref(), config.as_deref())?,
-    };
-    if let Some(steps) = opts.steps {
-        preset.run.total_env_steps = steps;
-    }
-    if let Some(seed) = opts.seed {
-        preset.seed = seed;
-    }
-    if let Some(envs) = opts.envs {
-        preset.sim.envs = envs;
-    }
-    if let Some(device) = opts.device {
-        preset.run.device = device;
-    }
-    preset.validate().map_err(anyhow::Error::msg)?;
-    Ok(preset)
-}
-
-pub fn run(opts: &TrainOptions) -> Result<()> {
-    // PPO presets (and runs) take their own loop.
-    if opts.resume.as_deref().is_some_and(super::train_ppo::is_ppo_run) {
-        return super::train_ppo::run(opts, None);
-    }
-    if opts.resume.is_none()
-        && let Some(preset) = super::train_ppo::ppo_preset(opts)?
-    {
-        return super::train_ppo::run(opts, Some(preset));
-    }
-    let (preset, run_dir, mut trainer) = match &opts.resume {
+    let (mut p, run_dir, resume) = match &resume {
         Some(dir) => {
-            let mut preset = super::service::run_preset(dir)?;
-            if let Some(steps) = opts.steps {
-                preset.run.total_env_steps = steps;
-            }
-            if let Some(device) = opts.device {
-                preset.run.device = device;
-            }
-            let trainer = OffPolicyTrainer::resume_on(&dir.join("checkpoint"), preset.run.device.device()?)
-                .with_context(|| format!("resuming from {}", dir.display()))?;
-            info!(dir = %dir.display(), env_steps = trainer.progress().env_steps, updates = trainer.progress().updates, "resumed");
-            (preset, dir.clone(), trainer)
+            let path = dir.join("config.toml");
+            let text = std::fs::read_to_string(&path)
+                .with_context(|| format!("{} is not a run directory (no config.toml)", dir.display()))?;
+            (
+                legnav_policy::preset::TrainPreset::from_toml(&text, &path.display().to_string())?,
+                dir.clone(),
+                true,
+            )
         }
         None => {
-            let preset = load_preset(opts)?;
-            let dir = opts.run_dir.clone().unwrap_or_else(|| default_run_dir(&preset.name));
-            refuse_existing_run(&dir)?;
-            let sim = SimConfig::profile(&preset.sim.profile)?;
-            let device = preset.run.device.device()?;
-            let learner =
-                OffPolicy::new_on(preset.learner.clone(), sim.observation_len(), 2, preset.seed, device)
-                    .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
-            let cap = preset.run.replay_capacity;
-            (preset.clone(), dir, OffPolicyTrainer::like_service(learner, preset.seed, cap))
+            let p = legnav_service::presets::load_preset(preset.as_deref(), config.as_deref())?;
+            let dir = run_dir.unwrap_or_else(|| {
+                let secs = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_secs());
+                PathBuf::from("runs").join(format!("{}-{secs}", p.name))
+            });
+            (p, dir, false)
         }
     };
-    let sim = SimConfig::profile(&preset.sim.profile)?;
-    let mut progress_file = prepare_run_dir(&run_dir, &preset.to_toml(), &sim)?;
-
-    let model = legnav_sim::SimModel::new(sim.clone())?;
-    let names: Vec<&str> = preset.sim.scenarios.iter().map(String::as_str).collect();
-    let mut settings = model.settings_for(&names, preset.sim.max_goal_distance)?;
-    settings.ghost_probability = preset.sim.ghost_probability;
-    // Seeded as the service's first actor; a resumed run starts fresh episodes on streams of
-    // its own.
-    let env_seed = legnav_policy::train::actor_seeds(preset.seed, 0)
-        .0
-        .wrapping_add(u64::from(trainer.state.resumes) << 32);
-    let mut venv = VecEnv::with_model(model, preset.sim.envs, env_seed, settings)?;
-    trainer.begin(&mut venv)?;
-    info!(
-        preset = %preset.name,
-        model = preset.learner.encoder.name(),
-        algo = preset.learner.critic.algo_name(),
-        run_dir = %run_dir.display(),
-        envs = preset.sim.envs,
-        steps = preset.run.total_env_steps,
-        device = %preset.run.device,
-        "training single-process"
-    );
-    let profile = Some(preset.sim.profile.as_str());
-    let mut tb = crate::telemetry::open_tensorboard(&run_dir);
-    let mut window = OutcomeCounts::default();
-    let mut window_start = (Instant::now(), trainer.progress().env_steps, trainer.progress().updates);
-    let mut next_log = trainer.progress().env_steps + preset.run.log_every_env_steps;
-    let mut next_checkpoint = trainer.progress().env_steps + preset.run.checkpoint_every_env_steps;
-    let bar = crate::progress::bar(preset.run.total_env_steps as u64, "env steps");
-    bar.set_message(preset.name.clone());
-    bar.set_position(trainer.progress().env_steps as u64);
-    while trainer.progress().env_steps < preset.run.total_env_steps {
-        trainer.step(&mut venv)?;
-        bar.set_position(trainer.progress().env_steps as u64);
-        for info in venv.infos() {
-            if let Some(outcome) = info.outcome {
-                window.add(outcome);
-            }
-        }
-        let p = trainer.progress().clone();
-        let done = p.env_steps >= preset.run.total_env_steps;
-        if p.env_steps >= next_log || done {
-            let dt = window_start.0.elapsed().as_secs_f64().max(1e-9);
-            let line = ProgressLine {
-                env_steps: p.env_steps,
-                updates: p.updates,
-                episodes: p.episodes,
-                env_steps_per_s: (p.env_steps - window_start.1) as f64 / dt,
-                grad_steps_per_s: (p.updates - window_start.2) as f64 / dt,
-                success_rate: window.success_rate(),
-                outcomes: &window,
-                mean_train_return: p.mean_train_return,
-                critic_loss: p.last_losses.critic,
-                actor_loss: p.last_losses.actor,
-                alpha: p.last_losses.alpha,
-                entropy: p.last_losses.entropy,
-                replay: trainer.state.buffer.len(),
-            };
-            info!(
-                env_steps = line.env_steps,
-                updates = line.updates,
-                env_steps_per_s = format!("{:.0}", line.env_steps_per_s),
-                grad_steps_per_s = format!("{:.2}", line.grad_steps_per_s),
-                success = format!("{:.3}", line.success_rate),
-                episodes = window.episodes,
-                mean_return = format!("{:.2}", line.mean_train_return),
-                alpha = format!("{:.4}", line.alpha),
-                "progress"
-            );
-            writeln!(progress_file, "{}", serde_json::to_string(&line)?)?;
-            let mut scalars = window.scalars(line.mean_train_return);
-            scalars.extend([
-                ("loss/critic", f64::from(line.critic_loss)),
-                ("loss/actor", f64::from(line.actor_loss)),
-                ("train/alpha", f64::from(line.alpha)),
-                ("train/entropy", f64::from(line.entropy)),
-                ("throughput/env_steps_per_s", line.env_steps_per_s),
-                ("throughput/grad_steps_per_s", line.grad_steps_per_s),
-            ]);
-            crate::telemetry::write_scalars(&mut tb, p.env_steps as u64, &scalars);
-            window = OutcomeCounts::default();
-            window_start = (Instant::now(), p.env_steps, p.updates);
-            next_log = p.env_steps + preset.run.log_every_env_steps;
-        }
-        if p.env_steps >= next_checkpoint || done {
-            save(&trainer, &run_dir, profile)?;
-            next_checkpoint = p.env_steps + preset.run.checkpoint_every_env_steps;
-        }
+    if let Some(n) = actors {
+        p.service.actors = n;
     }
-    bar.finish_and_clear();
-    info!(run_dir = %run_dir.display(), "done");
-    Ok(())
+    if let Some(b) = envs_per_actor {
+        p.service.envs_per_actor = b;
+    }
+    if let Some(s) = steps {
+        p.service.total_env_steps = s as u64;
+    }
+    if let Some(s) = seed {
+        p.seed = s;
+    }
+    if let Some(d) = device {
+        p.run.device = d;
+    }
+    p.validate().map_err(anyhow::Error::msg)?;
+    let metrics_addr = legnav_service::http::parse_addr(&metrics_addr)?;
+    legnav_service::supervisor::run_train(legnav_service::supervisor::TrainServiceOptions {
+        preset: p,
+        run_dir,
+        resume,
+        token: legnav_transport::auth::load_token(token_file.as_deref())?,
+        metrics_addr,
+        transport,
+    })
 }
 
-fn save(trainer: &OffPolicyTrainer, run_dir: &Path, profile: Option<&str>) -> Result<()> {
-    trainer.save(&run_dir.join("checkpoint"), profile)?;
-    let bytes =
-        trainer.learner.policy_bytes(trainer.learner.updates(), profile).map_err(anyhow::Error::msg)?;
-    legnav_policy::durable::write_atomically(&run_dir.join("policy.safetensors"), &bytes)?;
-    info!(updates = trainer.learner.updates(), "checkpoint written");
-    Ok(())
+/// The reference loop in this process: PPO presets (and runs) take their own.
+fn in_this_process(opts: &TrainOptions) -> Result<()> {
+    if opts.resume.as_deref().is_some_and(train_ppo::is_ppo_run) {
+        return train_ppo::run(opts, None);
+    }
+    if opts.resume.is_none()
+        && let Some(preset) = train_ppo::ppo_preset(opts)?
+    {
+        return train_ppo::run(opts, Some(preset));
+    }
+    train_offpolicy::run(opts)
 }

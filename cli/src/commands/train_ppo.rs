@@ -17,7 +17,7 @@ use legnav_sim::{SimConfig, VecEnv};
 use serde::Serialize;
 use tracing::info;
 
-use super::train::{OutcomeCounts, TrainOptions, default_run_dir, prepare_run_dir, refuse_existing_run};
+use super::single_run::{OutcomeCounts, TrainOptions, default_run_dir, prepare_run_dir, refuse_existing_run};
 
 #[derive(Debug, Serialize)]
 struct PpoProgressLine<'a> {
@@ -131,7 +131,7 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
         "training single-process"
     );
     let profile = Some(preset.sim.profile.as_str());
-    let mut tb = crate::telemetry::open_tensorboard(&run_dir);
+    let mut tb = legnav_service::http::open_tensorboard(&run_dir);
     let mut window = OutcomeCounts::default();
     let mut window_start = (Instant::now(), ppo.env_steps, ppo.grad_steps());
     let next_multiple = |now: usize, every: usize| (now / every + 1) * every;
@@ -188,7 +188,7 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
                 ("throughput/env_steps_per_s", line.env_steps_per_s),
                 ("throughput/grad_steps_per_s", line.grad_steps_per_s),
             ]);
-            crate::telemetry::write_scalars(&mut tb, ppo.env_steps as u64, &scalars);
+            legnav_service::http::write_scalars(&mut tb, ppo.env_steps as u64, &scalars);
             window = OutcomeCounts::default();
             window_start = (Instant::now(), ppo.env_steps, ppo.grad_steps());
             next_log = next_multiple(ppo.env_steps, preset.run.log_every_env_steps);

@@ -15,7 +15,9 @@ use legnav_sim::reward::RewardParts;
 use legnav_sim::{Env, SimConfig, SimModel};
 use rand::SeedableRng;
 
-const PAGE: &str = include_str!("dashboard.html");
+use crate::lock;
+
+const PAGE: &str = include_str!("live_dashboard.html");
 
 /// How often the episode view looks for newer weights.
 const RELOAD_EVERY: Duration = Duration::from_secs(5);
@@ -35,10 +37,6 @@ impl DashboardState {
             frame: Mutex::new(None),
         })
     }
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 pub fn router(state: Arc<DashboardState>) -> Router {

@@ -103,7 +103,7 @@ pub fn serve(addr: SocketAddr, extra: Option<axum::Router>, ready: Readiness) ->
 /// The run's TensorBoard event file in `RUN_DIR/tensorboard`, or None (with a warning) when it
 /// cannot be created: training goes on without it.
 pub fn open_tensorboard(run_dir: &std::path::Path) -> Option<legnav_learner::tensorboard::EventWriter> {
-    let dir = run_dir.join(crate::commands::service::TENSORBOARD_DIR);
+    let dir = legnav_policy::run_dir::RunDir::new(run_dir).tensorboard();
     legnav_learner::tensorboard::EventWriter::create(&dir)
         .map_err(|e| tracing::warn!(error = %e, dir = %dir.display(), "no TensorBoard event file"))
         .ok()

@@ -1,0 +1,74 @@
+//! `legnav status`: a running training's status from its orchestrator, as text or JSON.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    pub addr: String,
+    #[arg(long)]
+    pub json: bool,
+    /// File holding the run's token (else $LEGNAV_TOKEN).
+    #[arg(long, value_name = "FILE")]
+    pub token_file: Option<PathBuf>,
+    #[command(flatten)]
+    pub tls: crate::args::TlsArgs,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let Args { addr, json, token_file, tls } = args;
+    tls.apply()?;
+    let token = legnav_transport::auth::load_token(token_file.as_deref())?;
+    print_status(&addr, json, token.as_deref())
+}
+
+fn print_status(addr: &str, json: bool, token: Option<&str>) -> Result<()> {
+    let s = legnav_service::status::fetch_status(addr, token)?;
+    if json {
+        println!("{}", serde_json::to_string(&legnav_service::status::status_json(&s))?);
+        return Ok(());
+    }
+    let c = s.curriculum.clone().unwrap_or_default();
+    let r = s.recent_outcomes.unwrap_or_default();
+    println!(
+        "run {}  env steps {}  updates {}  weights v{}",
+        s.run_id, s.transitions_inserted, s.learner_updates, s.weights_version
+    );
+    println!(
+        "env steps/s {:.0}  gradient steps/s {:.2}  samples/insert {:.2}  replay {}",
+        s.env_steps_per_s, s.grad_steps_per_s, s.samples_per_insert, s.replay_size
+    );
+    println!(
+        "curriculum v{}: level {} {:?}, goal ≤ {:.1} m, ghost {:.2}, rolling success {:.3} (highest {:.3})",
+        c.version,
+        c.level,
+        c.unlocked_scenarios,
+        c.max_goal_distance,
+        c.ghost_probability,
+        c.rolling_success,
+        c.highest_success
+    );
+    println!(
+        "last {} episodes: goal {:.3} obstacle {:.3} wall {:.3} active {:.3} passive {:.3} timeout {:.3}",
+        r.episodes, r.goal, r.obstacle, r.wall, r.active_collision, r.passive_collision, r.timeout
+    );
+    for a in &s.actors {
+        println!(
+            "actor {:>3} {:<20} {} {:>6.1}s ago  env steps {:>8}  weights v{} (lag {})  {:.0}/s",
+            a.actor_id,
+            a.name,
+            if a.alive { "alive" } else { "DEAD " },
+            a.seconds_since_heartbeat,
+            a.env_steps,
+            a.weights_version,
+            a.policy_lag,
+            a.env_steps_per_s
+        );
+    }
+    if s.rejected_messages > 0 {
+        println!("rejected messages: {} {:?}", s.rejected_messages, s.rejected_by_reason);
+    }
+    Ok(())
+}

@@ -1,0 +1,191 @@
+//! `legnav train --single-process`: CALF + SAC/TQC on LegNav in one process, the reference
+//! loop the distributed service has to reproduce (PPO presets: `train_ppo.rs`).
+//!
+//! A run directory holds `config.toml` (the resolved preset), `sim.toml` (the resolved
+//! simulator configuration), `progress.jsonl` (one line per log interval), `checkpoint/`
+//! (the latest trainer checkpoint) and `policy.safetensors` (the latest policy).
+
+use std::io::Write;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use legnav_policy::offpolicy::OffPolicy;
+use legnav_policy::preset::TrainPreset;
+use legnav_policy::trainer::OffPolicyTrainer;
+use legnav_sim::{SimConfig, VecEnv};
+use serde::Serialize;
+use tracing::info;
+
+use super::single_run::{OutcomeCounts, TrainOptions, default_run_dir, prepare_run_dir, refuse_existing_run};
+
+#[derive(Debug, Serialize)]
+struct ProgressLine<'a> {
+    env_steps: usize,
+    updates: u64,
+    episodes: usize,
+    env_steps_per_s: f64,
+    grad_steps_per_s: f64,
+    success_rate: f64,
+    outcomes: &'a OutcomeCounts,
+    mean_train_return: f32,
+    critic_loss: f32,
+    actor_loss: f32,
+    alpha: f32,
+    entropy: f32,
+    replay: usize,
+}
+
+fn load_preset(opts: &TrainOptions) -> Result<TrainPreset> {
+    let mut preset = match (&opts.config, &opts.preset) {
+        (None, None) => TrainPreset::builtin("sac-quick")?,
+        (config, preset) => legnav_service::presets::load_preset(preset.as_deref(), config.as_deref())?,
+    };
+    if let Some(steps) = opts.steps {
+        preset.run.total_env_steps = steps;
+    }
+    if let Some(seed) = opts.seed {
+        preset.seed = seed;
+    }
+    if let Some(envs) = opts.envs {
+        preset.sim.envs = envs;
+    }
+    if let Some(device) = opts.device {
+        preset.run.device = device;
+    }
+    preset.validate().map_err(anyhow::Error::msg)?;
+    Ok(preset)
+}
+
+pub fn run(opts: &TrainOptions) -> Result<()> {
+    let (preset, run_dir, mut trainer) = match &opts.resume {
+        Some(dir) => {
+            let mut preset = legnav_service::presets::run_preset(dir)?;
+            if let Some(steps) = opts.steps {
+                preset.run.total_env_steps = steps;
+            }
+            if let Some(device) = opts.device {
+                preset.run.device = device;
+            }
+            let trainer = OffPolicyTrainer::resume_on(&dir.join("checkpoint"), preset.run.device.device()?)
+                .with_context(|| format!("resuming from {}", dir.display()))?;
+            info!(dir = %dir.display(), env_steps = trainer.progress().env_steps, updates = trainer.progress().updates, "resumed");
+            (preset, dir.clone(), trainer)
+        }
+        None => {
+            let preset = load_preset(opts)?;
+            let dir = opts.run_dir.clone().unwrap_or_else(|| default_run_dir(&preset.name));
+            refuse_existing_run(&dir)?;
+            let sim = SimConfig::profile(&preset.sim.profile)?;
+            let device = preset.run.device.device()?;
+            let learner =
+                OffPolicy::new_on(preset.learner.clone(), sim.observation_len(), 2, preset.seed, device)
+                    .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
+            let cap = preset.run.replay_capacity;
+            (preset.clone(), dir, OffPolicyTrainer::like_service(learner, preset.seed, cap))
+        }
+    };
+    let sim = SimConfig::profile(&preset.sim.profile)?;
+    let mut progress_file = prepare_run_dir(&run_dir, &preset.to_toml(), &sim)?;
+
+    let model = legnav_sim::SimModel::new(sim.clone())?;
+    let names: Vec<&str> = preset.sim.scenarios.iter().map(String::as_str).collect();
+    let mut settings = model.settings_for(&names, preset.sim.max_goal_distance)?;
+    settings.ghost_probability = preset.sim.ghost_probability;
+    // Seeded as the service's first actor; a resumed run starts fresh episodes on streams of
+    // its own.
+    let env_seed = legnav_policy::trainer::actor_seeds(preset.seed, 0)
+        .0
+        .wrapping_add(u64::from(trainer.state.resumes) << 32);
+    let mut venv = VecEnv::with_model(model, preset.sim.envs, env_seed, settings)?;
+    trainer.begin(&mut venv)?;
+    info!(
+        preset = %preset.name,
+        model = preset.learner.encoder.name(),
+        algo = preset.learner.critic.algo_name(),
+        run_dir = %run_dir.display(),
+        envs = preset.sim.envs,
+        steps = preset.run.total_env_steps,
+        device = %preset.run.device,
+        "training single-process"
+    );
+    let profile = Some(preset.sim.profile.as_str());
+    let mut tb = legnav_service::http::open_tensorboard(&run_dir);
+    let mut window = OutcomeCounts::default();
+    let mut window_start = (Instant::now(), trainer.progress().env_steps, trainer.progress().updates);
+    let mut next_log = trainer.progress().env_steps + preset.run.log_every_env_steps;
+    let mut next_checkpoint = trainer.progress().env_steps + preset.run.checkpoint_every_env_steps;
+    let bar = crate::progress::bar(preset.run.total_env_steps as u64, "env steps");
+    bar.set_message(preset.name.clone());
+    bar.set_position(trainer.progress().env_steps as u64);
+    while trainer.progress().env_steps < preset.run.total_env_steps {
+        trainer.step(&mut venv)?;
+        bar.set_position(trainer.progress().env_steps as u64);
+        for info in venv.infos() {
+            if let Some(outcome) = info.outcome {
+                window.add(outcome);
+            }
+        }
+        let p = trainer.progress().clone();
+        let done = p.env_steps >= preset.run.total_env_steps;
+        if p.env_steps >= next_log || done {
+            let dt = window_start.0.elapsed().as_secs_f64().max(1e-9);
+            let line = ProgressLine {
+                env_steps: p.env_steps,
+                updates: p.updates,
+                episodes: p.episodes,
+                env_steps_per_s: (p.env_steps - window_start.1) as f64 / dt,
+                grad_steps_per_s: (p.updates - window_start.2) as f64 / dt,
+                success_rate: window.success_rate(),
+                outcomes: &window,
+                mean_train_return: p.mean_train_return,
+                critic_loss: p.last_losses.critic,
+                actor_loss: p.last_losses.actor,
+                alpha: p.last_losses.alpha,
+                entropy: p.last_losses.entropy,
+                replay: trainer.state.buffer.len(),
+            };
+            info!(
+                env_steps = line.env_steps,
+                updates = line.updates,
+                env_steps_per_s = format!("{:.0}", line.env_steps_per_s),
+                grad_steps_per_s = format!("{:.2}", line.grad_steps_per_s),
+                success = format!("{:.3}", line.success_rate),
+                episodes = window.episodes,
+                mean_return = format!("{:.2}", line.mean_train_return),
+                alpha = format!("{:.4}", line.alpha),
+                "progress"
+            );
+            writeln!(progress_file, "{}", serde_json::to_string(&line)?)?;
+            let mut scalars = window.scalars(line.mean_train_return);
+            scalars.extend([
+                ("loss/critic", f64::from(line.critic_loss)),
+                ("loss/actor", f64::from(line.actor_loss)),
+                ("train/alpha", f64::from(line.alpha)),
+                ("train/entropy", f64::from(line.entropy)),
+                ("throughput/env_steps_per_s", line.env_steps_per_s),
+                ("throughput/grad_steps_per_s", line.grad_steps_per_s),
+            ]);
+            legnav_service::http::write_scalars(&mut tb, p.env_steps as u64, &scalars);
+            window = OutcomeCounts::default();
+            window_start = (Instant::now(), p.env_steps, p.updates);
+            next_log = p.env_steps + preset.run.log_every_env_steps;
+        }
+        if p.env_steps >= next_checkpoint || done {
+            save(&trainer, &run_dir, profile)?;
+            next_checkpoint = p.env_steps + preset.run.checkpoint_every_env_steps;
+        }
+    }
+    bar.finish_and_clear();
+    info!(run_dir = %run_dir.display(), "done");
+    Ok(())
+}
+
+fn save(trainer: &OffPolicyTrainer, run_dir: &Path, profile: Option<&str>) -> Result<()> {
+    trainer.save(&run_dir.join("checkpoint"), profile)?;
+    let bytes =
+        trainer.learner.policy_bytes(trainer.learner.updates(), profile).map_err(anyhow::Error::msg)?;
+    legnav_policy::durable::write_atomically(&run_dir.join("policy.safetensors"), &bytes)?;
+    info!(updates = trainer.learner.updates(), "checkpoint written");
+    Ok(())
+}

@@ -1,0 +1,254 @@
+//! `legnav train`: the local supervisor of a learner and N actors as child processes of the
+//! `legnav` binary (`legnav learner …`, `legnav actor …`: those command lines are its contract
+//! with the binary).
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use legnav_policy::preset::TrainPreset;
+use legnav_policy::run_dir::RunDir;
+use legnav_proto::v1 as pb;
+use legnav_transport::TransportKind;
+use tracing::info;
+
+use crate::checkpoint_present;
+
+pub struct TrainServiceOptions {
+    pub preset: TrainPreset,
+    pub run_dir: PathBuf,
+    pub resume: bool,
+    pub token: Option<String>,
+    pub metrics_addr: Option<std::net::SocketAddr>,
+    pub transport: TransportKind,
+}
+
+fn exe() -> Result<PathBuf> {
+    std::env::current_exe().context("locating the legnav binary")
+}
+
+fn spawn_learner(o: &TrainServiceOptions, resume: bool) -> Result<Child> {
+    let _ = std::fs::remove_file(RunDir::new(&o.run_dir).learner_addr());
+    let mut cmd = Command::new(exe()?);
+    cmd.arg("learner")
+        .arg("--config")
+        .arg(RunDir::new(&o.run_dir).config())
+        .arg("--run-dir")
+        .arg(&o.run_dir)
+        .arg("--listen")
+        .arg("127.0.0.1:0")
+        .arg("--metrics-addr")
+        .arg(o.metrics_addr.map_or_else(|| "off".to_string(), |a| a.to_string()))
+        .arg("--supervisor-pid")
+        .arg(std::process::id().to_string())
+        .args(["--transport", o.transport.name()]);
+    if resume {
+        cmd.arg("--resume");
+    }
+    if let Some(t) = &o.token {
+        // Secrets go through the environment: a command line is readable by every user.
+        cmd.env("LEGNAV_TOKEN", t);
+    }
+    cmd.stdin(Stdio::null()).spawn().context("starting the learner process")
+}
+
+fn wait_for_addr(run_dir: &Path, learner: &mut Child) -> Result<String> {
+    let start = Instant::now();
+    loop {
+        if let Ok(a) = std::fs::read_to_string(RunDir::new(run_dir).learner_addr()) {
+            return Ok(format!("http://{}", a.trim()));
+        }
+        if let Some(status) = learner.try_wait()? {
+            bail!("the learner exited during start-up ({status})");
+        }
+        if start.elapsed() > Duration::from_secs(120) {
+            bail!("the learner did not start listening within 120 s");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn spawn_actor(o: &TrainServiceOptions, addr: &str, id: usize) -> Result<Child> {
+    let s = &o.preset.service;
+    let mut cmd = Command::new(exe()?);
+    cmd.args(["actor", "--learner", addr, "--id", &id.to_string(), "--name", &format!("actor-{id}")])
+        .args(["--envs", &s.envs_per_actor.to_string(), "--chunk-steps", &s.chunk_steps.to_string()])
+        .args(["--profile", &o.preset.sim.profile])
+        .args(["--metrics-addr", &actor_metrics_addr(o.metrics_addr, id)])
+        .args(["--supervisor-pid", &std::process::id().to_string()])
+        .args(["--transport", o.transport.name()]);
+    if let Some(t) = &o.token {
+        cmd.env("LEGNAV_TOKEN", t);
+    }
+    cmd.stdin(Stdio::null()).spawn().with_context(|| format!("starting actor {id}"))
+}
+
+/// Actor i's `/metrics`: beside the learner's fixed port P at P + 1 + i, any free port when
+/// the learner's is 0, none when it has none.
+fn actor_metrics_addr(learner: Option<std::net::SocketAddr>, id: usize) -> String {
+    match learner {
+        None => "off".into(),
+        Some(a) if a.port() == 0 => a.to_string(),
+        Some(mut a) => {
+            a.set_port(a.port().saturating_add(1 + id as u16));
+            a.to_string()
+        }
+    }
+}
+
+struct Supervised {
+    child: Option<Child>,
+    restarts: u32,
+    next_start: Instant,
+}
+
+/// `legnav train`: the learner (orchestrator embedded) and N actors as child processes.
+/// Crashed actors restart with exponential backoff and rejoin with their id; a crashed
+/// learner restarts from its checkpoint and the actors reconnect by themselves. Ctrl-C or
+/// SIGTERM asks the learner for a final checkpoint, then stops everything.
+pub fn run_train(o: TrainServiceOptions) -> Result<()> {
+    std::fs::create_dir_all(&o.run_dir).with_context(|| format!("creating {}", o.run_dir.display()))?;
+    let has_checkpoint = checkpoint_present(&o.run_dir)?;
+    if has_checkpoint && !o.resume {
+        bail!("{} already holds a run; continue it with --resume {0}", o.run_dir.display());
+    }
+    if o.resume && !has_checkpoint {
+        bail!(
+            "{} holds no checkpoint to resume: the run stopped before its first one; start it \
+             again without --resume",
+            o.run_dir.display()
+        );
+    }
+    if !o.resume {
+        legnav_policy::durable::write_atomically(
+            &RunDir::new(&o.run_dir).config(),
+            o.preset.to_toml().as_bytes(),
+        )?;
+    }
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    {
+        let stop = stop.clone();
+        rt.spawn(async move {
+            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                Some(()) = async { match term.as_mut() { Some(t) => t.recv().await, None => std::future::pending().await } } => {}
+            }
+            stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        });
+    }
+    // The supervisor's own /metrics (restarts, liveness of its children), on a free port.
+    let _ = std::fs::remove_file(RunDir::new(&o.run_dir).supervisor_metrics_addr());
+    if let Some(mut a) = o.metrics_addr {
+        a.set_port(0);
+        let bound = crate::http::serve(a, None, Arc::new(|| true))?;
+        legnav_policy::durable::write_atomically(
+            &RunDir::new(&o.run_dir).supervisor_metrics_addr(),
+            bound.to_string().as_bytes(),
+        )?;
+        metrics::describe_counter!("legnav_supervisor_restarts_total", "child processes restarted, by role");
+        metrics::describe_gauge!("legnav_supervised_up", "1 while the child process runs");
+        for role in ["learner", "actor"] {
+            metrics::counter!("legnav_supervisor_restarts_total", "process" => role).absolute(0);
+        }
+    }
+    let mut learner = spawn_learner(&o, o.resume)?;
+    let mut addr = wait_for_addr(&o.run_dir, &mut learner)?;
+    let served = std::fs::read_to_string(RunDir::new(&o.run_dir).metrics_addr()).ok();
+    let metrics =
+        served.as_ref().map_or_else(|| "off".to_string(), |a| format!("http://{}/metrics", a.trim()));
+    let dashboard = served.as_ref().map_or_else(|| "off".to_string(), |a| format!("http://{}/", a.trim()));
+    info!(%addr, %dashboard, %metrics, actors = o.preset.service.actors, "service up");
+    let mut actors: Vec<Supervised> = (0..o.preset.service.actors)
+        .map(|id| {
+            Ok(Supervised {
+                child: Some(spawn_actor(&o, &addr, id)?),
+                restarts: 0,
+                next_start: Instant::now(),
+            })
+        })
+        .collect::<Result<_>>()?;
+    let outcome = loop {
+        rt.block_on(async { tokio::time::sleep(Duration::from_millis(200)).await });
+        if stop.load(std::sync::atomic::Ordering::SeqCst) {
+            info!("stopping: asking the learner for a final checkpoint");
+            let reply = rt.block_on(async {
+                let channel = legnav_transport::grpc::connect_channel(&addr, Duration::from_secs(5)).await?;
+                // The call carries the run's token like every other (it was refused without).
+                let mut c = legnav_transport::grpc::learner_client(channel, o.token.as_deref());
+                anyhow::Ok(
+                    c.shutdown(pb::ShutdownRequest { token: o.token.clone().unwrap_or_default() })
+                        .await?
+                        .into_inner(),
+                )
+            });
+            match reply {
+                Ok(r) => {
+                    info!(checkpoint = r.checkpoint_written, "learner stopped");
+                    break Ok(());
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, "the learner did not confirm its final checkpoint");
+                    break Err(anyhow::anyhow!(
+                        "stopping: the learner did not confirm its final checkpoint ({e}); the run \
+                         resumes from its last periodic one"
+                    ));
+                }
+            }
+        }
+        if let Some(status) = learner.try_wait()? {
+            if status.success() {
+                info!("the learner finished");
+                break Ok(());
+            }
+            tracing::warn!(%status, "the learner died; restarting it from its checkpoint");
+            metrics::counter!("legnav_supervisor_restarts_total", "process" => "learner").increment(1);
+            // A learner that died before its first checkpoint starts afresh.
+            learner = spawn_learner(&o, checkpoint_present(&o.run_dir)?)?;
+            addr = wait_for_addr(&o.run_dir, &mut learner)?;
+            // Actors reconnect on their own, but to the new port: restart them against it.
+            for a in &mut actors {
+                if let Some(mut c) = a.child.take() {
+                    let _ = c.kill();
+                    let _ = c.wait();
+                }
+                a.next_start = Instant::now();
+            }
+        }
+        metrics::gauge!("legnav_supervised_up", "process" => "learner").set(1.0);
+        for (id, a) in actors.iter_mut().enumerate() {
+            let up = if a.child.is_some() { 1.0 } else { 0.0 };
+            metrics::gauge!("legnav_supervised_up", "process" => format!("actor-{id}")).set(up);
+            if let Some(c) = &mut a.child
+                && let Some(status) = c.try_wait()?
+            {
+                a.restarts += 1;
+                let backoff = Duration::from_millis(500) * 2u32.saturating_pow(a.restarts.min(5));
+                tracing::warn!(actor = id, %status, restarts = a.restarts, ?backoff, "actor exited; restarting");
+                metrics::counter!("legnav_supervisor_restarts_total", "process" => "actor").increment(1);
+                a.child = None;
+                a.next_start = Instant::now() + backoff;
+            }
+            if a.child.is_none() && Instant::now() >= a.next_start {
+                a.child = Some(spawn_actor(&o, &addr, id)?);
+            }
+        }
+    };
+    for a in &mut actors {
+        if let Some(mut c) = a.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while learner.try_wait()?.is_none() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    if learner.try_wait()?.is_none() {
+        let _ = learner.kill();
+    }
+    outcome
+}
