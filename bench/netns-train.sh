@@ -25,7 +25,7 @@ for k in $(seq 1 "$actors"); do
 done
 ip netns exec "$hub" "$legnav" learner --preset "$preset" --run-dir "$run/run" --listen 0.0.0.0:50051 \
   --transport grpc --metrics-addr off >"$run/learner.log" 2>&1 &
-envs=$(grep -E '^envs_per_actor' "$(dirname "$0")/../policy/presets/$preset.toml" | tr -dc '0-9')
+envs=$(grep -E '^envs_per_actor' "$(dirname "$0")/../service/presets/$preset.toml" | tr -dc '0-9')
 sleep 1
 for k in $(seq 1 "$actors"); do
   ip netns exec "lba$k$tag" "$legnav" actor --learner "http://10.78.$k.1:50051" --envs "$envs" \

@@ -395,7 +395,7 @@ fn learner_devices_are_checked_and_run() {
 #[test]
 fn train_single_process_ppo_writes_a_run_and_resumes_it() {
     let dir = tempfile::tempdir().unwrap();
-    let preset = include_str!("../../policy/presets/ppo-quick.toml")
+    let preset = include_str!("../../service/presets/ppo-quick.toml")
         .replace("envs = 16", "envs = 4")
         .replace("rollout_steps = 128", "rollout_steps = 8")
         .replace("minibatch_size = 512", "minibatch_size = 16")
@@ -484,7 +484,7 @@ fn train_single_process_ppo_writes_a_run_and_resumes_it() {
 #[test]
 fn train_single_process_writes_a_run_and_resumes_it() {
     let dir = tempfile::tempdir().unwrap();
-    let preset = include_str!("../../policy/presets/sac-quick.toml")
+    let preset = include_str!("../../service/presets/sac-quick.toml")
         .replace("envs = 16", "envs = 4")
         .replace("total_env_steps = 200_000", "total_env_steps = 480")
         .replace("checkpoint_every_env_steps = 20_000", "checkpoint_every_env_steps = 240")
@@ -554,7 +554,7 @@ fn train_single_process_writes_a_run_and_resumes_it() {
 fn resuming_a_run_without_a_checkpoint_is_an_error() {
     let dir = tempfile::tempdir().unwrap();
     let preset =
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../policy/presets/smoke.toml"))
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../service/presets/smoke.toml"))
             .expect("the smoke preset");
     write(dir.path(), "config.toml", &preset);
     let run = dir.path().to_str().unwrap();

@@ -136,7 +136,7 @@ fn the_mounted_presets_are_the_built_in_ones() {
     ] {
         let copy_text = std::fs::read_to_string(repo().join(copy)).unwrap();
         let original =
-            std::fs::read_to_string(repo().join(format!("policy/presets/{builtin}.toml"))).unwrap();
-        assert_eq!(copy_text, original, "{copy} drifted from policy/presets/{builtin}.toml");
+            std::fs::read_to_string(repo().join(format!("service/presets/{builtin}.toml"))).unwrap();
+        assert_eq!(copy_text, original, "{copy} drifted from service/presets/{builtin}.toml");
     }
 }

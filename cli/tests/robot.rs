@@ -8,7 +8,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use legnav_eval::controllers::ControllerSpec;
+use legnav_control::ControllerSpec;
 use legnav_policy::calf::CalfConfig;
 use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
 use legnav_sim::robot::clip_action;

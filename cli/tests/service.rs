@@ -371,8 +371,8 @@ fn supervisor_restarts_a_killed_learner_and_no_child_outlives_it() {
 fn lock_step_service_reproduces_the_single_process_learner() {
     use legnav_policy::acting::ActMode;
     use legnav_policy::offpolicy::OffPolicy;
-    use legnav_policy::preset::TrainPreset;
     use legnav_policy::trainer::{OffPolicyTrainer, actor_seeds};
+    use legnav_service::preset::TrainPreset;
     use legnav_sim::batch::BatchEnv;
     use legnav_sim::{SimConfig, SimModel, VecEnv};
     use rand::SeedableRng;
@@ -727,7 +727,7 @@ fn an_actor_takes_its_batch_from_the_preset() {
     let learner = smoke_learner(&run, &["--transport", "grpc", "--metrics-addr", "off"]);
     let _procs = Killed(vec![learner]);
     let addr = wait_addr(&run);
-    let mut preset = legnav_policy::preset::TrainPreset::builtin("smoke").unwrap();
+    let mut preset = legnav_service::preset::TrainPreset::builtin("smoke").unwrap();
     (preset.service.envs_per_actor, preset.service.chunk_steps) = (3, 8);
     let config = dir.path().join("preset.toml");
     std::fs::write(&config, preset.to_toml()).unwrap();

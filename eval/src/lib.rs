@@ -1,21 +1,18 @@
 //! Evaluating navigation policies the way the paper does.
 //!
 //! - [`metrics`]: per-episode metrics from a step trace, aggregates with 95 % intervals;
-//! - [`controllers`]: what drives the robot: learned policies (CALF, VanillaE2E) loaded from a
-//!   policy file, DWA, MPPI, and the `zero` / `straight` references — all from the observation
-//!   only;
+//! - controllers (what drives the robot: learned policies, DWA, MPPI, `zero`, `straight`, all
+//!   from the observation only) come from `legnav-control`;
 //! - [`runner`]: suites of (scenario, v_max) cells run in lock-step batches, reproducible from
 //!   one seed;
 //! - [`report`]: the paper's Table 3 as Markdown / CSV / JSON and the dashboard PNGs.
 //!
 //! Knows the simulator and the policy format; knows nothing of transports or the service.
 
-pub mod controllers;
 pub mod metrics;
 pub mod report;
 pub mod runner;
 
-pub use controllers::{Controller, ControllerSpec};
 pub use metrics::{EpisodeMetrics, OutcomeClass, Summary};
 pub use runner::{EpisodeRecord, Suite, SuiteKind};
 
@@ -24,10 +21,8 @@ pub use runner::{EpisodeRecord, Suite, SuiteKind};
 pub enum EvalError {
     #[error("simulator: {0}")]
     Sim(#[from] legnav_sim::SimError),
-    #[error("policy {path}: {source}")]
-    Policy { path: String, source: Box<legnav_policy::policy_file::CheckpointError> },
-    #[error("policy {0}: {1}")]
-    Incompatible(String, String),
+    #[error(transparent)]
+    Control(#[from] legnav_control::ControlError),
     #[error("controller spec {0:?}: {1}")]
     Spec(String, String),
     #[error("{0}: {1}")]

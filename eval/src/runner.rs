@@ -14,8 +14,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::EvalError;
-use crate::controllers::{Controller, ControllerSpec};
 use crate::metrics::{EpisodeMetrics, EpisodeTrace, MetricParams, StepSample};
+use legnav_control::{Controller, ControllerSpec};
 
 /// The paper's test scenarios (7–12).
 pub const TEST_SCENARIOS: [&str; 6] = [

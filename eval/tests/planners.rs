@@ -4,7 +4,7 @@
 use std::io::Write;
 use std::path::PathBuf;
 
-use legnav_eval::controllers::ControllerSpec;
+use legnav_control::ControllerSpec;
 use legnav_eval::metrics::{OutcomeClass, summarise};
 use legnav_eval::runner::{self, Suite, SuiteKind};
 use legnav_sim::SimConfig;

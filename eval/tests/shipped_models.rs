@@ -4,8 +4,8 @@
 
 use std::path::PathBuf;
 
-use legnav_eval::Controller;
-use legnav_eval::controllers::{Learned, check_compatible};
+use legnav_control::Controller;
+use legnav_control::{Learned, check_compatible};
 use legnav_policy::policy_file::read_policy_header;
 use legnav_sim::{Env, EpisodeSettings, SimConfig, SimModel};
 

@@ -29,7 +29,6 @@ pub mod nets;
 pub mod offpolicy;
 pub mod policy_file;
 pub mod ppo;
-pub mod preset;
 pub mod quantile;
 pub mod replay;
 pub mod run_dir;

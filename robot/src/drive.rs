@@ -6,7 +6,7 @@
 //! same scan and pose. The ROS 2 node (`node.rs`) only feeds it messages and publishes what it
 //! returns; tests drive it straight from a simulated `Env`.
 
-use legnav_eval::controllers::Controller;
+use legnav_control::Controller;
 use legnav_sim::SimConfig;
 use legnav_sim::geometry::Vec2;
 use legnav_sim::observation::{EgoState, FrameStack};
@@ -221,7 +221,7 @@ impl Driver {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use legnav_eval::controllers::ControllerSpec;
+    use legnav_control::ControllerSpec;
     use legnav_policy::calf::CalfConfig;
     use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
     use legnav_sim::{Env, SimModel};

@@ -24,7 +24,7 @@ pub enum RobotError {
     #[error("ROS 2 / DDS: {0}")]
     Ros(String),
     #[error(transparent)]
-    Eval(#[from] legnav_eval::EvalError),
+    Control(#[from] legnav_control::ControlError),
     #[error(transparent)]
     Sim(#[from] legnav_sim::SimError),
     #[error("{path}: {source}")]

@@ -8,7 +8,7 @@
 use std::net::SocketAddr;
 use std::sync::OnceLock;
 
-use anyhow::{Context, Result};
+use crate::{Doing, Result, ServiceError};
 use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
 
 /// Buckets of `legnav_policy_lag_versions` (weights versions behind the newest).
@@ -25,9 +25,9 @@ fn handle() -> Result<&'static PrometheusHandle> {
             metrics_exporter_prometheus::Matcher::Full("legnav_policy_lag_versions".into()),
             &LAG_BUCKETS,
         )
-        .context("histogram buckets")?
+        .map_err(|e| ServiceError::Metrics(format!("histogram buckets: {e}")))?
         .install_recorder()
-        .context("installing the metrics recorder")?;
+        .map_err(|e| ServiceError::Metrics(format!("installing the recorder: {e}")))?;
     Ok(HANDLE.get_or_init(|| recorder))
 }
 
@@ -36,7 +36,9 @@ pub fn parse_addr(text: &str) -> Result<Option<SocketAddr>> {
     if text.eq_ignore_ascii_case("off") {
         return Ok(None);
     }
-    text.parse().map(Some).with_context(|| format!("--metrics-addr {text:?}: expected IP:PORT or `off`"))
+    text.parse()
+        .map(Some)
+        .map_err(|e| ServiceError::Run(format!("--metrics-addr {text:?}: expected IP:PORT or `off` ({e})")))
 }
 
 /// Whether the process can do its work (Kubernetes' readiness probe): `/readyz` answers 200
@@ -48,54 +50,59 @@ pub type Readiness = std::sync::Arc<dyn Fn() -> bool + Send + Sync>;
 /// the liveness probe) and `/readyz` (from `ready`); returns the bound address.
 pub fn serve(addr: SocketAddr, extra: Option<axum::Router>, ready: Readiness) -> Result<SocketAddr> {
     let handle = handle()?.clone();
-    let listener =
-        std::net::TcpListener::bind(addr).with_context(|| format!("binding /metrics to {addr}"))?;
-    listener.set_nonblocking(true)?;
-    let bound = listener.local_addr()?;
-    std::thread::Builder::new().name("metrics".into()).spawn(move || {
-        let rt = match tokio::runtime::Builder::new_current_thread().enable_all().build() {
-            Ok(rt) => rt,
-            Err(e) => return tracing::error!(error = %e, "metrics endpoint: no runtime"),
-        };
-        rt.block_on(async move {
-            let listener = match tokio::net::TcpListener::from_std(listener) {
-                Ok(l) => l,
-                Err(e) => return tracing::error!(error = %e, "metrics endpoint: listener"),
+    let listener = std::net::TcpListener::bind(addr).doing(|| format!("binding /metrics to {addr}"))?;
+    listener.set_nonblocking(true).doing(|| "the /metrics socket".into())?;
+    let bound = listener.local_addr().doing(|| "the /metrics socket".into())?;
+    std::thread::Builder::new()
+        .name("metrics".into())
+        .spawn(move || {
+            let rt = match tokio::runtime::Builder::new_current_thread().enable_all().build() {
+                Ok(rt) => rt,
+                Err(e) => return tracing::error!(error = %e, "metrics endpoint: no runtime"),
             };
-            let app = axum::Router::new()
-                .route(
-                    "/metrics",
-                    axum::routing::get(move || {
-                        let h = handle.clone();
-                        async move {
-                            h.run_upkeep();
-                            ([(axum::http::header::CONTENT_TYPE, "text/plain; version=0.0.4")], h.render())
-                        }
-                    }),
-                )
-                .route("/healthz", axum::routing::get(|| async { "ok\n" }))
-                .route(
-                    "/readyz",
-                    axum::routing::get(move || {
-                        let ready = ready();
-                        async move {
-                            if ready {
-                                (axum::http::StatusCode::OK, "ready\n")
-                            } else {
-                                (axum::http::StatusCode::SERVICE_UNAVAILABLE, "starting\n")
+            rt.block_on(async move {
+                let listener = match tokio::net::TcpListener::from_std(listener) {
+                    Ok(l) => l,
+                    Err(e) => return tracing::error!(error = %e, "metrics endpoint: listener"),
+                };
+                let app = axum::Router::new()
+                    .route(
+                        "/metrics",
+                        axum::routing::get(move || {
+                            let h = handle.clone();
+                            async move {
+                                h.run_upkeep();
+                                (
+                                    [(axum::http::header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+                                    h.render(),
+                                )
                             }
-                        }
-                    }),
-                );
-            let app = match extra {
-                Some(routes) => app.merge(routes),
-                None => app,
-            };
-            if let Err(e) = axum::serve(listener, app).await {
-                tracing::error!(error = %e, "metrics endpoint stopped");
-            }
-        });
-    })?;
+                        }),
+                    )
+                    .route("/healthz", axum::routing::get(|| async { "ok\n" }))
+                    .route(
+                        "/readyz",
+                        axum::routing::get(move || {
+                            let ready = ready();
+                            async move {
+                                if ready {
+                                    (axum::http::StatusCode::OK, "ready\n")
+                                } else {
+                                    (axum::http::StatusCode::SERVICE_UNAVAILABLE, "starting\n")
+                                }
+                            }
+                        }),
+                    );
+                let app = match extra {
+                    Some(routes) => app.merge(routes),
+                    None => app,
+                };
+                if let Err(e) = axum::serve(listener, app).await {
+                    tracing::error!(error = %e, "metrics endpoint stopped");
+                }
+            });
+        })
+        .doing(|| "starting the /metrics thread".into())?;
     tracing::info!(url = %format!("http://{bound}/metrics"), "serving metrics");
     Ok(bound)
 }

@@ -5,12 +5,12 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use anyhow::{Context, Result, bail};
+use crate::preset::TrainPreset;
+use crate::{Doing, Result, ServiceError, write_file};
 use legnav_learner::service::LearnerService;
 use legnav_learner::{LearnerCore, LearnerSettings, Shared};
 use legnav_orchestrator::{Curriculum, LearnerSnapshot, Orchestrator, OrchestratorService};
 use legnav_policy::offpolicy::OffPolicy;
-use legnav_policy::preset::TrainPreset;
 use legnav_policy::run_dir::RunDir;
 use legnav_proto::chunk::{Expect, Layout, ValueRanges};
 use legnav_proto::v1 as pb;
@@ -19,9 +19,8 @@ use legnav_transport::TransportKind;
 use tracing::info;
 
 use crate::checkpoint_present;
-use crate::grpc::{SERVING, grpc_server, serving};
+use crate::grpc_server::{SERVING, grpc_server, serving};
 use crate::lock;
-use crate::presets::curriculum_config;
 use crate::run_loop::{StatsSource, Ticks, run_ticks};
 
 pub struct LearnerOptions {
@@ -45,11 +44,11 @@ pub struct LearnerOptions {
 /// writes a final checkpoint), or until the preset's env-step budget is spent.
 pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     let preset = opts.preset;
-    std::fs::create_dir_all(&opts.run_dir).with_context(|| format!("creating {}", opts.run_dir.display()))?;
+    std::fs::create_dir_all(&opts.run_dir).doing(|| format!("creating {}", opts.run_dir.display()))?;
     let sim = SimConfig::profile(&preset.sim.profile)?;
     let run = RunDir::new(&opts.run_dir);
     for (path, text) in [(run.config(), preset.to_toml()), (run.sim_config(), sim.to_toml_string())] {
-        legnav_policy::durable::write_atomically(&path, text.as_bytes())?;
+        write_file(&path, text.as_bytes())?;
     }
     let run_id = run.run_id();
     // The orchestrator lives in this process unless one elsewhere is named.
@@ -58,7 +57,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
             run_id.clone(),
             preset.seed,
             opts.token.clone(),
-            Curriculum::new(curriculum_config(&preset)),
+            Curriculum::new(preset.curriculum_config()),
         )))
     });
     let _ = std::fs::remove_file(RunDir::new(&opts.run_dir).metrics_addr());
@@ -71,10 +70,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         if embedded.is_some() {
             legnav_orchestrator::describe_metrics();
         }
-        legnav_policy::durable::write_atomically(
-            &RunDir::new(&opts.run_dir).metrics_addr(),
-            bound.to_string().as_bytes(),
-        )?;
+        write_file(&RunDir::new(&opts.run_dir).metrics_addr(), bound.to_string().as_bytes())?;
     }
     let shared = Arc::new(Mutex::new(Shared::default()));
     let run_state: Arc<dyn Fn() -> String + Send + Sync> = match &embedded {
@@ -98,36 +94,39 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     };
     let has_checkpoint = checkpoint_present(&opts.run_dir)?;
     if opts.resume && !has_checkpoint {
-        bail!(
+        return Err(ServiceError::Run(format!(
             "{} holds no learner checkpoint to resume ({} is missing)",
             opts.run_dir.display(),
             legnav_learner::checkpoint_dir(&opts.run_dir).join("state.postcard").display()
-        );
+        )));
     }
     let device = preset.run.device.device()?;
     info!(device = %preset.run.device, "learner networks on this device");
     let core = if opts.resume {
         let (core, saved) = LearnerCore::resume(settings, device, shared.clone(), run_state)
-            .with_context(|| format!("resuming the learner from {}", opts.run_dir.display()))?;
+            .doing(|| format!("resuming the learner from {}", opts.run_dir.display()))?;
         if let Some(o) = &embedded
             && !saved.is_empty()
         {
             let c = Curriculum::restore(&saved).map_err(|e| {
-                anyhow::anyhow!(
+                ServiceError::Run(format!(
                     "the curriculum saved in {}: {e}",
                     legnav_learner::checkpoint_dir(&opts.run_dir).display()
-                )
+                ))
             })?;
             lock(o).curriculum = c;
         }
         core
     } else {
         if has_checkpoint {
-            bail!("{} already holds a checkpoint; pass --resume to continue it", opts.run_dir.display());
+            return Err(ServiceError::Run(format!(
+                "{} already holds a checkpoint; pass --resume to continue it",
+                opts.run_dir.display()
+            )));
         }
         let learner =
             OffPolicy::new_on(preset.learner.clone(), sim.observation_len(), 2, preset.seed, device)
-                .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
+                .map_err(|e| ServiceError::Run(format!("learner config: {e}")))?;
         LearnerCore::new(learner, settings, shared.clone(), run_state)
     };
     let layout = core.learner.config().replay_layout(sim.observation_len());
@@ -157,14 +156,20 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                 (o.curriculum.unlocked(), o.curriculum.goal_distance as f32)
             }),
         };
-        crate::live_dashboard::spawn_viewer(dashboard.clone(), sim.clone(), sources)?;
+        crate::live_dashboard::spawn_viewer(dashboard.clone(), sim.clone(), sources)
+            .doing(|| "starting the dashboard's viewer".into())?;
     }
-    let (commands, learner_thread) = legnav_learner::spawn(core)?;
+    let (commands, learner_thread) =
+        legnav_learner::spawn(core).doing(|| "starting the learner thread".into())?;
     // Watched by the server loop: a learner thread that ends on its own (a panic) ends the
     // process with an error, so that the supervisor restarts it from its checkpoint.
     let learner_thread = Arc::new(learner_thread);
     let learner_died = Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .doing(|| "starting the runtime".into())?;
     let stopped = Arc::new(tokio::sync::Notify::new());
     let (registered, registration_grace): (Arc<dyn Fn(u32) -> bool + Send + Sync>, Duration) = match &embedded
     {
@@ -197,7 +202,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
                 learner_service.clone(),
                 rt.handle().clone(),
             )
-            .context("opening the shared-memory data plane (use --transport grpc to go without)")?;
+            .doing(|| "opening the shared-memory data plane (use --transport grpc to go without)".into())?;
             if let Some(o) = &embedded {
                 lock(o).shm_prefix = Some(prefix.clone());
             }
@@ -217,9 +222,9 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     let result: Result<()> = rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind(&opts.listen)
             .await
-            .with_context(|| format!("binding the learner to {}", opts.listen))?;
-        let addr = listener.local_addr()?;
-        legnav_policy::durable::write_atomically(&RunDir::new(&run_dir).learner_addr(), addr.to_string().as_bytes())?;
+            .doing(|| format!("binding the learner to {}", opts.listen))?;
+        let addr = listener.local_addr().doing(|| "the learner's socket".into())?;
+        write_file(&RunDir::new(&run_dir).learner_addr(), addr.to_string().as_bytes())?;
         SERVING.store(true, std::sync::atomic::Ordering::Relaxed);
         info!(%addr, run_dir = %run_dir.display(), embedded_orchestrator = embedded.is_some(), "learner listening");
         let max = legnav_proto::MAX_MESSAGE_BYTES;
@@ -290,7 +295,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         router
             .serve_with_incoming_shutdown(legnav_transport::grpc::incoming(listener), shutdown)
             .await
-            .context("serving gRPC")?;
+            .doing(|| "serving gRPC".into())?;
         Ok(())
     });
     if let Some(server) = shm_server {
@@ -302,7 +307,9 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     }
     let _ = std::fs::remove_file(RunDir::new(&opts.run_dir).learner_addr());
     if learner_died.load(std::sync::atomic::Ordering::SeqCst) {
-        bail!("the learner thread panicked (see the log above); the last checkpoint is intact");
+        return Err(ServiceError::Run(
+            "the learner thread panicked (see the log above); the last checkpoint is intact".into(),
+        ));
     }
     result
 }

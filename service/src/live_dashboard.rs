@@ -95,7 +95,7 @@ pub fn spawn_viewer(
     Ok(())
 }
 
-fn view(state: &DashboardState, sim: SimConfig, sources: &ViewerSources) -> anyhow::Result<()> {
+fn view(state: &DashboardState, sim: SimConfig, sources: &ViewerSources) -> crate::Result<()> {
     let model = SimModel::new(sim)?;
     let mut renderer = legnav_render::Renderer::new(640, 420)?;
     let mut obs = vec![0.0; model.cfg.observation_len()];

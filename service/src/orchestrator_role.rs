@@ -5,17 +5,16 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use anyhow::{Context, Result, bail};
+use crate::preset::TrainPreset;
+use crate::{Doing, Result, ServiceError, write_file};
 use legnav_orchestrator::{Curriculum, LearnerSnapshot, Orchestrator, OrchestratorService};
-use legnav_policy::preset::TrainPreset;
 use legnav_policy::run_dir::RunDir;
 use legnav_proto::v1 as pb;
 use legnav_sim::SimConfig;
 use tracing::info;
 
-use crate::grpc::{SERVING, grpc_server, serving};
+use crate::grpc_server::{SERVING, grpc_server, serving};
 use crate::lock;
-use crate::presets::curriculum_config;
 use crate::run_loop::{StatsSource, Ticks, run_ticks};
 
 pub struct OrchestratorOptions {
@@ -37,27 +36,32 @@ pub struct OrchestratorOptions {
 /// When the preset's env-step budget is spent it asks the learner to stop (final checkpoint).
 pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
     let preset = opts.preset;
-    std::fs::create_dir_all(&opts.run_dir).with_context(|| format!("creating {}", opts.run_dir.display()))?;
-    legnav_policy::durable::write_atomically(
-        &RunDir::new(&opts.run_dir).config(),
-        preset.to_toml().as_bytes(),
-    )?;
+    std::fs::create_dir_all(&opts.run_dir).doing(|| format!("creating {}", opts.run_dir.display()))?;
+    write_file(&RunDir::new(&opts.run_dir).config(), preset.to_toml().as_bytes())?;
     let sim = SimConfig::profile(&preset.sim.profile)?;
     let mut orchestrator = Orchestrator::new(
         RunDir::new(&opts.run_dir).run_id(),
         preset.seed,
         opts.token.clone(),
-        Curriculum::new(curriculum_config(&preset)),
+        Curriculum::new(preset.curriculum_config()),
     );
     let state_file = RunDir::new(&opts.run_dir).orchestrator_state();
     let saved_state = match std::fs::read_to_string(&state_file) {
         Ok(text) => Some(text),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
-        Err(e) => bail!("reading the orchestrator state {}: {e}", state_file.display()),
+        Err(source) => {
+            return Err(ServiceError::Io {
+                what: format!("reading the orchestrator state {}", state_file.display()),
+                source,
+            });
+        }
     };
     if let Some(text) = saved_state {
         let c = Curriculum::restore(&text).map_err(|e| {
-            anyhow::anyhow!("{} is not a usable orchestrator state file: {e}", state_file.display())
+            ServiceError::Run(format!(
+                "{} is not a usable orchestrator state file: {e}",
+                state_file.display()
+            ))
         })?;
         info!(version = c.version, "curriculum restored");
         orchestrator.curriculum = c;
@@ -70,10 +74,7 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
         let bound =
             crate::http::serve(addr, Some(crate::live_dashboard::router(dashboard.clone())), serving())?;
         legnav_orchestrator::describe_metrics();
-        legnav_policy::durable::write_atomically(
-            &RunDir::new(&opts.run_dir).metrics_addr(),
-            bound.to_string().as_bytes(),
-        )?;
+        write_file(&RunDir::new(&opts.run_dir).metrics_addr(), bound.to_string().as_bytes())?;
         let (w, o) = (weights.clone(), orchestrator.clone());
         let sources = crate::live_dashboard::ViewerSources {
             weights: Arc::new(move || lock(&w).clone()),
@@ -82,9 +83,14 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
                 (o.curriculum.unlocked(), o.curriculum.goal_distance as f32)
             }),
         };
-        crate::live_dashboard::spawn_viewer(dashboard.clone(), sim, sources)?;
+        crate::live_dashboard::spawn_viewer(dashboard.clone(), sim, sources)
+            .doing(|| "starting the dashboard's viewer".into())?;
     }
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .doing(|| "starting the runtime".into())?;
     rt.spawn(poll_learner(
         opts.learner.clone(),
         opts.token.clone(),
@@ -98,12 +104,9 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
     rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind(&opts.listen)
             .await
-            .with_context(|| format!("binding the orchestrator to {}", opts.listen))?;
-        let addr = listener.local_addr()?;
-        legnav_policy::durable::write_atomically(
-            &RunDir::new(&run_dir).orchestrator_addr(),
-            addr.to_string().as_bytes(),
-        )?;
+            .doing(|| format!("binding the orchestrator to {}", opts.listen))?;
+        let addr = listener.local_addr().doing(|| "the orchestrator's socket".into())?;
+        write_file(&RunDir::new(&run_dir).orchestrator_addr(), addr.to_string().as_bytes())?;
         SERVING.store(true, std::sync::atomic::Ordering::Relaxed);
         info!(%addr, learner = %opts.learner, "orchestrator listening");
         let ticks = Ticks {
@@ -143,8 +146,8 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
             ))
             .serve_with_incoming_shutdown(legnav_transport::grpc::incoming(listener), shutdown)
             .await
-            .context("serving gRPC")?;
-        anyhow::Ok(())
+            .doing(|| "serving gRPC".into())?;
+        Ok::<(), ServiceError>(())
     })?;
     let _ = std::fs::remove_file(RunDir::new(&opts.run_dir).orchestrator_addr());
     Ok(())

@@ -11,7 +11,7 @@ use legnav_proto::v1 as pb;
 use tracing::info;
 
 use crate::lock;
-use crate::status::status_json;
+use crate::status_client::status_json;
 
 pub(crate) type StatsSource = Arc<dyn Fn() -> pb::LearnerStats + Send + Sync>;
 

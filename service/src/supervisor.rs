@@ -7,8 +7,8 @@ use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, bail};
-use legnav_policy::preset::TrainPreset;
+use crate::preset::TrainPreset;
+use crate::{Doing, Result, ServiceError, write_file};
 use legnav_policy::run_dir::RunDir;
 use legnav_proto::v1 as pb;
 use legnav_transport::TransportKind;
@@ -26,7 +26,7 @@ pub struct TrainServiceOptions {
 }
 
 fn exe() -> Result<PathBuf> {
-    std::env::current_exe().context("locating the legnav binary")
+    std::env::current_exe().doing(|| "locating the legnav binary".into())
 }
 
 fn spawn_learner(o: &TrainServiceOptions, resume: bool) -> Result<Child> {
@@ -51,7 +51,7 @@ fn spawn_learner(o: &TrainServiceOptions, resume: bool) -> Result<Child> {
         // Secrets go through the environment: a command line is readable by every user.
         cmd.env("LEGNAV_TOKEN", t);
     }
-    cmd.stdin(Stdio::null()).spawn().context("starting the learner process")
+    cmd.stdin(Stdio::null()).spawn().doing(|| "starting the learner process".into())
 }
 
 fn wait_for_addr(run_dir: &Path, learner: &mut Child) -> Result<String> {
@@ -60,11 +60,11 @@ fn wait_for_addr(run_dir: &Path, learner: &mut Child) -> Result<String> {
         if let Ok(a) = std::fs::read_to_string(RunDir::new(run_dir).learner_addr()) {
             return Ok(format!("http://{}", a.trim()));
         }
-        if let Some(status) = learner.try_wait()? {
-            bail!("the learner exited during start-up ({status})");
+        if let Some(status) = learner.try_wait().doing(|| "watching the learner".into())? {
+            return Err(ServiceError::Run(format!("the learner exited during start-up ({status})")));
         }
         if start.elapsed() > Duration::from_secs(120) {
-            bail!("the learner did not start listening within 120 s");
+            return Err(ServiceError::Run("the learner did not start listening within 120 s".into()));
         }
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -82,7 +82,7 @@ fn spawn_actor(o: &TrainServiceOptions, addr: &str, id: usize) -> Result<Child> 
     if let Some(t) = &o.token {
         cmd.env("LEGNAV_TOKEN", t);
     }
-    cmd.stdin(Stdio::null()).spawn().with_context(|| format!("starting actor {id}"))
+    cmd.stdin(Stdio::null()).spawn().doing(|| format!("starting actor {id}"))
 }
 
 /// Actor i's `/metrics`: beside the learner's fixed port P at P + 1 + i, any free port when
@@ -109,26 +109,29 @@ struct Supervised {
 /// learner restarts from its checkpoint and the actors reconnect by themselves. Ctrl-C or
 /// SIGTERM asks the learner for a final checkpoint, then stops everything.
 pub fn run_train(o: TrainServiceOptions) -> Result<()> {
-    std::fs::create_dir_all(&o.run_dir).with_context(|| format!("creating {}", o.run_dir.display()))?;
+    std::fs::create_dir_all(&o.run_dir).doing(|| format!("creating {}", o.run_dir.display()))?;
     let has_checkpoint = checkpoint_present(&o.run_dir)?;
     if has_checkpoint && !o.resume {
-        bail!("{} already holds a run; continue it with --resume {0}", o.run_dir.display());
+        return Err(ServiceError::Run(format!(
+            "{} already holds a run; continue it with --resume {0}",
+            o.run_dir.display()
+        )));
     }
     if o.resume && !has_checkpoint {
-        bail!(
+        return Err(ServiceError::Run(format!(
             "{} holds no checkpoint to resume: the run stopped before its first one; start it \
              again without --resume",
             o.run_dir.display()
-        );
+        )));
     }
     if !o.resume {
-        legnav_policy::durable::write_atomically(
-            &RunDir::new(&o.run_dir).config(),
-            o.preset.to_toml().as_bytes(),
-        )?;
+        write_file(&RunDir::new(&o.run_dir).config(), o.preset.to_toml().as_bytes())?;
     }
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .doing(|| "starting the runtime".into())?;
     {
         let stop = stop.clone();
         rt.spawn(async move {
@@ -145,10 +148,7 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
     if let Some(mut a) = o.metrics_addr {
         a.set_port(0);
         let bound = crate::http::serve(a, None, Arc::new(|| true))?;
-        legnav_policy::durable::write_atomically(
-            &RunDir::new(&o.run_dir).supervisor_metrics_addr(),
-            bound.to_string().as_bytes(),
-        )?;
+        write_file(&RunDir::new(&o.run_dir).supervisor_metrics_addr(), bound.to_string().as_bytes())?;
         metrics::describe_counter!("legnav_supervisor_restarts_total", "child processes restarted, by role");
         metrics::describe_gauge!("legnav_supervised_up", "1 while the child process runs");
         for role in ["learner", "actor"] {
@@ -176,12 +176,15 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
         if stop.load(std::sync::atomic::Ordering::SeqCst) {
             info!("stopping: asking the learner for a final checkpoint");
             let reply = rt.block_on(async {
-                let channel = legnav_transport::grpc::connect_channel(&addr, Duration::from_secs(5)).await?;
+                let channel = legnav_transport::grpc::connect_channel(&addr, Duration::from_secs(5))
+                    .await
+                    .doing(|| format!("connecting to the learner at {addr}"))?;
                 // The call carries the run's token like every other (it was refused without).
                 let mut c = legnav_transport::grpc::learner_client(channel, o.token.as_deref());
-                anyhow::Ok(
+                Ok::<_, ServiceError>(
                     c.shutdown(pb::ShutdownRequest { token: o.token.clone().unwrap_or_default() })
-                        .await?
+                        .await
+                        .doing(|| "asking the learner to stop".into())?
                         .into_inner(),
                 )
             });
@@ -192,14 +195,14 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
                 }
                 Err(e) => {
                     tracing::error!(error = %e, "the learner did not confirm its final checkpoint");
-                    break Err(anyhow::anyhow!(
+                    break Err(ServiceError::Run(format!(
                         "stopping: the learner did not confirm its final checkpoint ({e}); the run \
                          resumes from its last periodic one"
-                    ));
+                    )));
                 }
             }
         }
-        if let Some(status) = learner.try_wait()? {
+        if let Some(status) = learner.try_wait().doing(|| "watching a child process".into())? {
             if status.success() {
                 info!("the learner finished");
                 break Ok(());
@@ -223,7 +226,7 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
             let up = if a.child.is_some() { 1.0 } else { 0.0 };
             metrics::gauge!("legnav_supervised_up", "process" => format!("actor-{id}")).set(up);
             if let Some(c) = &mut a.child
-                && let Some(status) = c.try_wait()?
+                && let Some(status) = c.try_wait().doing(|| "watching a child process".into())?
             {
                 a.restarts += 1;
                 let backoff = Duration::from_millis(500) * 2u32.saturating_pow(a.restarts.min(5));
@@ -244,10 +247,12 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
         }
     }
     let deadline = Instant::now() + Duration::from_secs(30);
-    while learner.try_wait()?.is_none() && Instant::now() < deadline {
+    while learner.try_wait().doing(|| "watching a child process".into())?.is_none()
+        && Instant::now() < deadline
+    {
         std::thread::sleep(Duration::from_millis(100));
     }
-    if learner.try_wait()?.is_none() {
+    if learner.try_wait().doing(|| "watching a child process".into())?.is_none() {
         let _ = learner.kill();
     }
     outcome

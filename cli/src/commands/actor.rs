@@ -72,7 +72,7 @@ pub fn run(args: Args) -> Result<()> {
         supervisor_pid,
     } = args;
     let preset =
-        config.as_deref().map(|c| legnav_service::presets::load_preset(None, Some(c))).transpose()?;
+        config.as_deref().map(|c| legnav_service::preset::TrainPreset::load(None, Some(c))).transpose()?;
     let envs = envs.or(preset.as_ref().map(|p| p.service.envs_per_actor)).unwrap_or(16);
     let chunk_steps = chunk_steps.or(preset.as_ref().map(|p| p.service.chunk_steps)).unwrap_or(16);
     let profile = profile.or(preset.map(|p| p.sim.profile)).unwrap_or_else(|| "paper".into());

@@ -253,7 +253,7 @@ pub fn run(args: Args) -> Result<()> {
             Ok(())
         }
         BenchCommand::Train { preset, actors, transport, seconds, json } => {
-            let preset = legnav_service::presets::load_preset(Some(&preset), None)?;
+            let preset = legnav_service::preset::TrainPreset::load(Some(&preset), None)?;
             let r = crate::commands::bench_train::run(preset, &actors, &transport, seconds)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);

@@ -8,8 +8,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use legnav_policy::offpolicy::OffPolicy;
-use legnav_policy::preset::TrainPreset;
 use legnav_policy::trainer::OffPolicyTrainer;
+use legnav_service::preset::TrainPreset;
 use legnav_sim::{SimConfig, SimModel, VecEnv};
 use legnav_transport::TransportKind;
 use serde::Serialize;
@@ -123,7 +123,7 @@ fn service(
             std::thread::sleep(Duration::from_millis(100));
         };
         let warm = loop {
-            if let Ok(s) = legnav_service::status::fetch_status(&addr, None)
+            if let Ok(s) = legnav_service::status_client::fetch_status(&addr, None)
                 && s.transitions_inserted > preset.learner.learning_starts as u64
                 && s.actors.iter().filter(|a| a.alive).count() == actors
             {
@@ -136,7 +136,7 @@ fn service(
         };
         let t0 = Instant::now();
         std::thread::sleep(Duration::from_secs_f64(seconds));
-        let s = legnav_service::status::fetch_status(&addr, None)?;
+        let s = legnav_service::status_client::fetch_status(&addr, None)?;
         Ok(Window {
             env_steps: s.transitions_inserted - warm.transitions_inserted,
             grad_steps: s.learner_updates - warm.learner_updates,

@@ -7,7 +7,7 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use legnav_eval::controllers::ControllerSpec;
+use legnav_control::ControllerSpec;
 use legnav_eval::report::{self, dashboard};
 use legnav_eval::runner::{self, ControllerRun, Suite, SuiteKind};
 use legnav_sim::SimConfig;

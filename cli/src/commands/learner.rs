@@ -66,9 +66,9 @@ pub fn run(args: Args) -> Result<()> {
     let mut preset = if resume && config.is_none() && preset.is_none() {
         let path = run_dir.join("config.toml");
         let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        legnav_policy::preset::TrainPreset::from_toml(&text, &path.display().to_string())?
+        legnav_service::preset::TrainPreset::from_toml(&text, &path.display().to_string())?
     } else {
-        legnav_service::presets::load_preset(preset.as_deref(), config.as_deref())?
+        legnav_service::preset::TrainPreset::load(preset.as_deref(), config.as_deref())?
     };
     if let Some(d) = device {
         preset.run.device = d;
@@ -85,5 +85,6 @@ pub fn run(args: Args) -> Result<()> {
         transport,
         orchestrator,
         tls,
-    })
+    })?;
+    Ok(())
 }

@@ -33,9 +33,9 @@ pub fn run(args: Args) -> Result<()> {
     let tls = tls.apply()?;
     let preset = match (&preset, &config) {
         (None, None) if run_dir.join("config.toml").exists() => {
-            legnav_service::presets::run_preset(&run_dir)?
+            legnav_service::preset::TrainPreset::of_run(&run_dir)?
         }
-        _ => legnav_service::presets::load_preset(preset.as_deref(), config.as_deref())?,
+        _ => legnav_service::preset::TrainPreset::load(preset.as_deref(), config.as_deref())?,
     };
     legnav_service::orchestrator_role::run_orchestrator(
         legnav_service::orchestrator_role::OrchestratorOptions {
@@ -47,5 +47,6 @@ pub fn run(args: Args) -> Result<()> {
             metrics_addr: legnav_service::http::parse_addr(&metrics_addr)?,
             tls,
         },
-    )
+    )?;
+    Ok(())
 }

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use legnav_eval::ControllerSpec;
+use legnav_control::ControllerSpec;
 use legnav_eval::runner::{EpisodeRecord, Suite};
 use legnav_render::{GifWriter, PedestrianView, Renderer, Snapshot, reward_terms};
 use legnav_sim::geometry::{Circle, OrientedBox, Segment, Vec2};

@@ -27,7 +27,8 @@ pub fn run(args: Args) -> Result<()> {
     }
     let series = legnav_learner::tensorboard::read_dir(&dir)?;
     let out = out.unwrap_or_else(|| run.learning_curves());
-    let name = legnav_service::presets::run_preset(&run_dir).map_or_else(|_| "run".to_string(), |p| p.name);
+    let name =
+        legnav_service::preset::TrainPreset::of_run(&run_dir).map_or_else(|_| "run".to_string(), |p| p.name);
     let title = format!("{} ({name})", run_dir.display());
     legnav_eval::report::curves::write_learning_curves(&series, &title, &out)?;
     println!("{}", out.display());

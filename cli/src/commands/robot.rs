@@ -9,7 +9,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result, bail};
-use legnav_eval::controllers::ControllerSpec;
+use legnav_control::ControllerSpec;
 use legnav_robot::drive::{Driver, WaypointFrame};
 use legnav_robot::node::{RobotConfig, TickSource, run_driver};
 use legnav_robot::sim_robot::{SimRobotConfig, run_sim_robot};

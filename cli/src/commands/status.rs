@@ -25,9 +25,9 @@ pub fn run(args: Args) -> Result<()> {
 }
 
 fn print_status(addr: &str, json: bool, token: Option<&str>) -> Result<()> {
-    let s = legnav_service::status::fetch_status(addr, token)?;
+    let s = legnav_service::status_client::fetch_status(addr, token)?;
     if json {
-        println!("{}", serde_json::to_string(&legnav_service::status::status_json(&s))?);
+        println!("{}", serde_json::to_string(&legnav_service::status_client::status_json(&s))?);
         return Ok(());
     }
     let c = s.curriculum.clone().unwrap_or_default();

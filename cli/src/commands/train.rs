@@ -17,7 +17,7 @@ pub struct Args {
     /// A built-in preset: smoke, sac-quick, tqc-quick.
     #[arg(long, conflicts_with = "config")]
     pub preset: Option<String>,
-    /// A preset file (TOML; see `policy/presets/`).
+    /// A preset file (TOML; see `service/presets/`).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Where checkpoints, logs and the resolved config go (default runs/<preset>-<time>).
@@ -84,13 +84,13 @@ pub fn run(args: Args) -> Result<()> {
             let text = std::fs::read_to_string(&path)
                 .with_context(|| format!("{} is not a run directory (no config.toml)", dir.display()))?;
             (
-                legnav_policy::preset::TrainPreset::from_toml(&text, &path.display().to_string())?,
+                legnav_service::preset::TrainPreset::from_toml(&text, &path.display().to_string())?,
                 dir.clone(),
                 true,
             )
         }
         None => {
-            let p = legnav_service::presets::load_preset(preset.as_deref(), config.as_deref())?;
+            let p = legnav_service::preset::TrainPreset::load(preset.as_deref(), config.as_deref())?;
             let dir = run_dir.unwrap_or_else(|| {
                 let secs = std::time::SystemTime::now()
                     .duration_since(std::time::UNIX_EPOCH)
@@ -124,7 +124,8 @@ pub fn run(args: Args) -> Result<()> {
         token: legnav_transport::auth::load_token(token_file.as_deref())?,
         metrics_addr,
         transport,
-    })
+    })?;
+    Ok(())
 }
 
 /// The reference loop in this process: PPO presets (and runs) take their own.

@@ -11,8 +11,8 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use legnav_policy::offpolicy::OffPolicy;
-use legnav_policy::preset::TrainPreset;
 use legnav_policy::trainer::OffPolicyTrainer;
+use legnav_service::preset::TrainPreset;
 use legnav_sim::{SimConfig, VecEnv};
 use serde::Serialize;
 use tracing::info;
@@ -39,7 +39,7 @@ struct ProgressLine<'a> {
 fn load_preset(opts: &TrainOptions) -> Result<TrainPreset> {
     let mut preset = match (&opts.config, &opts.preset) {
         (None, None) => TrainPreset::builtin("sac-quick")?,
-        (config, preset) => legnav_service::presets::load_preset(preset.as_deref(), config.as_deref())?,
+        (config, preset) => legnav_service::preset::TrainPreset::load(preset.as_deref(), config.as_deref())?,
     };
     if let Some(steps) = opts.steps {
         preset.run.total_env_steps = steps;
@@ -60,7 +60,7 @@ fn load_preset(opts: &TrainOptions) -> Result<TrainPreset> {
 pub fn run(opts: &TrainOptions) -> Result<()> {
     let (preset, run_dir, mut trainer) = match &opts.resume {
         Some(dir) => {
-            let mut preset = legnav_service::presets::run_preset(dir)?;
+            let mut preset = legnav_service::preset::TrainPreset::of_run(dir)?;
             if let Some(steps) = opts.steps {
                 preset.run.total_env_steps = steps;
             }

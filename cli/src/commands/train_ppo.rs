@@ -12,7 +12,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use legnav_policy::device::ComputeDevice;
 use legnav_policy::ppo::{Ppo, PpoStats};
-use legnav_policy::preset::PpoPreset;
+use legnav_service::preset::PpoPreset;
 use legnav_sim::{SimConfig, VecEnv};
 use serde::Serialize;
 use tracing::info;
@@ -41,7 +41,7 @@ pub fn ppo_preset(opts: &TrainOptions) -> Result<Option<PpoPreset>> {
         (Some(path), _) => {
             let text =
                 std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-            if !legnav_policy::preset::is_ppo_toml(&text) {
+            if !legnav_service::preset::is_ppo_toml(&text) {
                 return Ok(None);
             }
             PpoPreset::from_toml(&text, &path.display().to_string())?
@@ -67,7 +67,7 @@ pub fn ppo_preset(opts: &TrainOptions) -> Result<Option<PpoPreset>> {
 
 /// Whether the run in `dir` trains PPO.
 pub fn is_ppo_run(dir: &Path) -> bool {
-    std::fs::read_to_string(dir.join("config.toml")).is_ok_and(|t| legnav_policy::preset::is_ppo_toml(&t))
+    std::fs::read_to_string(dir.join("config.toml")).is_ok_and(|t| legnav_service::preset::is_ppo_toml(&t))
 }
 
 fn check_device(device: Option<ComputeDevice>) -> Result<()> {

@@ -13,7 +13,7 @@ resources:
   - orchestrator.yaml
   - actors.yaml
 configMapGenerator:
-  # The training preset every role reads (a copy of policy/presets/sac.toml, checked equal by
+  # The training preset every role reads (a copy of service/presets/sac.toml, checked equal by
   # cli/tests/deploy.rs). Replace it in an overlay to train something else.
   - name: legnav-preset
     files:

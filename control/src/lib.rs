@@ -1,4 +1,6 @@
-//! What drives the robot during an evaluation.
+//! What drives the robot: the `Controller` trait and its implementations (learned policies
+//! from policy files, DWA, MPPI, `zero`, `straight`), for evaluation and for the robot driver
+//! alike. A small crate of its own so that a robot links no plotting or rendering.
 //!
 //! Every controller sees one observation row per environment (what the learned policy sees)
 //! and returns physical commands `[v, ω]`. The classical planners decode the newest LiDAR frame,
@@ -23,7 +25,16 @@ use rayon::prelude::*;
 pub use dwa::{Dwa, DwaConfig};
 pub use mppi::{Mppi, MppiConfig};
 
-use crate::EvalError;
+/// Why a controller could not be built, with what it concerns.
+#[derive(Debug, thiserror::Error)]
+pub enum ControlError {
+    #[error("policy {path}: {source}")]
+    Policy { path: String, source: Box<legnav_policy::policy_file::CheckpointError> },
+    #[error("policy {0}: {1}")]
+    Incompatible(String, String),
+    #[error("controller spec {0:?}: {1}")]
+    Spec(String, String),
+}
 
 /// A controller for a batch of environments.
 pub trait Controller: Send {
@@ -54,8 +65,8 @@ pub enum ControllerKind {
 }
 
 impl ControllerSpec {
-    pub fn parse(text: &str) -> Result<Self, EvalError> {
-        let bad = |why: String| EvalError::Spec(text.to_string(), why);
+    pub fn parse(text: &str) -> Result<Self, ControlError> {
+        let bad = |why: String| ControlError::Spec(text.to_string(), why);
         let (label, body) = match text.split_once('=') {
             Some((l, b)) if !l.is_empty() && !l.contains(['/', ':']) => (Some(l.to_string()), b),
             _ => (None, text),
@@ -66,8 +77,8 @@ impl ControllerSpec {
         };
         fn load<T: serde::de::DeserializeOwned + Default>(
             file: Option<&str>,
-            bad: &dyn Fn(String) -> EvalError,
-        ) -> Result<T, EvalError> {
+            bad: &dyn Fn(String) -> ControlError,
+        ) -> Result<T, ControlError> {
             let Some(file) = file else { return Ok(T::default()) };
             let text = std::fs::read_to_string(file).map_err(|e| bad(format!("reading {file}: {e}")))?;
             toml::from_str(&text).map_err(|e| bad(format!("{file}: {e}")))
@@ -110,7 +121,7 @@ impl ControllerSpec {
     }
 
     /// Builds the controller for observations of `cfg`.
-    pub fn build(&self, cfg: &SimConfig) -> Result<Box<dyn Controller>, EvalError> {
+    pub fn build(&self, cfg: &SimConfig) -> Result<Box<dyn Controller>, ControlError> {
         Ok(match &self.kind {
             ControllerKind::Zero => {
                 Box::new(Reference { cfg: cfg.clone(), straight: false, rows: Vec::new() })
@@ -142,12 +153,12 @@ impl ControllerSpec {
     /// The inverse of [`ControllerSpec::describe`]: a controller as an evaluation's resolved
     /// config recorded it (a policy path is read as written there, relative to the working
     /// directory of the evaluation).
-    pub fn from_description(label: &str, value: &serde_json::Value) -> Result<Self, EvalError> {
-        let bad = |why: String| EvalError::Spec(label.to_string(), why);
+    pub fn from_description(label: &str, value: &serde_json::Value) -> Result<Self, ControlError> {
+        let bad = |why: String| ControlError::Spec(label.to_string(), why);
         fn config<T: serde::de::DeserializeOwned>(
             value: &serde_json::Value,
-            bad: &dyn Fn(String) -> EvalError,
-        ) -> Result<T, EvalError> {
+            bad: &dyn Fn(String) -> ControlError,
+        ) -> Result<T, ControlError> {
             serde_json::from_value(value["config"].clone()).map_err(|e| bad(format!("planner config: {e}")))
         }
         let kind = match value["kind"].as_str() {
@@ -257,11 +268,11 @@ pub struct Learned {
 }
 
 impl Learned {
-    pub fn load(path: &Path, cfg: &SimConfig) -> Result<Self, EvalError> {
+    pub fn load(path: &Path, cfg: &SimConfig) -> Result<Self, ControlError> {
         let shown = path.display().to_string();
         let (header, policy) = load_policy_file(path)
-            .map_err(|e| EvalError::Policy { path: shown.clone(), source: Box::new(e) })?;
-        check_compatible(&header, cfg).map_err(|why| EvalError::Incompatible(shown, why))?;
+            .map_err(|e| ControlError::Policy { path: shown.clone(), source: Box::new(e) })?;
+        check_compatible(&header, cfg).map_err(|why| ControlError::Incompatible(shown, why))?;
         Ok(Self {
             header,
             policy,
@@ -269,7 +280,7 @@ impl Learned {
             rows: Vec::new(),
             first: Vec::new(),
             omega_max: cfg.robot.omega_max,
-            vmax_index: 3 * cfg.observation.frames + 2,
+            vmax_index: legnav_sim::config::GOAL_VALUES_PER_FRAME * cfg.observation.frames + 2,
             vmax_offset: cfg.observation.vmax_offset,
             vmax_span: cfg.observation.vmax_span,
         })

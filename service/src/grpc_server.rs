@@ -3,7 +3,7 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::{Context, Result};
+use crate::{Doing, Result};
 
 /// HTTP/2 streams one connection may have open at once (an actor needs two or three).
 pub(crate) const MAX_STREAMS_PER_CONNECTION: u32 = 16;
@@ -17,7 +17,7 @@ pub(crate) fn grpc_server(
         .http2_keepalive_timeout(Some(Duration::from_secs(20)))
         .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION));
     Ok(match tls {
-        Some(cfg) => server.tls_config(cfg).context("the TLS certificate or key")?,
+        Some(cfg) => server.tls_config(cfg).doing(|| "the TLS certificate or key".into())?,
         None => server,
     })
 }

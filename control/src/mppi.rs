@@ -17,7 +17,7 @@ use rand_distr::StandardNormal;
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 
-use super::{Controller, episode_rng, plan_rows, rotate_towards_goal, scan_points};
+use crate::{Controller, episode_rng, plan_rows, rotate_towards_goal, scan_points};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

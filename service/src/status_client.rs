@@ -3,21 +3,27 @@
 
 use std::time::Duration;
 
-use anyhow::{Context, Result};
+use crate::{Doing, Result};
 use legnav_proto::v1 as pb;
 
 /// The run status from the orchestrator at `addr`.
 pub fn fetch_status(addr: &str, token: Option<&str>) -> Result<pb::RunStatus> {
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .doing(|| "starting a runtime".into())?;
     rt.block_on(async {
         let channel = legnav_transport::grpc::connect_channel(addr, Duration::from_secs(3))
             .await
-            .with_context(|| format!("connecting to {addr}"))?;
+            .doing(|| format!("connecting to {addr}"))?;
         let mut c = pb::orchestrator_client::OrchestratorClient::with_interceptor(
             channel,
             legnav_transport::auth::Credentials::new(token),
         );
-        anyhow::Ok(c.get_status(pb::StatusRequest {}).await?.into_inner())
+        Ok(c.get_status(pb::StatusRequest {})
+            .await
+            .doing(|| format!("asking {addr} for the run status"))?
+            .into_inner())
     })
 }
 

@@ -13,7 +13,7 @@ use legnav_sim::geometry::{Vec2, wrap_angle};
 use legnav_sim::observation::ObservationView;
 use serde::{Deserialize, Serialize};
 
-use super::{Controller, plan_rows, rotate_towards_goal, scan_points};
+use crate::{Controller, plan_rows, rotate_towards_goal, scan_points};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

@@ -2,9 +2,13 @@
 //! TOML with every field explicit (`deny_unknown_fields`). A run writes its resolved preset
 //! back out beside its outputs, so `--config <run>/config.toml` repeats it.
 
+use std::path::{Path, PathBuf};
+
+use legnav_orchestrator::CurriculumConfig;
+use legnav_policy::run_dir::RunDir;
 use serde::{Deserialize, Serialize};
 
-use crate::offpolicy::OffPolicyConfig;
+use legnav_policy::offpolicy::OffPolicyConfig;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -122,7 +126,7 @@ pub struct RunSection {
     /// Where the learner's networks run (`flex`, `libtorch`, `cuda:N`; see
     /// [`crate::device`]). Actors always act on `flex`.
     #[serde(default)]
-    pub device: crate::device::ComputeDevice,
+    pub device: legnav_policy::device::ComputeDevice,
 }
 
 const BUILTIN: [(&str, &str); 7] = [
@@ -152,7 +156,7 @@ pub struct PpoPreset {
     pub seed: u64,
     pub sim: SimSection,
     pub run: PpoRunSection,
-    pub ppo: crate::ppo::PpoConfig,
+    pub ppo: legnav_policy::ppo::PpoConfig,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -217,9 +221,47 @@ pub enum PresetError {
     Parse(String, String),
     #[error("{0}: {1}")]
     Invalid(String, String),
+    #[error("reading {path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{0} is not a run directory (no config.toml)")]
+    NotARunDir(PathBuf),
 }
 
 impl TrainPreset {
+    /// The preset a command names: a TOML file, else a built-in by name, else `smoke`.
+    pub fn load(name: Option<&str>, file: Option<&Path>) -> Result<Self, PresetError> {
+        match (file, name) {
+            (Some(path), _) => {
+                let text = std::fs::read_to_string(path)
+                    .map_err(|source| PresetError::Io { path: path.to_path_buf(), source })?;
+                Self::from_toml(&text, &path.display().to_string())
+            }
+            (None, Some(name)) => Self::builtin(name),
+            (None, None) => Self::builtin("smoke"),
+        }
+    }
+
+    /// The resolved preset a run directory was started with.
+    pub fn of_run(dir: &Path) -> Result<Self, PresetError> {
+        let path = RunDir::new(dir).config();
+        let text = std::fs::read_to_string(&path).map_err(|_| PresetError::NotARunDir(dir.to_path_buf()))?;
+        Self::from_toml(&text, &path.display().to_string())
+    }
+
+    /// The orchestrator's curriculum for this preset: its `[curriculum]` section, with the fixed
+    /// goal distance, ghost probability and scenarios of `[sim]` for a disabled curriculum.
+    pub fn curriculum_config(&self) -> CurriculumConfig {
+        CurriculumConfig {
+            enabled: self.curriculum.enabled,
+            window_episodes: self.curriculum.window_episodes,
+            max_distance_step: self.curriculum.max_distance_step,
+            ghost_follows_curriculum: self.ghost_follows_curriculum(),
+            fixed_ghost_probability: f64::from(self.sim.ghost_probability),
+            fixed_goal_distance: f64::from(self.sim.max_goal_distance),
+            fixed_scenarios: self.sim.scenarios.clone(),
+        }
+    }
+
     pub fn builtin_names() -> Vec<&'static str> {
         BUILTIN.iter().map(|(n, _)| *n).collect()
     }
@@ -258,7 +300,7 @@ impl TrainPreset {
     /// beside a run then states both.
     pub fn resolve_profile_defaults(&mut self) {
         let profile = self.sim.profile.as_str();
-        self.learner.action_head.get_or_insert(crate::nets::ActionHead::for_profile(profile));
+        self.learner.action_head.get_or_insert(legnav_policy::nets::ActionHead::for_profile(profile));
         self.curriculum.ghost_follows_curriculum.get_or_insert(profile == "legnav-sim");
     }
 
@@ -288,7 +330,7 @@ impl TrainPreset {
             return Err("run.replay_capacity must be positive".into());
         }
         // TAGD decodes its own input: its numbers must be the simulator's.
-        if let crate::encoder::EncoderSpec::Tagd(t) = &self.learner.encoder {
+        if let legnav_policy::encoder::EncoderSpec::Tagd(t) = &self.learner.encoder {
             let sim = legnav_sim::SimConfig::profile(&self.sim.profile).map_err(|e| e.to_string())?;
             let actual = legnav_sim::observation::ObservationScale::of(&sim);
             if t.scale != actual {
@@ -309,8 +351,8 @@ impl TrainPreset {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::encoder::EncoderSpec;
-    use crate::offpolicy::CriticKind;
+    use legnav_policy::encoder::EncoderSpec;
+    use legnav_policy::offpolicy::CriticKind;
 
     #[test]
     fn builtin_presets_parse_and_round_trip() {
@@ -323,8 +365,8 @@ mod tests {
         }
         // The full presets carry the public code's learner settings exactly, with the paper
         // profile's action head filled in at load.
-        let calf = crate::calf::CalfConfig::paper(216, 3, 14);
-        let paper_head = Some(crate::nets::ActionHead::TanhGaussian);
+        let calf = legnav_policy::calf::CalfConfig::paper(216, 3, 14);
+        let paper_head = Some(legnav_policy::nets::ActionHead::TanhGaussian);
         assert_eq!(
             TrainPreset::builtin("sac").unwrap().learner,
             OffPolicyConfig { action_head: paper_head, ..OffPolicyConfig::calf_sac(calf.clone()) }
@@ -349,12 +391,12 @@ mod tests {
     fn the_profile_fills_the_action_head_and_the_ghost_curriculum() {
         let text = include_str!("../presets/sac-quick.toml");
         let paper = TrainPreset::from_toml(text, "p").unwrap();
-        assert_eq!(paper.learner.action_head, Some(crate::nets::ActionHead::TanhGaussian));
+        assert_eq!(paper.learner.action_head, Some(legnav_policy::nets::ActionHead::TanhGaussian));
         assert_eq!(paper.curriculum.ghost_follows_curriculum, Some(false));
         let code =
             TrainPreset::from_toml(&text.replace("profile = \"paper\"", "profile = \"legnav-sim\""), "p")
                 .unwrap();
-        assert_eq!(code.learner.action_head, Some(crate::nets::ActionHead::TanhMeanClipped));
+        assert_eq!(code.learner.action_head, Some(legnav_policy::nets::ActionHead::TanhMeanClipped));
         assert!(code.ghost_follows_curriculum());
         assert!(code.to_toml().contains("ghost_follows_curriculum = true"));
         assert!(code.to_toml().contains("action_head = \"tanh-mean-clipped\""));
@@ -376,11 +418,11 @@ mod tests {
         let quick = PpoPreset::builtin("ppo-quick").unwrap().unwrap();
         // The paper's CALF-PPO heads with the public code's update settings. The single-process
         // trainer runs no curriculum, so the entropy bonus is the public code's final 0.005.
-        let calf = crate::calf::CalfConfig::paper(216, 3, 14);
-        let public = crate::ppo::PpoConfig::calf(calf);
+        let calf = legnav_policy::calf::CalfConfig::paper(216, 3, 14);
+        let public = legnav_policy::ppo::PpoConfig::calf(calf);
         assert_eq!((quick.ppo.entropy_coef, quick.ppo.final_entropy_coef), (0.005, None));
         assert_eq!(
-            crate::ppo::PpoConfig {
+            legnav_policy::ppo::PpoConfig {
                 rollout_steps: public.rollout_steps,
                 minibatch_size: public.minibatch_size,
                 entropy_coef: public.entropy_coef,
