@@ -43,7 +43,7 @@ pub struct LearnerOptions {
 /// Runs the learner and the orchestrator until a shutdown request, Ctrl-C or SIGTERM (each
 /// writes a final checkpoint), or until the preset's env-step budget is spent.
 pub fn run_learner(opts: LearnerOptions) -> Result<()> {
-    let preset = opts.preset;
+    let preset = opts.preset.clone();
     std::fs::create_dir_all(&opts.run_dir).doing(|| format!("creating {}", opts.run_dir.display()))?;
     let sim = SimConfig::profile(&preset.sim.profile)?;
     let run = RunDir::new(&opts.run_dir);
@@ -81,72 +81,10 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         // A separate orchestrator keeps its own state file.
         None => Arc::new(String::new),
     };
-    let settings = LearnerSettings {
-        run_dir: opts.run_dir.clone(),
-        profile: preset.sim.profile.clone(),
-        tolerance_updates: preset.service.tolerance_updates,
-        publish_every_updates: preset.service.publish_every_updates,
-        checkpoint_every_updates: preset.service.checkpoint_every_updates,
-        max_policy_lag: preset.service.max_policy_lag,
-        replay_capacity: preset.run.replay_capacity,
-        seed: preset.seed,
-        token: opts.token.clone().map(legnav_proto::Secret::new),
-    };
-    let has_checkpoint = checkpoint_present(&opts.run_dir)?;
-    if opts.resume && !has_checkpoint {
-        return Err(ServiceError::Run(format!(
-            "{} holds no learner checkpoint to resume ({} is missing)",
-            opts.run_dir.display(),
-            legnav_learner::checkpoint_dir(&opts.run_dir).join("state.postcard").display()
-        )));
-    }
-    let device = preset.run.device.device()?;
-    info!(device = %preset.run.device, "learner networks on this device");
-    let core = if opts.resume {
-        let (core, saved) = LearnerCore::resume(settings, device, shared.clone(), run_state)
-            .doing(|| format!("resuming the learner from {}", opts.run_dir.display()))?;
-        if let Some(o) = &embedded
-            && !saved.is_empty()
-        {
-            let c = Curriculum::restore(&saved).map_err(|e| {
-                ServiceError::Run(format!(
-                    "the curriculum saved in {}: {e}",
-                    legnav_learner::checkpoint_dir(&opts.run_dir).display()
-                ))
-            })?;
-            lock(o).curriculum = c;
-        }
-        core
-    } else {
-        if has_checkpoint {
-            return Err(ServiceError::Run(format!(
-                "{} already holds a checkpoint; pass --resume to continue it",
-                opts.run_dir.display()
-            )));
-        }
-        let learner =
-            OffPolicy::new_on(preset.learner.clone(), sim.observation_len(), 2, preset.seed, device)
-                .map_err(|e| ServiceError::Run(format!("learner config: {e}")))?;
-        LearnerCore::new(learner, settings, shared.clone(), run_state)
-    };
+    let core = learner_core(&opts, &preset, &sim, shared.clone(), run_state, embedded.as_ref())?;
     let layout = core.learner.config().replay_layout(sim.observation_len());
     lock(&shared).batch_size = core.learner.config().batch_size;
-    let expect = Expect {
-        layout: Layout {
-            observation_len: layout.observation_len(),
-            global_len: layout.global,
-            frame_len: layout.frame_len,
-        },
-        action_len: 2,
-        max_transitions: 1 << 16,
-        // Only what the simulator can write is accepted: a finite but absurd value (a reward of
-        // 3e38) would make the critic's loss infinite.
-        ranges: Some(Arc::new(ValueRanges {
-            observation: legnav_sim::envelope::observation_ranges(&sim),
-            action: legnav_sim::envelope::action_range(),
-            reward: legnav_sim::envelope::reward_range(&sim),
-        })),
-    };
+    let expect = chunk_expectations(&layout, &sim);
     if let (Some(o), Some(_)) = (&embedded, opts.metrics_addr) {
         let (w, o) = (shared.clone(), o.clone());
         let sources = crate::live_dashboard::ViewerSources {
@@ -312,6 +250,86 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         ));
     }
     result
+}
+
+/// The learner's state: resumed from the run's checkpoint (with the embedded orchestrator's
+/// curriculum), or new; refuses a resume without a checkpoint and a fresh start over one.
+fn learner_core(
+    opts: &LearnerOptions,
+    preset: &TrainPreset,
+    sim: &SimConfig,
+    shared: Arc<Mutex<Shared>>,
+    run_state: Arc<dyn Fn() -> String + Send + Sync>,
+    embedded: Option<&Arc<Mutex<Orchestrator>>>,
+) -> Result<LearnerCore> {
+    let settings = LearnerSettings {
+        run_dir: opts.run_dir.clone(),
+        profile: preset.sim.profile.clone(),
+        tolerance_updates: preset.service.tolerance_updates,
+        publish_every_updates: preset.service.publish_every_updates,
+        checkpoint_every_updates: preset.service.checkpoint_every_updates,
+        max_policy_lag: preset.service.max_policy_lag,
+        replay_capacity: preset.run.replay_capacity,
+        seed: preset.seed,
+        token: opts.token.clone().map(legnav_proto::Secret::new),
+    };
+    let has_checkpoint = checkpoint_present(&opts.run_dir)?;
+    if opts.resume && !has_checkpoint {
+        return Err(ServiceError::Run(format!(
+            "{} holds no learner checkpoint to resume ({} is missing)",
+            opts.run_dir.display(),
+            legnav_learner::checkpoint_dir(&opts.run_dir).join("state.postcard").display()
+        )));
+    }
+    let device = preset.run.device.device()?;
+    info!(device = %preset.run.device, "learner networks on this device");
+    Ok(if opts.resume {
+        let (core, saved) = LearnerCore::resume(settings, device, shared, run_state)
+            .doing(|| format!("resuming the learner from {}", opts.run_dir.display()))?;
+        if let Some(o) = embedded
+            && !saved.is_empty()
+        {
+            let c = Curriculum::restore(&saved).map_err(|e| {
+                ServiceError::Run(format!(
+                    "the curriculum saved in {}: {e}",
+                    legnav_learner::checkpoint_dir(&opts.run_dir).display()
+                ))
+            })?;
+            lock(o).curriculum = c;
+        }
+        core
+    } else {
+        if has_checkpoint {
+            return Err(ServiceError::Run(format!(
+                "{} already holds a checkpoint; pass --resume to continue it",
+                opts.run_dir.display()
+            )));
+        }
+        let learner =
+            OffPolicy::new_on(preset.learner.clone(), sim.observation_len(), 2, preset.seed, device)
+                .map_err(|e| ServiceError::Run(format!("learner config: {e}")))?;
+        LearnerCore::new(learner, settings, shared, run_state)
+    })
+}
+
+/// What every chunk must be: this learner's replay layout, two actions, and only values the
+/// simulator can write (a finite but absurd reward of 3e38 would make the critic's loss
+/// infinite).
+fn chunk_expectations(layout: &legnav_policy::replay::ObsLayout, sim: &SimConfig) -> Expect {
+    Expect {
+        layout: Layout {
+            observation_len: layout.observation_len(),
+            global_len: layout.global,
+            frame_len: layout.frame_len,
+        },
+        action_len: 2,
+        max_transitions: 1 << 16,
+        ranges: Some(Arc::new(ValueRanges {
+            observation: legnav_sim::envelope::observation_ranges(sim),
+            action: legnav_sim::envelope::action_range(),
+            reward: legnav_sim::envelope::reward_range(sim),
+        })),
+    }
 }
 
 /// The token check of a server whose refusals count in `shared`.

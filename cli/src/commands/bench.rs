@@ -5,8 +5,9 @@ use legnav_transport::TransportKind;
 
 use crate::profile::{ConfigArgs, ScenarioArgs};
 
-use super::bench_rl::{RlAlgo, RlBenchAlgo, RlEnv, run_rl};
-use super::bench_sim::run_sim;
+use super::bench_rl::{RlAlgo, RlBench, RlBenchAlgo, RlEnv, run_rl};
+use super::bench_sim::{SimBench, run_sim};
+use super::{bench_learner, bench_train, bench_transport};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -45,7 +46,7 @@ pub enum BenchCommand {
     /// Gradient steps/s of the learner and acting passes/s, on LegNav observations.
     Learner {
         #[arg(long, value_enum, default_value = "calf")]
-        model: crate::commands::bench_learner::ModelKind,
+        model: bench_learner::ModelKind,
         /// Comma-separated algorithms.
         #[arg(long, value_enum, value_delimiter = ',', default_value = "sac")]
         algo: Vec<RlAlgo>,
@@ -129,23 +130,7 @@ pub enum BenchCommand {
 pub fn run(args: Args) -> Result<()> {
     match args.what {
         BenchCommand::Rl { env, algo, steps, seed, episodes, json } => {
-            let r = run_rl(env, algo, steps, seed, episodes)?;
-            if json {
-                println!("{}", serde_json::to_string(&r)?);
-            } else {
-                println!(
-                    "{} {} steps {} seed {}: mean return {:.1} ± {:.1} over {} episodes, {:.0} env-steps/s",
-                    r.algo,
-                    r.env,
-                    r.steps,
-                    r.seed,
-                    r.mean_return,
-                    r.std_return,
-                    r.episodes,
-                    r.env_steps_per_s
-                );
-            }
-            Ok(())
+            print(&run_rl(env, algo, steps, seed, episodes)?, json, rl_lines)
         }
         BenchCommand::Learner {
             model,
@@ -159,45 +144,16 @@ pub fn run(args: Args) -> Result<()> {
             config,
             json,
         } => {
-            let r = crate::commands::bench_learner::bench(
+            let report = bench_learner::bench(
                 model,
                 &algo,
                 &batch,
                 if no_acting { &[] } else { &act_batch },
-                crate::commands::bench_learner::Windows { seconds, rounds: rounds as usize },
+                bench_learner::Windows { seconds, rounds: rounds as usize },
                 device,
                 &config.load()?,
             )?;
-            if json {
-                println!("{}", serde_json::to_string(&r)?);
-            } else {
-                println!("backend {} threads {}", r.backend, r.threads);
-                for x in &r.results {
-                    match x {
-                        crate::commands::bench_learner::LearnerResult::Update {
-                            algo,
-                            model,
-                            batch,
-                            grad_steps_per_s,
-                            ..
-                        } => {
-                            println!(
-                                "{model} {algo} batch {batch:>4}: {grad_steps_per_s:>8.2} gradient steps/s"
-                            )
-                        }
-                        crate::commands::bench_learner::LearnerResult::Act {
-                            act_batch,
-                            token_cache,
-                            obs_per_s,
-                            ..
-                        } => println!(
-                            "act batch {act_batch:>4} token cache {:<5}: {obs_per_s:>10.0} observations/s",
-                            token_cache
-                        ),
-                    }
-                }
-            }
-            Ok(())
+            print(&report, json, learner_lines)
         }
         BenchCommand::Transport {
             transport,
@@ -209,84 +165,98 @@ pub fn run(args: Args) -> Result<()> {
             seconds,
             json,
         } => {
-            let r = crate::commands::bench_transport::run(
-                &crate::commands::bench_transport::TransportBenchOptions {
-                    transports: transport,
-                    clients,
-                    subscribers,
-                    envs,
-                    steps,
-                    weights_bytes,
-                    seconds,
-                },
-            )?;
-            if json {
-                println!("{}", serde_json::to_string(&r)?);
-                return Ok(());
-            }
-            use crate::commands::bench_transport::TransportResult as R;
-            for x in &r.results {
-                match x {
-                    R::Chunks {
-                        transport,
-                        clients,
-                        chunk_bytes,
-                        chunks_per_s,
-                        mb_per_s,
-                        p50_ms,
-                        p99_ms,
-                        ..
-                    } => {
-                        println!(
-                            "{transport:>4} chunks  {clients} clients  {:.2} MB each: {chunks_per_s:>8.1} chunks/s {mb_per_s:>8.1} MB/s  round trip p50 {p50_ms:.2} ms p99 {p99_ms:.2} ms",
-                            *chunk_bytes as f64 / 1e6
-                        );
-                    }
-                    R::Weights { transport, subscribers, blob_bytes, versions, p50_ms, p99_ms, .. } => {
-                        println!(
-                            "{transport:>4} weights {subscribers} subscribers {:.2} MB × {versions}: delay p50 {p50_ms:.2} ms p99 {p99_ms:.2} ms",
-                            *blob_bytes as f64 / 1e6
-                        );
-                    }
-                }
-            }
-            Ok(())
+            let options = bench_transport::TransportBenchOptions {
+                transports: transport,
+                clients,
+                subscribers,
+                envs,
+                steps,
+                weights_bytes,
+                seconds,
+            };
+            print(&bench_transport::run(&options)?, json, transport_lines)
         }
         BenchCommand::Train { preset, actors, transport, seconds, json } => {
             let preset = legnav_service::preset::TrainPreset::load(Some(&preset), None)?;
-            let r = crate::commands::bench_train::run(preset, &actors, &transport, seconds)?;
-            if json {
-                println!("{}", serde_json::to_string(&r)?);
-            } else {
-                println!("preset {} threads {}", r.preset, r.threads);
-                for x in &r.results {
-                    println!(
-                        "{:>14} {:>4} actors {} envs {:>3}: {:>7.0} env-steps/s {:>6.2} gradient steps/s{}",
-                        x.mode,
-                        x.transport.unwrap_or(""),
-                        x.actors,
-                        x.envs,
-                        x.env_steps_per_s,
-                        x.grad_steps_per_s,
-                        x.overhead.map_or(String::new(), |o| format!("  overhead {:+.1} %", 100.0 * o))
-                    );
-                }
-            }
-            Ok(())
+            print(&bench_train::run(preset, &actors, &transport, seconds)?, json, train_lines)
         }
         BenchCommand::Sim { config, envs, scenario, seconds, seed, json } => {
-            let cfg = config.load()?;
-            let report = run_sim(&cfg, &scenario, &envs, seconds, seed)?;
-            if json {
-                println!("{}", serde_json::to_string(&report)?);
-            } else {
-                println!("profile {} scenario {}", report.profile, report.scenario);
-                println!("{:>8} {:>8} {:>16}", "envs", "threads", "env-steps/s");
-                for r in &report.results {
-                    println!("{:>8} {:>8} {:>16.0}", r.envs, r.threads, r.env_steps_per_s);
-                }
-            }
-            Ok(())
+            print(&run_sim(&config.load()?, &scenario, &envs, seconds, seed)?, json, sim_lines)
         }
+    }
+}
+
+/// A report as one JSON object, or as the lines `text` prints.
+fn print<R: serde::Serialize>(report: &R, json: bool, text: fn(&R)) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(report)?);
+    } else {
+        text(report);
+    }
+    Ok(())
+}
+
+fn rl_lines(r: &RlBench) {
+    println!(
+        "{} {} steps {} seed {}: mean return {:.1} ± {:.1} over {} episodes, {:.0} env-steps/s",
+        r.algo, r.env, r.steps, r.seed, r.mean_return, r.std_return, r.episodes, r.env_steps_per_s
+    );
+}
+
+fn learner_lines(r: &bench_learner::LearnerBench) {
+    println!("backend {} threads {}", r.backend, r.threads);
+    for x in &r.results {
+        match x {
+            bench_learner::LearnerResult::Update { algo, model, batch, grad_steps_per_s, .. } => {
+                println!("{model} {algo} batch {batch:>4}: {grad_steps_per_s:>8.2} gradient steps/s")
+            }
+            bench_learner::LearnerResult::Act { act_batch, token_cache, obs_per_s, .. } => println!(
+                "act batch {act_batch:>4} token cache {token_cache:<5}: {obs_per_s:>10.0} observations/s"
+            ),
+        }
+    }
+}
+
+fn transport_lines(r: &bench_transport::TransportBench) {
+    use bench_transport::TransportResult as R;
+    for x in &r.results {
+        match x {
+            R::Chunks { transport, clients, chunk_bytes, chunks_per_s, mb_per_s, p50_ms, p99_ms, .. } => {
+                println!(
+                    "{transport:>4} chunks  {clients} clients  {:.2} MB each: {chunks_per_s:>8.1} chunks/s {mb_per_s:>8.1} MB/s  round trip p50 {p50_ms:.2} ms p99 {p99_ms:.2} ms",
+                    *chunk_bytes as f64 / 1e6
+                );
+            }
+            R::Weights { transport, subscribers, blob_bytes, versions, p50_ms, p99_ms, .. } => {
+                println!(
+                    "{transport:>4} weights {subscribers} subscribers {:.2} MB × {versions}: delay p50 {p50_ms:.2} ms p99 {p99_ms:.2} ms",
+                    *blob_bytes as f64 / 1e6
+                );
+            }
+        }
+    }
+}
+
+fn train_lines(r: &bench_train::TrainBench) {
+    println!("preset {} threads {}", r.preset, r.threads);
+    for x in &r.results {
+        println!(
+            "{:>14} {:>4} actors {} envs {:>3}: {:>7.0} env-steps/s {:>6.2} gradient steps/s{}",
+            x.mode,
+            x.transport.unwrap_or(""),
+            x.actors,
+            x.envs,
+            x.env_steps_per_s,
+            x.grad_steps_per_s,
+            x.overhead.map_or(String::new(), |o| format!("  overhead {:+.1} %", 100.0 * o))
+        );
+    }
+}
+
+fn sim_lines(report: &SimBench) {
+    println!("profile {} scenario {}", report.profile, report.scenario);
+    println!("{:>8} {:>8} {:>16}", "envs", "threads", "env-steps/s");
+    for r in &report.results {
+        println!("{:>8} {:>8} {:>16.0}", r.envs, r.threads, r.env_steps_per_s);
     }
 }
