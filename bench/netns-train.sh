@@ -16,6 +16,9 @@ cleanup() {
   rm -rf "$run"
 }
 trap cleanup EXIT
+# The learner serves beyond loopback, so the run needs a token; every process here inherits it.
+LEGNAV_TOKEN=$(head -c 32 /dev/urandom | od -An -tx1 | tr -d ' \n')
+export LEGNAV_TOKEN
 ip netns add "$hub"; ip -n "$hub" link set lo up
 for k in $(seq 1 "$actors"); do
   ns="lba$k$tag"; ip netns add "$ns"; ip -n "$ns" link set lo up

@@ -13,7 +13,7 @@ fn repo() -> PathBuf {
     common::manifest_dir().parent().unwrap().to_path_buf()
 }
 
-const OVERLAYS: [&str; 2] = ["local-kind", "gpu-cluster"];
+const OVERLAYS: [&str; 3] = ["local-kind", "gpu-cluster", "mtls"];
 
 /// A tool, or `None` with a message (a failure when `LEGNAV_REQUIRE_KUBE` is set, as in CI).
 fn tool(env: &str, name: &str) -> Option<PathBuf> {
@@ -47,7 +47,13 @@ fn every_overlay_renders_and_validates_strictly() {
             .unwrap();
         assert!(out.status.success(), "{overlay}: {}", String::from_utf8_lossy(&out.stderr));
         let rendered = String::from_utf8(out.stdout).unwrap();
-        for kind in ["kind: StatefulSet", "kind: Deployment", "kind: Service", "kind: ConfigMap"] {
+        for kind in [
+            "kind: StatefulSet",
+            "kind: Deployment",
+            "kind: Service",
+            "kind: ConfigMap",
+            "kind: NetworkPolicy",
+        ] {
             assert!(rendered.contains(kind), "{overlay} renders no {kind}");
         }
         let file = dir.path().join(format!("{overlay}.yaml"));
@@ -65,6 +71,26 @@ fn every_overlay_renders_and_validates_strictly() {
     assert!(gpu.contains("nvidia.com/gpu: \"1\""), "no GPU request in the GPU overlay");
     let local = std::fs::read_to_string(dir.path().join("local-kind.yaml")).unwrap();
     assert!(local.contains("kind: Secret"), "the local overlay lacks its development token");
+    // Mutual TLS: every role has its certificate, key and CA, and dials its peers over https.
+    let mtls = std::fs::read_to_string(dir.path().join("mtls.yaml")).unwrap();
+    let roles = container_args(&mtls);
+    assert_eq!(roles.len(), 3, "{roles:?}");
+    for (role, flags) in &roles {
+        for flag in ["--tls-ca", "--tls-cert", "--tls-key", "--token-file"] {
+            assert!(flags.iter().any(|f| f == flag), "the mtls overlay's {role} lacks {flag}");
+        }
+    }
+    assert!(!mtls.contains("=http://legnav-"), "a peer dialled without TLS in the mtls overlay");
+    assert_eq!(
+        mtls.matches("=https://legnav-").count(),
+        4,
+        "learner→orchestrator, orchestrator→learner, actor→both"
+    );
+    // Every rendered flag exists on its role, the overlays' patches included.
+    for overlay in OVERLAYS {
+        let rendered = std::fs::read_to_string(dir.path().join(format!("{overlay}.yaml"))).unwrap();
+        check_flags(&rendered, overlay);
+    }
 }
 
 /// Each `args:` list of the manifests: the role and the `--flags` it passes.
@@ -73,8 +99,10 @@ fn container_args(text: &str) -> Vec<(String, Vec<String>)> {
     let lines: Vec<&str> = text.lines().collect();
     let mut i = 0;
     while i < lines.len() {
-        if lines[i].trim() == "args:" {
-            let indent = lines[i].len() - lines[i].trim_start().len();
+        // `args:` as a key of its own, or (kustomize's rendering) the first key of a list item.
+        let trimmed = lines[i].trim();
+        if trimmed == "args:" || trimmed == "- args:" {
+            let indent = lines[i].len() - trimmed.trim_start_matches("- ").len();
             let mut items = Vec::new();
             i += 1;
             while i < lines.len() {
@@ -97,10 +125,29 @@ fn container_args(text: &str) -> Vec<(String, Vec<String>)> {
     out
 }
 
+/// Every `--flag` of `text`'s `args:` lists exists on its `legnav` role; returns how many.
+fn check_flags(text: &str, what: &str) -> usize {
+    let mut seen = 0;
+    for (role, flags) in container_args(text) {
+        let help =
+            Command::new(env!("CARGO_BIN_EXE_legnav")).args([role.as_str(), "--help"]).output().unwrap();
+        assert!(help.status.success(), "{what}: `legnav {role}` is no command");
+        let help = String::from_utf8_lossy(&help.stdout);
+        for flag in flags {
+            assert!(
+                help.contains(&format!("{flag} ")) || help.contains(&format!("{flag}\n")),
+                "{what}: `legnav {role}` has no {flag}"
+            );
+            seen += 1;
+        }
+    }
+    seen
+}
+
 #[test]
 fn every_flag_in_the_manifests_exists_on_its_role() {
     let mut files = Vec::new();
-    for sub in ["base", "overlays/local-kind", "overlays/gpu-cluster"] {
+    for sub in ["base", "overlays/local-kind", "overlays/gpu-cluster", "overlays/mtls"] {
         for e in std::fs::read_dir(repo().join("deploy/kubernetes").join(sub)).unwrap() {
             let p = e.unwrap().path();
             if p.extension().is_some_and(|x| x == "yaml") {
@@ -110,20 +157,7 @@ fn every_flag_in_the_manifests_exists_on_its_role() {
     }
     let mut seen = 0;
     for file in files {
-        for (role, flags) in container_args(&std::fs::read_to_string(&file).unwrap()) {
-            let help =
-                Command::new(env!("CARGO_BIN_EXE_legnav")).args([role.as_str(), "--help"]).output().unwrap();
-            assert!(help.status.success(), "{}: `legnav {role}` is no command", file.display());
-            let help = String::from_utf8_lossy(&help.stdout);
-            for flag in flags {
-                assert!(
-                    help.contains(&format!("{flag} ")) || help.contains(&format!("{flag}\n")),
-                    "{}: `legnav {role}` has no {flag}",
-                    file.display()
-                );
-                seen += 1;
-            }
-        }
+        seen += check_flags(&std::fs::read_to_string(&file).unwrap(), &file.display().to_string());
     }
     assert!(seen > 20, "only {seen} flags found: the args parser missed the manifests");
 }

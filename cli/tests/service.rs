@@ -26,9 +26,13 @@ fn smoke_learner(run: &Path, extra: &[&str]) -> Child {
         .unwrap()
 }
 
+/// The token the supervised runs of these tests are given (a server without a token admits it).
+const SUPERVISED_TOKEN: &str = "tok-supervised-tests-5be1";
+
 fn status(addr: &str) -> Option<Value> {
     let out = Command::new(env!("CARGO_BIN_EXE_legnav"))
         .args(["status", "--addr", addr, "--json"])
+        .env("LEGNAV_TOKEN", SUPERVISED_TOKEN)
         .output()
         .ok()?;
     out.status.success().then(|| serde_json::from_slice(&out.stdout).ok()).flatten()
@@ -254,8 +258,11 @@ fn bad_messages_are_rejected_and_counted() {
 /// the learner's address.
 fn supervised_smoke(dir: &Path) -> (Killed, std::path::PathBuf, String) {
     let run = dir.join("run");
-    let train =
-        legnav().args(["train", "--preset", "smoke", "--run-dir", run.to_str().unwrap()]).spawn().unwrap();
+    let train = legnav()
+        .args(["train", "--preset", "smoke", "--run-dir", run.to_str().unwrap()])
+        .env("LEGNAV_TOKEN", SUPERVISED_TOKEN)
+        .spawn()
+        .unwrap();
     let procs = Killed(vec![train]);
     let addr = wait_addr(&run);
     (procs, run, addr)
@@ -809,4 +816,81 @@ fn sigterm_with_a_token_gets_a_final_checkpoint() {
     assert!(text.contains("learner stopped") && text.contains("checkpoint=true"), "{text}");
     assert!(!text.contains("did not confirm"), "{text}");
     assert!(run.join("checkpoint/state.postcard").exists());
+}
+
+/// A default `legnav train` is authenticated: it makes a random token in RUN_DIR/token,
+/// readable by its owner only, for its children; `legnav status` without it is refused, and
+/// `legnav status --run-dir` finds both the address and the token there.
+#[test]
+fn a_default_train_run_makes_its_own_token() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let train = legnav()
+        .args(["train", "--preset", "smoke", "--run-dir", run.to_str().unwrap()])
+        .env_remove("LEGNAV_TOKEN")
+        .spawn()
+        .unwrap();
+    let mut procs = Killed(vec![train]);
+    let addr = wait_addr(&run);
+    let token_file = run.join("token");
+    let token = std::fs::read_to_string(&token_file).unwrap();
+    assert!(token.len() == 64 && token.bytes().all(|b| b.is_ascii_hexdigit()), "{token:?}");
+    let mode = std::fs::metadata(&token_file).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode, 0o600, "the token file is readable by others");
+    let status = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_legnav"))
+            .args(["status", "--json"])
+            .args(args)
+            .env_remove("LEGNAV_TOKEN")
+            .output()
+            .unwrap()
+    };
+    let start = Instant::now();
+    let served = loop {
+        let out = status(&["--run-dir", run.to_str().unwrap()]);
+        if out.status.success() {
+            break serde_json::from_slice::<Value>(&out.stdout).unwrap();
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "{}", String::from_utf8_lossy(&out.stderr));
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert_eq!(served["run_id"], "run", "{served}");
+    let refused = status(&["--addr", &addr]);
+    assert!(!refused.status.success(), "status without the run's token was served");
+    terminate(&mut procs.0[0]);
+    assert!(procs.0[0].wait().unwrap().success());
+}
+
+/// A learner or an orchestrator told to listen beyond loopback with neither a token nor TLS
+/// refuses to start, says what to give it, and creates nothing.
+#[test]
+fn serving_beyond_loopback_needs_a_token_or_tls() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap();
+    for args in [
+        vec!["learner", "--preset", "smoke", "--run-dir", run_s, "--listen", "0.0.0.0:0"],
+        vec![
+            "orchestrator",
+            "--preset",
+            "smoke",
+            "--run-dir",
+            run_s,
+            "--listen",
+            "0.0.0.0:0",
+            "--learner",
+            "http://127.0.0.1:9",
+        ],
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_legnav"))
+            .args(&args)
+            .env_remove("LEGNAV_TOKEN")
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} started");
+        assert!(err.contains("beyond loopback") && err.contains("--insecure"), "{err}");
+        assert!(!run.exists(), "{args:?} created its run directory");
+    }
 }

@@ -33,6 +33,8 @@ pub fn exploration_level(pct: f64) -> f64 {
 
 /// Episodes per curriculum update by default (the module's doc says why).
 pub const DEFAULT_WINDOW_EPISODES: usize = 500;
+/// Largest rise of the goal distance per curriculum update, metres (the public code's).
+pub const DEFAULT_MAX_DISTANCE_STEP: f64 = 0.2;
 
 /// The training scenarios in unlock order.
 pub const TRAINING_SCENARIOS: [&str; 7] = [
@@ -81,7 +83,7 @@ impl Default for CurriculumConfig {
         Self {
             enabled: true,
             window_episodes: DEFAULT_WINDOW_EPISODES,
-            max_distance_step: 0.2,
+            max_distance_step: DEFAULT_MAX_DISTANCE_STEP,
             ghost_follows_curriculum: false,
             fixed_ghost_probability: 1.0,
             fixed_goal_distance: 9.0,

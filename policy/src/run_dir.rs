@@ -17,6 +17,7 @@
 //!   supervisor-metrics.addr     the `legnav train` supervisor's /metrics address
 //!   orchestrator.addr           a separate orchestrator's gRPC address while it runs
 //!   orchestrator-state.json     a separate orchestrator's saved curriculum
+//!   token                       the run's token (mode 0600), made by `legnav train` unless given
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -91,6 +92,10 @@ impl RunDir {
     pub fn orchestrator_state(&self) -> PathBuf {
         self.root.join("orchestrator-state.json")
     }
+
+    pub fn token(&self) -> PathBuf {
+        self.root.join("token")
+    }
 }
 
 #[cfg(test)]
@@ -113,6 +118,7 @@ mod tests {
             run.supervisor_metrics_addr(),
             run.orchestrator_addr(),
             run.orchestrator_state(),
+            run.token(),
         ];
         let names: std::collections::BTreeSet<_> = files.iter().map(|f| f.file_name()).collect();
         assert_eq!(names.len(), files.len(), "two files share a name");

@@ -22,9 +22,49 @@ pub(crate) fn grpc_server(
     })
 }
 
+/// Refuses to serve beyond loopback with neither a token nor TLS, unless told `insecure`:
+/// anyone who can reach the port could then push chunks or fetch the weights.
+pub fn check_exposure(listen: &str, token: bool, tls: bool, insecure: bool) -> Result<()> {
+    if token || tls || insecure || is_loopback(listen) {
+        return Ok(());
+    }
+    Err(crate::ServiceError::Run(format!(
+        "refusing to serve {listen} beyond loopback without a token or TLS: give the run's token \
+         (--token-file or $LEGNAV_TOKEN), certificates (--tls-cert, --tls-key, --tls-ca), or \
+         --insecure to serve anyone who can reach it"
+    )))
+}
+
+/// Whether `listen` (`IP:PORT` or `localhost:PORT`) is reachable from this host only.
+fn is_loopback(listen: &str) -> bool {
+    match listen.parse::<std::net::SocketAddr>() {
+        Ok(addr) => addr.ip().is_loopback(),
+        Err(_) => listen.rsplit_once(':').is_some_and(|(host, _)| host.eq_ignore_ascii_case("localhost")),
+    }
+}
+
 /// Set once this process's gRPC server listens: the learner's and orchestrator's readiness.
 pub(crate) static SERVING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 pub(crate) fn serving() -> crate::http::Readiness {
     Arc::new(|| SERVING.load(std::sync::atomic::Ordering::Relaxed))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_loopback_is_served_without_a_token_or_tls() {
+        for local in ["127.0.0.1:50051", "127.0.0.1:0", "[::1]:50051", "localhost:50051"] {
+            assert!(check_exposure(local, false, false, false).is_ok(), "{local}");
+        }
+        for exposed in ["0.0.0.0:50051", "[::]:50051", "10.1.2.3:50051", "learner:50051"] {
+            let e = check_exposure(exposed, false, false, false).unwrap_err().to_string();
+            assert!(e.contains(exposed) && e.contains("--insecure"), "{e}");
+            assert!(check_exposure(exposed, true, false, false).is_ok(), "{exposed} with a token");
+            assert!(check_exposure(exposed, false, true, false).is_ok(), "{exposed} with TLS");
+            assert!(check_exposure(exposed, false, false, true).is_ok(), "{exposed} --insecure");
+        }
+    }
 }

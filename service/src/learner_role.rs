@@ -38,11 +38,19 @@ pub struct LearnerOptions {
     pub orchestrator: Option<String>,
     /// TLS of the gRPC server (`None`: plain TCP).
     pub tls: Option<tonic::transport::ServerTlsConfig>,
+    /// Serve beyond loopback without a token or TLS (`check_exposure` refuses it otherwise).
+    pub insecure: bool,
 }
 
 /// Runs the learner and the orchestrator until a shutdown request, Ctrl-C or SIGTERM (each
 /// writes a final checkpoint), or until the preset's env-step budget is spent.
 pub fn run_learner(opts: LearnerOptions) -> Result<()> {
+    crate::grpc_server::check_exposure(
+        &opts.listen,
+        opts.token.is_some(),
+        opts.tls.is_some(),
+        opts.insecure,
+    )?;
     let preset = opts.preset.clone();
     std::fs::create_dir_all(&opts.run_dir).doing(|| format!("creating {}", opts.run_dir.display()))?;
     let sim = SimConfig::profile(&preset.sim.profile)?;

@@ -27,6 +27,8 @@ pub struct OrchestratorOptions {
     pub metrics_addr: Option<std::net::SocketAddr>,
     /// TLS of the gRPC server (`None`: plain TCP).
     pub tls: Option<tonic::transport::ServerTlsConfig>,
+    /// Serve beyond loopback without a token or TLS (`check_exposure` refuses it otherwise).
+    pub insecure: bool,
 }
 
 /// The orchestrator as a process of its own (clusters): the curriculum, the actor registry,
@@ -35,6 +37,12 @@ pub struct OrchestratorOptions {
 /// SIGTERM / Ctrl-C and restored on start, so a rescheduled orchestrator keeps the curriculum.
 /// When the preset's env-step budget is spent it asks the learner to stop (final checkpoint).
 pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
+    crate::grpc_server::check_exposure(
+        &opts.listen,
+        opts.token.is_some(),
+        opts.tls.is_some(),
+        opts.insecure,
+    )?;
     let preset = opts.preset;
     std::fs::create_dir_all(&opts.run_dir).doing(|| format!("creating {}", opts.run_dir.display()))?;
     write_file(&RunDir::new(&opts.run_dir).config(), preset.to_toml().as_bytes())?;

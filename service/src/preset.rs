@@ -77,7 +77,13 @@ pub struct CurriculumSection {
 
 impl Default for CurriculumSection {
     fn default() -> Self {
-        Self { enabled: true, window_episodes: 500, max_distance_step: 0.2, ghost_follows_curriculum: None }
+        // The orchestrator's defaults, spelled there once.
+        Self {
+            enabled: true,
+            window_episodes: legnav_orchestrator::curriculum::DEFAULT_WINDOW_EPISODES,
+            max_distance_step: legnav_orchestrator::curriculum::DEFAULT_MAX_DISTANCE_STEP,
+            ghost_follows_curriculum: None,
+        }
     }
 }
 

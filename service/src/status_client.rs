@@ -6,6 +6,32 @@ use std::time::Duration;
 use crate::{Doing, Result};
 use legnav_proto::v1 as pb;
 
+/// The gRPC address of a local run's orchestrator: a separate one's if it runs, else the
+/// learner's (which embeds it), as the run directory names them while they run.
+pub fn run_address(dir: &std::path::Path) -> Result<String> {
+    let run = legnav_policy::run_dir::RunDir::new(dir);
+    for file in [run.orchestrator_addr(), run.learner_addr()] {
+        if let Ok(addr) = std::fs::read_to_string(&file) {
+            return Ok(format!("http://{}", addr.trim()));
+        }
+    }
+    Err(crate::ServiceError::Run(format!(
+        "{} names no running learner or orchestrator (no {} nor {})",
+        dir.display(),
+        run.orchestrator_addr().display(),
+        run.learner_addr().display()
+    )))
+}
+
+/// A local run's token, if it has one in its directory.
+pub fn run_token(dir: &std::path::Path) -> Result<Option<String>> {
+    let path = legnav_policy::run_dir::RunDir::new(dir).token();
+    if !path.exists() {
+        return Ok(None);
+    }
+    legnav_transport::auth::load_token(Some(&path)).map_err(|e| crate::ServiceError::Run(e.to_string()))
+}
+
 /// The run status from the orchestrator at `addr`.
 pub fn fetch_status(addr: &str, token: Option<&str>) -> Result<pb::RunStatus> {
     let rt = tokio::runtime::Builder::new_current_thread()

@@ -104,11 +104,54 @@ struct Supervised {
     next_start: Instant,
 }
 
+/// Bytes of randomness in a run token (hex-encoded: 64 characters).
+const TOKEN_BYTES: usize = 32;
+
+/// The run's token: the one saved in the run directory (a resumed run), else a new random one
+/// written there, readable by its owner only (0600), so that `legnav status --run-dir` and the
+/// owner's own tools find it and nobody else can.
+pub fn run_token(run: &RunDir) -> Result<String> {
+    let path = run.token();
+    if path.exists() {
+        return legnav_transport::auth::load_token(Some(&path))
+            .map_err(|e| ServiceError::Run(e.to_string()))?
+            .ok_or_else(|| ServiceError::Run(format!("{} holds no token", path.display())));
+    }
+    let mut random = [0u8; TOKEN_BYTES];
+    {
+        use std::io::Read;
+        std::fs::File::open("/dev/urandom")
+            .and_then(|mut f| f.read_exact(&mut random))
+            .doing(|| "drawing a run token from /dev/urandom".into())?;
+    }
+    let token: String = random.iter().map(|b| format!("{b:02x}")).collect();
+    // Written beside, readable by the owner only from the start, then renamed into place: a
+    // crash leaves either no token or the whole one.
+    let partial = run.root().join(format!(".token.partial-{}", std::process::id()));
+    {
+        use std::io::Write;
+        use std::os::unix::fs::OpenOptionsExt;
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .mode(0o600)
+            .open(&partial)
+            .doing(|| format!("creating {}", partial.display()))?;
+        f.write_all(token.as_bytes())
+            .and_then(|()| f.sync_all())
+            .doing(|| format!("writing {}", partial.display()))?;
+    }
+    std::fs::rename(&partial, &path).doing(|| format!("renaming {} into place", partial.display()))?;
+    info!(file = %path.display(), "a new run token (pass --token-file or $LEGNAV_TOKEN to choose one)");
+    Ok(token)
+}
+
 /// `legnav train`: the learner (orchestrator embedded) and N actors as child processes.
 /// Crashed actors restart with exponential backoff and rejoin with their id; a crashed
 /// learner restarts from its checkpoint and the actors reconnect by themselves. Ctrl-C or
 /// SIGTERM asks the learner for a final checkpoint, then stops everything.
-pub fn run_train(o: TrainServiceOptions) -> Result<()> {
+pub fn run_train(mut o: TrainServiceOptions) -> Result<()> {
     std::fs::create_dir_all(&o.run_dir).doing(|| format!("creating {}", o.run_dir.display()))?;
     let has_checkpoint = checkpoint_present(&o.run_dir)?;
     if has_checkpoint && !o.resume {
@@ -126,6 +169,10 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
     }
     if !o.resume {
         write_file(&RunDir::new(&o.run_dir).config(), o.preset.to_toml().as_bytes())?;
+    }
+    // A run is authenticated by default: without a token given, it makes its own.
+    if o.token.is_none() {
+        o.token = Some(run_token(&RunDir::new(&o.run_dir))?);
     }
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let rt = tokio::runtime::Builder::new_current_thread()
@@ -256,4 +303,29 @@ pub fn run_train(o: TrainServiceOptions) -> Result<()> {
         let _ = learner.kill();
     }
     outcome
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::PermissionsExt;
+
+    #[test]
+    fn a_run_makes_one_private_token_and_keeps_it() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let run = RunDir::new(dir.path());
+        let first = run_token(&run).expect("a new token");
+        assert!(first.len() == 2 * TOKEN_BYTES && first.bytes().all(|b| b.is_ascii_hexdigit()), "{first}");
+        let mode = std::fs::metadata(run.token()).expect("token file").permissions().mode() & 0o777;
+        assert_eq!(mode, 0o600);
+        assert_eq!(run_token(&run).expect("the saved token"), first, "a resumed run keeps its token");
+        let other = tempfile::tempdir().expect("temp dir");
+        assert_ne!(run_token(&RunDir::new(other.path())).expect("another"), first, "tokens are drawn");
+        // Nothing but the token is left beside it.
+        let names: Vec<_> =
+            std::fs::read_dir(dir.path()).expect("dir").flatten().map(|e| e.file_name()).collect();
+        assert_eq!(names, ["token"]);
+        std::fs::write(run.token(), "two words").expect("write");
+        assert!(run_token(&run).is_err(), "a damaged token file is an error, not a new token");
+    }
 }

@@ -122,8 +122,13 @@ fn service(
             }
             std::thread::sleep(Duration::from_millis(100));
         };
+        // The run's token: ours from the environment, else the one the run made for itself.
+        let token = match legnav_transport::auth::load_token(None)? {
+            Some(t) => Some(t),
+            None => legnav_service::status_client::run_token(&run)?,
+        };
         let warm = loop {
-            if let Ok(s) = legnav_service::status_client::fetch_status(&addr, None)
+            if let Ok(s) = legnav_service::status_client::fetch_status(&addr, token.as_deref())
                 && s.transitions_inserted > preset.learner.learning_starts as u64
                 && s.actors.iter().filter(|a| a.alive).count() == actors
             {
@@ -136,7 +141,7 @@ fn service(
         };
         let t0 = Instant::now();
         std::thread::sleep(Duration::from_secs_f64(seconds));
-        let s = legnav_service::status_client::fetch_status(&addr, None)?;
+        let s = legnav_service::status_client::fetch_status(&addr, token.as_deref())?;
         Ok(Window {
             env_steps: s.transitions_inserted - warm.transitions_inserted,
             grad_steps: s.learner_updates - warm.learner_updates,

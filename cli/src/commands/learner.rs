@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use legnav_transport::TransportKind;
 
 #[derive(clap::Args)]
@@ -38,6 +38,9 @@ pub struct Args {
     pub orchestrator: Option<String>,
     #[command(flatten)]
     pub tls: crate::args::TlsArgs,
+    /// Serve beyond loopback without a token or TLS (refused otherwise).
+    #[arg(long)]
+    pub insecure: bool,
     /// Prometheus `/metrics` (port 0: any free port, written to DIR/metrics.addr; `off`).
     #[arg(long, default_value = "127.0.0.1:0")]
     pub metrics_addr: String,
@@ -59,14 +62,13 @@ pub fn run(args: Args) -> Result<()> {
         transport,
         orchestrator,
         tls,
+        insecure,
         metrics_addr,
         supervisor_pid,
     } = args;
     let tls = tls.apply()?;
     let mut preset = if resume && config.is_none() && preset.is_none() {
-        let path = run_dir.join("config.toml");
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        legnav_service::preset::TrainPreset::from_toml(&text, &path.display().to_string())?
+        legnav_service::preset::TrainPreset::of_run(&run_dir)?
     } else {
         legnav_service::preset::TrainPreset::load(preset.as_deref(), config.as_deref())?
     };
@@ -85,6 +87,7 @@ pub fn run(args: Args) -> Result<()> {
         transport,
         orchestrator,
         tls,
+        insecure,
     })?;
     Ok(())
 }

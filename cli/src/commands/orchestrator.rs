@@ -26,13 +26,16 @@ pub struct Args {
     pub metrics_addr: String,
     #[command(flatten)]
     pub tls: crate::args::TlsArgs,
+    /// Serve beyond loopback without a token or TLS (refused otherwise).
+    #[arg(long)]
+    pub insecure: bool,
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let Args { preset, config, run_dir, listen, learner, token_file, metrics_addr, tls } = args;
+    let Args { preset, config, run_dir, listen, learner, token_file, metrics_addr, tls, insecure } = args;
     let tls = tls.apply()?;
     let preset = match (&preset, &config) {
-        (None, None) if run_dir.join("config.toml").exists() => {
+        (None, None) if legnav_policy::run_dir::RunDir::new(&run_dir).config().exists() => {
             legnav_service::preset::TrainPreset::of_run(&run_dir)?
         }
         _ => legnav_service::preset::TrainPreset::load(preset.as_deref(), config.as_deref())?,
@@ -46,6 +49,7 @@ pub fn run(args: Args) -> Result<()> {
             token: legnav_transport::auth::load_token(token_file.as_deref())?,
             metrics_addr: legnav_service::http::parse_addr(&metrics_addr)?,
             tls,
+            insecure,
         },
     )?;
     Ok(())

@@ -6,11 +6,17 @@ use anyhow::Result;
 
 #[derive(clap::Args)]
 pub struct Args {
-    #[arg(long, default_value = "http://127.0.0.1:50051")]
-    pub addr: String,
+    /// The orchestrator's (or the learner's, which embeds it) gRPC address [default:
+    /// http://127.0.0.1:50051, or the address a `--run-dir` names].
+    #[arg(long)]
+    pub addr: Option<String>,
+    /// A local run directory (`legnav train --run-dir`): its running orchestrator's address
+    /// and its token, unless `--addr` or `--token-file` / $LEGNAV_TOKEN say otherwise.
+    #[arg(long, value_name = "DIR")]
+    pub run_dir: Option<PathBuf>,
     #[arg(long)]
     pub json: bool,
-    /// File holding the run's token (else $LEGNAV_TOKEN).
+    /// File holding the run's token (else $LEGNAV_TOKEN, else the run directory's).
     #[arg(long, value_name = "FILE")]
     pub token_file: Option<PathBuf>,
     #[command(flatten)]
@@ -18,9 +24,17 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let Args { addr, json, token_file, tls } = args;
+    let Args { addr, run_dir, json, token_file, tls } = args;
     tls.apply()?;
-    let token = legnav_transport::auth::load_token(token_file.as_deref())?;
+    let mut token = legnav_transport::auth::load_token(token_file.as_deref())?;
+    let addr = match (addr, &run_dir) {
+        (Some(addr), _) => addr,
+        (None, Some(dir)) => legnav_service::status_client::run_address(dir)?,
+        (None, None) => "http://127.0.0.1:50051".into(),
+    };
+    if let (None, Some(dir)) = (&token, &run_dir) {
+        token = legnav_service::status_client::run_token(dir)?;
+    }
     print_status(&addr, json, token.as_deref())
 }
 
