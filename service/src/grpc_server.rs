@@ -8,14 +8,27 @@ use crate::{Doing, Result};
 /// HTTP/2 streams one connection may have open at once (an actor needs two or three).
 pub(crate) const MAX_STREAMS_PER_CONNECTION: u32 = 16;
 
-/// The gRPC server both roles run: keepalive, and a bound on the streams of one connection.
+/// Connections one role's gRPC server holds open at once: an actor holds one or two and the
+/// cluster overlay runs 32 actors; the rest is headroom for status clients and restarts.
+pub(crate) const MAX_CONNECTIONS: usize = 512;
+
+/// The largest header block a client may send (bearer token, gRPC metadata: well under 1 KiB).
+const MAX_HEADER_LIST_BYTES: u32 = 16 * 1024;
+
+/// Streams a client may open and reset before the server reads them (HTTP/2 "rapid reset").
+const MAX_PENDING_RESETS: usize = 32;
+
+/// The gRPC server both roles run: keepalive, and bounds on one connection's streams, headers
+/// and resets (the number of connections is bounded where they are accepted).
 pub(crate) fn grpc_server(
     tls: Option<tonic::transport::ServerTlsConfig>,
 ) -> Result<tonic::transport::Server> {
     let server = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
         .http2_keepalive_timeout(Some(Duration::from_secs(20)))
-        .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION));
+        .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
+        .http2_max_header_list_size(MAX_HEADER_LIST_BYTES)
+        .http2_max_pending_accept_reset_streams(Some(MAX_PENDING_RESETS));
     Ok(match tls {
         Some(cfg) => server.tls_config(cfg).doing(|| "the TLS certificate or key".into())?,
         None => server,

@@ -41,6 +41,26 @@ pub fn parse_addr(text: &str) -> Result<Option<SocketAddr>> {
         .map_err(|e| ServiceError::Run(format!("--metrics-addr {text:?}: expected IP:PORT or `off` ({e})")))
 }
 
+/// Connections the `/metrics` server holds open at once (Prometheus, probes, a few dashboards).
+const MAX_CONNECTIONS: usize = 64;
+
+/// The `/metrics` server's listener: at most [`MAX_CONNECTIONS`] open, the rest closed as they
+/// come.
+struct BoundedListener(legnav_transport::limits::Limited);
+
+impl axum::serve::Listener for BoundedListener {
+    type Io = legnav_transport::limits::LimitedStream;
+    type Addr = SocketAddr;
+
+    fn accept(&mut self) -> impl std::future::Future<Output = (Self::Io, Self::Addr)> + Send {
+        self.0.accept()
+    }
+
+    fn local_addr(&self) -> std::io::Result<SocketAddr> {
+        self.0.local_addr()
+    }
+}
+
 /// Whether the process can do its work (Kubernetes' readiness probe): `/readyz` answers 200
 /// when it returns true, 503 before.
 pub type Readiness = std::sync::Arc<dyn Fn() -> bool + Send + Sync>;
@@ -97,6 +117,11 @@ pub fn serve(addr: SocketAddr, extra: Option<axum::Router>, ready: Readiness) ->
                     Some(routes) => app.merge(routes),
                     None => app,
                 };
+                let listener = BoundedListener(legnav_transport::limits::Limited::new(
+                    listener,
+                    MAX_CONNECTIONS,
+                    "http",
+                ));
                 if let Err(e) = axum::serve(listener, app).await {
                     tracing::error!(error = %e, "metrics endpoint stopped");
                 }

@@ -239,7 +239,10 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
             ));
         }
         router
-            .serve_with_incoming_shutdown(legnav_transport::grpc::incoming(listener), shutdown)
+            .serve_with_incoming_shutdown(
+                legnav_transport::limits::incoming(listener, crate::grpc_server::MAX_CONNECTIONS, "learner"),
+                shutdown,
+            )
             .await
             .doing(|| "serving gRPC".into())?;
         Ok(())

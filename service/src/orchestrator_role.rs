@@ -152,7 +152,14 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
                 pb::orchestrator_server::OrchestratorServer::new(service),
                 auth,
             ))
-            .serve_with_incoming_shutdown(legnav_transport::grpc::incoming(listener), shutdown)
+            .serve_with_incoming_shutdown(
+                legnav_transport::limits::incoming(
+                    listener,
+                    crate::grpc_server::MAX_CONNECTIONS,
+                    "orchestrator",
+                ),
+                shutdown,
+            )
             .await
             .doing(|| "serving gRPC".into())?;
         Ok::<(), ServiceError>(())

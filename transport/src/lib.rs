@@ -16,6 +16,7 @@
 
 pub mod auth;
 pub mod grpc;
+pub mod limits;
 pub mod shm;
 
 use std::future::Future;
