@@ -18,6 +18,12 @@ pub use curriculum::{Curriculum, CurriculumConfig};
 /// How long an actor may stay silent before it counts as dead.
 pub const LIVENESS_TIMEOUT: Duration = Duration::from_secs(10);
 
+/// How long a dead actor stays in the registry, the run status and `legnav_actor_up` before
+/// it is forgotten (`Orchestrator::prune`); one that comes back later is refused as unknown
+/// and registers again under its id. The exporter drops a gauge left unset for twice as long,
+/// so the forgotten actor's series leaves `/metrics` too.
+pub const PRUNE_AFTER: Duration = Duration::from_secs(300);
+
 /// Every reason the orchestrator rejects a message for.
 pub const REJECTION_REASONS: [&str; 6] =
     ["auth", "version", "unknown_actor", "bad_episode", "rate_limited", "bad_name"];
@@ -165,6 +171,19 @@ impl Orchestrator {
             "process" => "orchestrator"
         )
         .increment(1);
+    }
+
+    /// Forgets the actors silent for [`PRUNE_AFTER`]; returns their ids.
+    pub fn prune(&mut self) -> Vec<u32> {
+        let now = Instant::now();
+        let gone: Vec<u32> =
+            self.actors.iter().filter(|(_, a)| now - a.last_seen >= PRUNE_AFTER).map(|(id, _)| *id).collect();
+        for id in &gone {
+            if let Some(a) = self.actors.remove(id) {
+                tracing::info!(actor = id, name = %a.name, "forgot an actor silent for {PRUNE_AFTER:?}");
+            }
+        }
+        gone
     }
 
     /// Sets the curriculum and actor gauges of the `/metrics` endpoint to the current state.
@@ -456,6 +475,25 @@ mod tests {
         assert_eq!(s.rejected_by_reason.get("auth"), Some(&1));
         assert_eq!(s.rejected_by_reason.get("unknown_actor"), Some(&1));
         assert_eq!(s.actors.len(), 2);
+    }
+
+    /// An actor silent for `PRUNE_AFTER` leaves the registry (and so the status and the gauges
+    /// set from it); when it comes back it is unknown and registers again under its id.
+    #[test]
+    fn dead_actors_are_forgotten_and_may_register_again() {
+        let mut o = orch(None);
+        let (a, b) = (register(&mut o, "", -1).unwrap().actor_id, register(&mut o, "", -1).unwrap().actor_id);
+        assert!(o.prune().is_empty(), "nobody is silent yet");
+        if let Some(entry) = o.actors.get_mut(&a) {
+            entry.last_seen -= PRUNE_AFTER;
+        }
+        assert_eq!(o.prune(), [a]);
+        let ids: Vec<u32> = o.status(&LearnerSnapshot::default()).actors.iter().map(|x| x.actor_id).collect();
+        assert_eq!(ids, [b]);
+        let hb = pb::Heartbeat { actor_id: a, ..Default::default() };
+        assert_eq!(o.heartbeat(&hb).unwrap_err().code(), tonic::Code::PermissionDenied);
+        assert_eq!(register(&mut o, "", i64::from(a)).unwrap().actor_id, a);
+        assert!(o.heartbeat(&hb).is_ok());
     }
 
     #[test]

@@ -284,6 +284,23 @@ impl ReplayBuffer {
         self.head = (self.head + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
         self.drop_expired_tail();
+        if self.head == 0 {
+            self.forget_expired_streams();
+        }
+    }
+
+    /// Drops the streams whose last frames have all left the frame ring: their actor is gone
+    /// (or restarted under new streams), and nothing of theirs could be shared again. Run once
+    /// per lap of the transition ring, so the map stays as large as the live streams, not as
+    /// every stream the run has seen.
+    fn forget_expired_streams(&mut self) {
+        let oldest_alive = self.next_frame_id.saturating_sub(self.frame_capacity as u64);
+        self.streams.retain(|_, ids| ids.iter().any(|&id| id >= oldest_alive));
+    }
+
+    /// The streams whose frame history is kept (for tests and diagnostics).
+    pub fn tracked_streams(&self) -> usize {
+        self.streams.len()
     }
 
     fn transition_alive(&self, slot: usize) -> bool {
@@ -407,6 +424,34 @@ mod tests {
             self.stack.drain(..4);
             self.stack.extend(std::iter::repeat_n(self.value(), 4));
         }
+    }
+
+    /// The streams of an actor that went away are forgotten once their frames have left the
+    /// ring; live streams are kept.
+    #[test]
+    fn streams_of_gone_actors_are_forgotten() {
+        let mut buffer = ReplayBuffer::with_layout(16, LAYOUT, 1, FramePrecision::F32);
+        let mut envs: Vec<FakeEnv> =
+            (0..4).map(|k| FakeEnv { k, episode: 0, t: 0, stack: Vec::new() }).collect();
+        for e in &mut envs {
+            e.reset();
+        }
+        let mut step = |buffer: &mut ReplayBuffer, envs: &mut [FakeEnv], streams: std::ops::Range<usize>| {
+            for k in streams {
+                let obs = envs[k].obs();
+                envs[k].step();
+                buffer.push(k as u64, &obs, &[0.0], 0.0, &envs[k].obs(), false);
+            }
+        };
+        for _ in 0..8 {
+            step(&mut buffer, &mut envs, 0..4);
+        }
+        assert_eq!(buffer.tracked_streams(), 4);
+        // Streams 2 and 3 (a second actor) go silent; 0 and 1 go on for several laps.
+        for _ in 0..64 {
+            step(&mut buffer, &mut envs, 0..2);
+        }
+        assert_eq!(buffer.tracked_streams(), 2, "the silent streams are still tracked");
     }
 
     /// Interleaved environments with short and long episodes: every sampled stack is exactly

@@ -26,6 +26,9 @@ fn handle() -> Result<&'static PrometheusHandle> {
             &LAG_BUCKETS,
         )
         .map_err(|e| ServiceError::Metrics(format!("histogram buckets: {e}")))?
+        // A gauge nobody sets any more (a forgotten actor's `legnav_actor_up`) leaves the
+        // exposition; every live gauge is set at least once a second or on every update.
+        .idle_timeout(metrics_util::MetricKindMask::GAUGE, Some(2 * legnav_orchestrator::PRUNE_AFTER))
         .install_recorder()
         .map_err(|e| ServiceError::Metrics(format!("installing the recorder: {e}")))?;
     Ok(HANDLE.get_or_init(|| recorder))

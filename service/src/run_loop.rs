@@ -66,7 +66,8 @@ pub(crate) async fn run_ticks(t: Ticks) -> &'static str {
             skipped: None,
         };
         let status = {
-            let o = lock(orchestrator);
+            let mut o = lock(orchestrator);
+            o.prune();
             o.export_metrics();
             o.status(&l)
         };
