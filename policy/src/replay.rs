@@ -436,7 +436,7 @@ mod tests {
         for e in &mut envs {
             e.reset();
         }
-        let mut step = |buffer: &mut ReplayBuffer, envs: &mut [FakeEnv], streams: std::ops::Range<usize>| {
+        let step = |buffer: &mut ReplayBuffer, envs: &mut [FakeEnv], streams: std::ops::Range<usize>| {
             for k in streams {
                 let obs = envs[k].obs();
                 envs[k].step();
