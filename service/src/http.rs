@@ -47,20 +47,26 @@ pub fn parse_addr(text: &str) -> Result<Option<SocketAddr>> {
 /// Connections the `/metrics` server holds open at once (Prometheus, probes, a few dashboards).
 const MAX_CONNECTIONS: usize = 64;
 
-/// The `/metrics` server's listener: at most [`MAX_CONNECTIONS`] open, the rest closed as they
-/// come.
-struct BoundedListener(legnav_transport::limits::Limited);
+/// How long a client may take to send a request's headers (slow-header clients otherwise
+/// hold a connection for ever).
+const HEADER_READ_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
 
-impl axum::serve::Listener for BoundedListener {
-    type Io = legnav_transport::limits::LimitedStream;
-    type Addr = SocketAddr;
-
-    fn accept(&mut self) -> impl std::future::Future<Output = (Self::Io, Self::Addr)> + Send {
-        self.0.accept()
-    }
-
-    fn local_addr(&self) -> std::io::Result<SocketAddr> {
-        self.0.local_addr()
+/// Serves `app` over HTTP/1.1 on `listener` (at most [`MAX_CONNECTIONS`] open), closing a
+/// connection whose request headers take longer than [`HEADER_READ_TIMEOUT`]. (axum's own
+/// `serve` sets no timer, so hyper's header timeout never fires there.)
+async fn serve_http(mut listener: legnav_transport::limits::Limited, app: axum::Router) {
+    loop {
+        let (stream, _) = listener.accept().await;
+        let service = hyper_util::service::TowerToHyperService::new(app.clone());
+        tokio::spawn(async move {
+            let connection = hyper::server::conn::http1::Builder::new()
+                .timer(hyper_util::rt::TokioTimer::new())
+                .header_read_timeout(HEADER_READ_TIMEOUT)
+                .serve_connection(hyper_util::rt::TokioIo::new(stream), service);
+            if let Err(e) = connection.await {
+                tracing::debug!(error = %e, "an HTTP connection ended with an error");
+            }
+        });
     }
 }
 
@@ -120,14 +126,8 @@ pub fn serve(addr: SocketAddr, extra: Option<axum::Router>, ready: Readiness) ->
                     Some(routes) => app.merge(routes),
                     None => app,
                 };
-                let listener = BoundedListener(legnav_transport::limits::Limited::new(
-                    listener,
-                    MAX_CONNECTIONS,
-                    "http",
-                ));
-                if let Err(e) = axum::serve(listener, app).await {
-                    tracing::error!(error = %e, "metrics endpoint stopped");
-                }
+                serve_http(legnav_transport::limits::Limited::new(listener, MAX_CONNECTIONS, "http"), app)
+                    .await;
             });
         })
         .doing(|| "starting the /metrics thread".into())?;
@@ -156,5 +156,37 @@ pub fn write_scalars(
     {
         tracing::warn!(error = %e, "TensorBoard event file: giving up on it");
         *tb = None;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::{Read, Write};
+
+    fn get(addr: SocketAddr, request: &[u8]) -> (String, std::time::Duration) {
+        let mut s = std::net::TcpStream::connect(addr).expect("connect");
+        s.set_read_timeout(Some(3 * HEADER_READ_TIMEOUT)).expect("timeout");
+        let started = std::time::Instant::now();
+        s.write_all(request).expect("write");
+        let mut reply = Vec::new();
+        let _ = s.read_to_end(&mut reply);
+        (String::from_utf8_lossy(&reply).into_owned(), started.elapsed())
+    }
+
+    /// A whole request is answered; one whose headers never end is closed after the header
+    /// timeout instead of holding its connection.
+    #[test]
+    fn slow_headers_are_cut_off_and_whole_requests_served() {
+        let addr =
+            serve("127.0.0.1:0".parse().expect("addr"), None, std::sync::Arc::new(|| true)).expect("serve");
+        let (reply, _) = get(addr, b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
+        assert!(reply.starts_with("HTTP/1.1 200") && reply.ends_with("ok\n"), "{reply}");
+        let (reply, waited) = get(addr, b"GET /healthz HTTP/1.1\r\nHost: x\r\n");
+        assert!(!reply.contains("200 OK"), "{reply}");
+        assert!(
+            waited >= HEADER_READ_TIMEOUT.mul_f64(0.9) && waited < 2 * HEADER_READ_TIMEOUT,
+            "closed after {waited:?}, the timeout is {HEADER_READ_TIMEOUT:?}"
+        );
     }
 }
