@@ -93,9 +93,8 @@ struct ActorEntry {
     env_steps: u64,
     weights_version: u64,
     env_steps_per_s: f64,
-    /// Calls this actor may still make now (a token bucket, refilled over time).
-    allowance: f64,
-    refilled: Instant,
+    /// This actor's control-plane calls ([`CALL_BURST`], then [`CALLS_PER_SECOND`]).
+    calls: Bucket,
 }
 
 /// An actor's control-plane calls (heartbeats, episode reports): a burst of this many, then
@@ -103,6 +102,40 @@ struct ActorEntry {
 /// second even with one-step chunks; a runaway loop is refused without slowing anyone else.
 pub const CALL_BURST: f64 = 1000.0;
 pub const CALLS_PER_SECOND: f64 = 500.0;
+
+/// Registrations from one peer address: a burst of this many (a host starting or restarting
+/// all its actors at once), then this many per second. Beyond, `RESOURCE_EXHAUSTED`, which an
+/// actor retries after its backoff.
+pub const REGISTER_BURST: f64 = 64.0;
+pub const REGISTERS_PER_SECOND: f64 = 4.0;
+
+/// Peers whose registration allowance is tracked; beyond it the idle (full) ones are dropped.
+const MAX_TRACKED_PEERS: usize = 4096;
+
+/// A token bucket: `allowance` calls now, refilled at `rate` per second up to `burst`.
+#[derive(Clone, Copy, Debug)]
+struct Bucket {
+    allowance: f64,
+    refilled: Instant,
+}
+
+impl Bucket {
+    fn full(burst: f64) -> Self {
+        Self { allowance: burst, refilled: Instant::now() }
+    }
+
+    /// Takes one call if the bucket has one.
+    fn take(&mut self, burst: f64, rate: f64) -> bool {
+        let now = Instant::now();
+        self.allowance = (self.allowance + (now - self.refilled).as_secs_f64() * rate).min(burst);
+        self.refilled = now;
+        if self.allowance < 1.0 {
+            return false;
+        }
+        self.allowance -= 1.0;
+        true
+    }
+}
 
 /// The last `limit` finished episodes (a sliding window, so rates move smoothly).
 #[derive(Clone, Debug, Default)]
@@ -143,6 +176,8 @@ pub struct Orchestrator {
     rejected: BTreeMap<String, u64>,
     /// The learner's shared-memory service prefix, handed to registering actors.
     pub shm_prefix: Option<String>,
+    /// Registration allowance per peer address.
+    registrations: std::collections::HashMap<std::net::IpAddr, Bucket>,
 }
 
 impl Orchestrator {
@@ -158,6 +193,7 @@ impl Orchestrator {
             recent_limit: 500,
             rejected: BTreeMap::new(),
             shm_prefix: None,
+            registrations: std::collections::HashMap::new(),
         }
     }
 
@@ -171,6 +207,24 @@ impl Orchestrator {
             "process" => "orchestrator"
         )
         .increment(1);
+    }
+
+    /// Whether `peer` may register now ([`REGISTER_BURST`], then [`REGISTERS_PER_SECOND`]);
+    /// a refusal is counted as `rate_limited`.
+    pub fn admit_registration(&mut self, peer: std::net::IpAddr) -> Result<(), Status> {
+        if self.registrations.len() >= MAX_TRACKED_PEERS {
+            let now = Instant::now();
+            self.registrations.retain(|_, b| {
+                b.allowance + (now - b.refilled).as_secs_f64() * REGISTERS_PER_SECOND < REGISTER_BURST
+            });
+        }
+        let bucket = self.registrations.entry(peer).or_insert_with(|| Bucket::full(REGISTER_BURST));
+        if bucket.take(REGISTER_BURST, REGISTERS_PER_SECOND) {
+            return Ok(());
+        }
+        self.reject("rate_limited");
+        tracing::warn!(%peer, "registrations faster than {REGISTERS_PER_SECOND}/s from one address; refused");
+        Err(Status::resource_exhausted(format!("{peer}: too many registrations")))
     }
 
     /// Forgets the actors silent for [`PRUNE_AFTER`]; returns their ids.
@@ -249,8 +303,7 @@ impl Orchestrator {
             env_steps: 0,
             weights_version: 0,
             env_steps_per_s: 0.0,
-            allowance: CALL_BURST,
-            refilled: Instant::now(),
+            calls: Bucket::full(CALL_BURST),
         };
         let previous = self.actors.insert(id, entry);
         tracing::info!(actor = id, name = %req.name, rejoined = previous.is_some(), "actor registered");
@@ -268,15 +321,11 @@ impl Orchestrator {
             tracing::warn!(actor = actor_id, "message from an actor that never registered");
             return Err(Status::permission_denied(format!("actor {actor_id} is not registered")));
         };
-        let now = Instant::now();
-        a.allowance = (a.allowance + (now - a.refilled).as_secs_f64() * CALLS_PER_SECOND).min(CALL_BURST);
-        a.refilled = now;
-        if a.allowance < 1.0 {
+        if !a.calls.take(CALL_BURST, CALLS_PER_SECOND) {
             self.reject("rate_limited");
             tracing::warn!(actor = actor_id, "an actor calls faster than {CALLS_PER_SECOND}/s; refused");
             return Err(Status::resource_exhausted(format!("actor {actor_id}: too many calls")));
         }
-        a.allowance -= 1.0;
         self.actors.get_mut(&actor_id).ok_or_else(|| Status::internal("registry"))
     }
 
@@ -420,7 +469,11 @@ impl OrchestratorRpc for OrchestratorService {
         &self,
         req: Request<pb::RegisterRequest>,
     ) -> Result<Response<pb::RegisterReply>, Status> {
-        lock(&self.state)?.register(req.get_ref()).map(Response::new)
+        let mut state = lock(&self.state)?;
+        if let Some(peer) = req.remote_addr() {
+            state.admit_registration(peer.ip())?;
+        }
+        state.register(req.get_ref()).map(Response::new)
     }
     async fn send_heartbeat(
         &self,
@@ -475,6 +528,26 @@ mod tests {
         assert_eq!(s.rejected_by_reason.get("auth"), Some(&1));
         assert_eq!(s.rejected_by_reason.get("unknown_actor"), Some(&1));
         assert_eq!(s.actors.len(), 2);
+    }
+
+    /// One address registers a burst of `REGISTER_BURST` times, then is refused (counted as
+    /// `rate_limited`) while another address is not; the allowance comes back with time.
+    #[test]
+    fn registrations_are_rate_limited_per_address() {
+        let mut o = orch(None);
+        let (a, b): (std::net::IpAddr, std::net::IpAddr) =
+            ("10.0.0.1".parse().unwrap(), "10.0.0.2".parse().unwrap());
+        for _ in 0..REGISTER_BURST as usize {
+            assert!(o.admit_registration(a).is_ok());
+        }
+        assert_eq!(o.admit_registration(a).unwrap_err().code(), tonic::Code::ResourceExhausted);
+        assert!(o.admit_registration(b).is_ok(), "another address is not limited");
+        if let Some(bucket) = o.registrations.get_mut(&a) {
+            bucket.refilled -= Duration::from_secs_f64(1.0 / REGISTERS_PER_SECOND);
+        }
+        assert!(o.admit_registration(a).is_ok(), "the allowance came back");
+        let s = o.status(&LearnerSnapshot::default());
+        assert_eq!(s.rejected_by_reason.get("rate_limited"), Some(&1));
     }
 
     /// An actor silent for `PRUNE_AFTER` leaves the registry (and so the status and the gauges
