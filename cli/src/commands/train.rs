@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use legnav_transport::TransportKind;
 
 use super::single_run::TrainOptions;
@@ -79,24 +79,10 @@ pub fn run(args: Args) -> Result<()> {
         return in_this_process(&TrainOptions { preset, config, run_dir, resume, steps, seed, envs, device });
     }
     let (mut p, run_dir, resume) = match &resume {
-        Some(dir) => {
-            let path = dir.join("config.toml");
-            let text = std::fs::read_to_string(&path)
-                .with_context(|| format!("{} is not a run directory (no config.toml)", dir.display()))?;
-            (
-                legnav_service::preset::TrainPreset::from_toml(&text, &path.display().to_string())?,
-                dir.clone(),
-                true,
-            )
-        }
+        Some(dir) => (legnav_service::preset::TrainPreset::of_run(dir)?, dir.clone(), true),
         None => {
             let p = legnav_service::preset::TrainPreset::load(preset.as_deref(), config.as_deref())?;
-            let dir = run_dir.unwrap_or_else(|| {
-                let secs = std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map_or(0, |d| d.as_secs());
-                PathBuf::from("runs").join(format!("{}-{secs}", p.name))
-            });
+            let dir = run_dir.unwrap_or_else(|| super::single_run::default_run_dir(&p.name));
             (p, dir, false)
         }
     };

@@ -11,6 +11,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use legnav_policy::offpolicy::OffPolicy;
+use legnav_policy::run_dir::RunDir;
 use legnav_policy::trainer::OffPolicyTrainer;
 use legnav_service::preset::TrainPreset;
 use legnav_sim::{SimConfig, VecEnv};
@@ -67,8 +68,9 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
             if let Some(device) = opts.device {
                 preset.run.device = device;
             }
-            let trainer = OffPolicyTrainer::resume_on(&dir.join("checkpoint"), preset.run.device.device()?)
-                .with_context(|| format!("resuming from {}", dir.display()))?;
+            let trainer =
+                OffPolicyTrainer::resume_on(&RunDir::new(dir).checkpoint(), preset.run.device.device()?)
+                    .with_context(|| format!("resuming from {}", dir.display()))?;
             info!(dir = %dir.display(), env_steps = trainer.progress().env_steps, updates = trainer.progress().updates, "resumed");
             (preset, dir.clone(), trainer)
         }
@@ -182,10 +184,11 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
 }
 
 fn save(trainer: &OffPolicyTrainer, run_dir: &Path, profile: Option<&str>) -> Result<()> {
-    trainer.save(&run_dir.join("checkpoint"), profile)?;
+    let run = RunDir::new(run_dir);
+    trainer.save(&run.checkpoint(), profile)?;
     let bytes =
         trainer.learner.policy_bytes(trainer.learner.updates(), profile).map_err(anyhow::Error::msg)?;
-    legnav_policy::durable::write_atomically(&run_dir.join("policy.safetensors"), &bytes)?;
+    legnav_policy::durable::write_atomically(&run.policy(), &bytes)?;
     info!(updates = trainer.learner.updates(), "checkpoint written");
     Ok(())
 }

@@ -12,6 +12,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use legnav_policy::device::ComputeDevice;
 use legnav_policy::ppo::{Ppo, PpoStats};
+use legnav_policy::run_dir::RunDir;
 use legnav_service::preset::PpoPreset;
 use legnav_sim::{SimConfig, VecEnv};
 use serde::Serialize;
@@ -67,7 +68,7 @@ pub fn ppo_preset(opts: &TrainOptions) -> Result<Option<PpoPreset>> {
 
 /// Whether the run in `dir` trains PPO.
 pub fn is_ppo_run(dir: &Path) -> bool {
-    std::fs::read_to_string(dir.join("config.toml")).is_ok_and(|t| legnav_service::preset::is_ppo_toml(&t))
+    std::fs::read_to_string(RunDir::new(dir).config()).is_ok_and(|t| legnav_service::preset::is_ppo_toml(&t))
 }
 
 fn check_device(device: Option<ComputeDevice>) -> Result<()> {
@@ -81,14 +82,14 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
     check_device(opts.device)?;
     let (preset, run_dir, mut ppo) = match (&opts.resume, fresh) {
         (Some(dir), _) => {
-            let path = dir.join("config.toml");
+            let path = RunDir::new(dir).config();
             let text =
                 std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
             let mut preset = PpoPreset::from_toml(&text, &path.display().to_string())?;
             if let Some(steps) = opts.steps {
                 preset.run.total_env_steps = steps;
             }
-            let ppo = Ppo::load_trainer(&dir.join("checkpoint"))
+            let ppo = Ppo::load_trainer(&RunDir::new(dir).checkpoint())
                 .with_context(|| format!("resuming from {}", dir.display()))?;
             if ppo.config() != &preset.ppo {
                 bail!("{}: the checkpoint's PPO configuration differs from its config.toml", dir.display());
@@ -204,9 +205,10 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
 }
 
 fn save(ppo: &Ppo, run_dir: &Path, profile: Option<&str>) -> Result<()> {
-    ppo.save_trainer(&run_dir.join("checkpoint"), profile)?;
+    let run = RunDir::new(run_dir);
+    ppo.save_trainer(&run.checkpoint(), profile)?;
     let bytes = ppo.policy_bytes(ppo.updates(), profile).map_err(anyhow::Error::msg)?;
-    legnav_policy::durable::write_atomically(&run_dir.join("policy.safetensors"), &bytes)?;
+    legnav_policy::durable::write_atomically(&run.policy(), &bytes)?;
     info!(updates = ppo.updates(), "checkpoint written");
     Ok(())
 }
