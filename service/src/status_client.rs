@@ -23,15 +23,6 @@ pub fn run_address(dir: &std::path::Path) -> Result<String> {
     )))
 }
 
-/// A local run's token, if it has one in its directory.
-pub fn run_token(dir: &std::path::Path) -> Result<Option<String>> {
-    let path = legnav_policy::run_dir::RunDir::new(dir).token();
-    if !path.exists() {
-        return Ok(None);
-    }
-    legnav_transport::auth::load_token(Some(&path)).map_err(|e| crate::ServiceError::Run(e.to_string()))
-}
-
 /// The run status from the orchestrator at `addr`.
 pub fn fetch_status(addr: &str, token: Option<&str>) -> Result<pb::RunStatus> {
     let rt = tokio::runtime::Builder::new_current_thread()

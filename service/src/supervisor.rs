@@ -107,16 +107,23 @@ struct Supervised {
 /// Bytes of randomness in a run token (hex-encoded: 64 characters).
 const TOKEN_BYTES: usize = 32;
 
+/// The token saved in a run directory, if it has one (what `legnav status --run-dir` presents).
+pub fn saved_run_token(run: &RunDir) -> Result<Option<String>> {
+    let path = run.token();
+    if !path.exists() {
+        return Ok(None);
+    }
+    legnav_transport::auth::load_token(Some(&path)).map_err(|e| ServiceError::Run(e.to_string()))
+}
+
 /// The run's token: the one saved in the run directory (a resumed run), else a new random one
 /// written there, readable by its owner only (0600), so that `legnav status --run-dir` and the
 /// owner's own tools find it and nobody else can.
 pub fn run_token(run: &RunDir) -> Result<String> {
-    let path = run.token();
-    if path.exists() {
-        return legnav_transport::auth::load_token(Some(&path))
-            .map_err(|e| ServiceError::Run(e.to_string()))?
-            .ok_or_else(|| ServiceError::Run(format!("{} holds no token", path.display())));
+    if let Some(token) = saved_run_token(run)? {
+        return Ok(token);
     }
+    let path = run.token();
     let mut random = [0u8; TOKEN_BYTES];
     {
         use std::io::Read;

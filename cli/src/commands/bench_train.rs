@@ -125,7 +125,7 @@ fn service(
         // The run's token: ours from the environment, else the one the run made for itself.
         let token = match legnav_transport::auth::load_token(None)? {
             Some(t) => Some(t),
-            None => legnav_service::status_client::run_token(&run)?,
+            None => legnav_service::supervisor::saved_run_token(&legnav_policy::run_dir::RunDir::new(&run))?,
         };
         let warm = loop {
             if let Ok(s) = legnav_service::status_client::fetch_status(&addr, token.as_deref())

@@ -33,7 +33,7 @@ pub fn run(args: Args) -> Result<()> {
         (None, None) => "http://127.0.0.1:50051".into(),
     };
     if let (None, Some(dir)) = (&token, &run_dir) {
-        token = legnav_service::status_client::run_token(dir)?;
+        token = legnav_service::supervisor::saved_run_token(&legnav_policy::run_dir::RunDir::new(dir))?;
     }
     print_status(&addr, json, token.as_deref())
 }
