@@ -51,7 +51,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         opts.tls.is_some(),
         opts.insecure,
     )?;
-    let preset = opts.preset.clone();
+    let preset = &opts.preset;
     std::fs::create_dir_all(&opts.run_dir).doing(|| format!("creating {}", opts.run_dir.display()))?;
     let sim = SimConfig::profile(&preset.sim.profile)?;
     let run = RunDir::new(&opts.run_dir);
@@ -89,7 +89,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         // A separate orchestrator keeps its own state file.
         None => Arc::new(String::new),
     };
-    let core = learner_core(&opts, &preset, &sim, shared.clone(), run_state, embedded.as_ref())?;
+    let core = learner_core(&opts, &sim, shared.clone(), run_state, embedded.as_ref())?;
     let layout = core.learner.config().replay_layout(sim.observation_len());
     lock(&shared).batch_size = core.learner.config().batch_size;
     let expect = chunk_expectations(&layout, &sim);
@@ -267,12 +267,12 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
 /// curriculum), or new; refuses a resume without a checkpoint and a fresh start over one.
 fn learner_core(
     opts: &LearnerOptions,
-    preset: &TrainPreset,
     sim: &SimConfig,
     shared: Arc<Mutex<Shared>>,
     run_state: Arc<dyn Fn() -> String + Send + Sync>,
     embedded: Option<&Arc<Mutex<Orchestrator>>>,
 ) -> Result<LearnerCore> {
+    let preset = &opts.preset;
     let settings = LearnerSettings {
         run_dir: opts.run_dir.clone(),
         profile: preset.sim.profile.clone(),

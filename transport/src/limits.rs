@@ -2,7 +2,7 @@
 //! permit of one semaphore; beyond the bound a new connection is closed at once (and counted in
 //! `legnav_connections_refused_total{server}`), so a flood of idle connections cannot take a
 //! role's file descriptors and memory. The gRPC servers (`incoming`) and the `/metrics` HTTP
-//! server (`Limited` as an axum listener) use it.
+//! server (`Limited`) use it.
 
 use std::io;
 use std::pin::Pin;
@@ -12,7 +12,7 @@ use std::task::{Context, Poll};
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
-use tokio_stream::{Stream, StreamExt};
+use tokio_stream::Stream;
 
 /// A connection that holds one of its server's permits until it is dropped.
 pub struct LimitedStream {
@@ -70,43 +70,8 @@ impl tonic::transport::server::Connected for LimitedStream {
     }
 }
 
-/// The permit for a new connection, or `None` (counted and logged) when `server` is full.
-fn admit(permits: &Arc<Semaphore>, server: &'static str, max: usize) -> Option<OwnedSemaphorePermit> {
-    match permits.clone().try_acquire_owned() {
-        Ok(permit) => Some(permit),
-        Err(_) => {
-            metrics::counter!("legnav_connections_refused_total", "server" => server).increment(1);
-            tracing::warn!(server, max, "connection refused: the server holds its maximum of connections");
-            None
-        }
-    }
-}
-
-/// The connections of a gRPC server's listener, at most `max` open at once, with TCP_NODELAY
-/// (Nagle's algorithm holding back the small acks adds about 40 ms to every chunk's round trip).
-pub fn incoming(
-    listener: TcpListener,
-    max: usize,
-    server: &'static str,
-) -> impl Stream<Item = io::Result<LimitedStream>> + Send + 'static {
-    let permits = Arc::new(Semaphore::new(max));
-    tokio_stream::wrappers::TcpListenerStream::new(listener).filter_map(move |accepted| match accepted {
-        Ok(stream) => {
-            let permit = admit(&permits, server, max)?;
-            // Best effort: a socket that refuses the option still works, only slower.
-            let _ = stream.set_nodelay(true);
-            Some(Ok(LimitedStream { inner: stream, _permit: permit }))
-        }
-        // A failed accept (the peer gave up, or descriptors ran out for a moment) ends no
-        // server: it is logged, and the next connection is accepted.
-        Err(e) => {
-            tracing::debug!(server, error = %e, "accept failed");
-            None
-        }
-    })
-}
-
-/// A listener for axum's `serve` that holds at most `max` connections open.
+/// A listener that holds at most `max` connections open: over the bound, new connections are
+/// closed as they come.
 pub struct Limited {
     listener: TcpListener,
     permits: Arc<Semaphore>,
@@ -119,12 +84,13 @@ impl Limited {
         Self { listener, permits: Arc::new(Semaphore::new(max)), max, server }
     }
 
-    /// The next connection under the bound (over it, connections are closed as they come).
+    /// The next connection under the bound. A failed accept (the peer gave up, or descriptors
+    /// ran out for a moment) ends no server: it is logged, and the next one is accepted.
     pub async fn accept(&mut self) -> (LimitedStream, std::net::SocketAddr) {
         loop {
             match self.listener.accept().await {
                 Ok((stream, addr)) => {
-                    if let Some(permit) = admit(&self.permits, self.server, self.max) {
+                    if let Some(permit) = self.admit() {
                         return (LimitedStream { inner: stream, _permit: permit }, addr);
                     }
                 }
@@ -137,9 +103,40 @@ impl Limited {
         }
     }
 
+    /// The permit for a new connection, or `None` (counted and logged) when the server is full.
+    fn admit(&self) -> Option<OwnedSemaphorePermit> {
+        match self.permits.clone().try_acquire_owned() {
+            Ok(permit) => Some(permit),
+            Err(_) => {
+                metrics::counter!("legnav_connections_refused_total", "server" => self.server).increment(1);
+                tracing::warn!(
+                    server = self.server,
+                    max = self.max,
+                    "connection refused: the server holds its maximum of connections"
+                );
+                None
+            }
+        }
+    }
+
     pub fn local_addr(&self) -> io::Result<std::net::SocketAddr> {
         self.listener.local_addr()
     }
+}
+
+/// The connections of a gRPC server's listener, at most `max` open at once, with TCP_NODELAY
+/// (Nagle's algorithm holding back the small acks adds about 40 ms to every chunk's round trip).
+pub fn incoming(
+    listener: TcpListener,
+    max: usize,
+    server: &'static str,
+) -> impl Stream<Item = io::Result<LimitedStream>> + Send + 'static {
+    futures_util::stream::unfold(Limited::new(listener, max, server), |mut limited| async move {
+        let (stream, _) = limited.accept().await;
+        // Best effort: a socket that refuses the option still works, only slower.
+        let _ = stream.inner.set_nodelay(true);
+        Some((Ok(stream), limited))
+    })
 }
 
 #[cfg(test)]
