@@ -61,6 +61,35 @@ pub fn interp(x: f64, xs: &[f64], ys: &[f64]) -> f64 {
     ys[ys.len() - 1]
 }
 
+/// What a training preset's `[curriculum]` section sets (goal distance, scenario unlocking,
+/// ghost mode, exploration); the run adds the rest of [`CurriculumConfig`] from its `[sim]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CurriculumSettings {
+    pub enabled: bool,
+    /// Episodes per curriculum update (see [`DEFAULT_WINDOW_EPISODES`]).
+    pub window_episodes: usize,
+    pub max_distance_step: f64,
+    /// Whether the ghost probability follows the curriculum's anchors (0 → 1). Unset, the
+    /// profile decides when the preset is loaded: `legnav-sim` does (the public code), `paper`
+    /// keeps `sim.ghost_probability` (ghost mode throughout, as the paper trains).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ghost_follows_curriculum: Option<bool>,
+}
+
+impl Default for CurriculumSettings {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            window_episodes: DEFAULT_WINDOW_EPISODES,
+            max_distance_step: DEFAULT_MAX_DISTANCE_STEP,
+            ghost_follows_curriculum: None,
+        }
+    }
+}
+
+/// The curriculum a run drives: its settings resolved, with the fixed values of a disabled
+/// one. Flat, because it is saved in checkpoints and state files in this form.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CurriculumConfig {
@@ -78,17 +107,31 @@ pub struct CurriculumConfig {
     pub fixed_scenarios: Vec<String>,
 }
 
+impl CurriculumConfig {
+    /// The curriculum of `settings`, its ghost mode resolved, and the fixed ghost probability,
+    /// goal distance and scenarios a disabled curriculum keeps.
+    pub fn from_settings(
+        settings: &CurriculumSettings,
+        ghost_follows_curriculum: bool,
+        fixed_ghost_probability: f64,
+        fixed_goal_distance: f64,
+        fixed_scenarios: Vec<String>,
+    ) -> Self {
+        Self {
+            enabled: settings.enabled,
+            window_episodes: settings.window_episodes,
+            max_distance_step: settings.max_distance_step,
+            ghost_follows_curriculum,
+            fixed_ghost_probability,
+            fixed_goal_distance,
+            fixed_scenarios,
+        }
+    }
+}
+
 impl Default for CurriculumConfig {
     fn default() -> Self {
-        Self {
-            enabled: true,
-            window_episodes: DEFAULT_WINDOW_EPISODES,
-            max_distance_step: DEFAULT_MAX_DISTANCE_STEP,
-            ghost_follows_curriculum: false,
-            fixed_ghost_probability: 1.0,
-            fixed_goal_distance: 9.0,
-            fixed_scenarios: vec!["random".into()],
-        }
+        Self::from_settings(&CurriculumSettings::default(), false, 1.0, 9.0, vec!["random".into()])
     }
 }
 

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use legnav_orchestrator::CurriculumConfig;
+use legnav_orchestrator::curriculum::{CurriculumConfig, CurriculumSettings};
 use legnav_policy::run_dir::RunDir;
 use serde::{Deserialize, Serialize};
 
@@ -23,7 +23,7 @@ pub struct TrainPreset {
     #[serde(default)]
     pub service: ServiceSection,
     #[serde(default)]
-    pub curriculum: CurriculumSection,
+    pub curriculum: CurriculumSettings,
 }
 
 /// How the learner, its rate limiter and the actors run.
@@ -56,33 +56,6 @@ impl Default for ServiceSection {
             checkpoint_every_updates: 1000,
             max_policy_lag: 50,
             total_env_steps: 0,
-        }
-    }
-}
-
-/// The orchestrator's curriculum (goal distance, scenario unlocking, ghost mode, exploration).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct CurriculumSection {
-    pub enabled: bool,
-    /// Episodes per curriculum update (500: see `legnav_orchestrator::curriculum`).
-    pub window_episodes: usize,
-    pub max_distance_step: f64,
-    /// Whether the ghost probability follows the curriculum's anchors (0 → 1). Unset, the
-    /// profile decides when the preset is loaded: `legnav-sim` does (the public code), `paper`
-    /// keeps `sim.ghost_probability` (ghost mode throughout, as the paper trains).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub ghost_follows_curriculum: Option<bool>,
-}
-
-impl Default for CurriculumSection {
-    fn default() -> Self {
-        // The orchestrator's defaults, spelled there once.
-        Self {
-            enabled: true,
-            window_episodes: legnav_orchestrator::curriculum::DEFAULT_WINDOW_EPISODES,
-            max_distance_step: legnav_orchestrator::curriculum::DEFAULT_MAX_DISTANCE_STEP,
-            ghost_follows_curriculum: None,
         }
     }
 }
@@ -257,15 +230,13 @@ impl TrainPreset {
     /// The orchestrator's curriculum for this preset: its `[curriculum]` section, with the fixed
     /// goal distance, ghost probability and scenarios of `[sim]` for a disabled curriculum.
     pub fn curriculum_config(&self) -> CurriculumConfig {
-        CurriculumConfig {
-            enabled: self.curriculum.enabled,
-            window_episodes: self.curriculum.window_episodes,
-            max_distance_step: self.curriculum.max_distance_step,
-            ghost_follows_curriculum: self.ghost_follows_curriculum(),
-            fixed_ghost_probability: f64::from(self.sim.ghost_probability),
-            fixed_goal_distance: f64::from(self.sim.max_goal_distance),
-            fixed_scenarios: self.sim.scenarios.clone(),
-        }
+        CurriculumConfig::from_settings(
+            &self.curriculum,
+            self.ghost_follows_curriculum(),
+            f64::from(self.sim.ghost_probability),
+            f64::from(self.sim.max_goal_distance),
+            self.sim.scenarios.clone(),
+        )
     }
 
     pub fn builtin_names() -> Vec<&'static str> {
@@ -310,7 +281,7 @@ impl TrainPreset {
         self.curriculum.ghost_follows_curriculum.get_or_insert(profile == "legnav-sim");
     }
 
-    /// Whether the ghost probability follows the curriculum (see [`CurriculumSection`]).
+    /// Whether the ghost probability follows the curriculum (see [`CurriculumSettings`]).
     pub fn ghost_follows_curriculum(&self) -> bool {
         self.curriculum.ghost_follows_curriculum.unwrap_or(self.sim.profile == "legnav-sim")
     }
