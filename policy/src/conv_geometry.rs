@@ -1,10 +1,13 @@
-//! Which of CALF's convolutions torch can run exactly as burn's layers do, and their geometry
-//! as torch's fast path (`torch_calf.rs`) needs it.
+//! Which of CALF's convolutions a fast path can run exactly as burn's layers do, their geometry,
+//! and the stack's parameters packed into one vector, as the LibTorch path (`torch_calf.rs`) and
+//! the flex kernels (`flex_calf.rs`) take them.
 
+use burn::nn::Linear;
 use burn::nn::PaddingConfig1d;
 use burn::nn::conv::Conv1d;
+use burn::prelude::*;
 
-/// One convolution as torch runs it: its shape, its stride, and `(low, high)` padding, of zeros
+/// One convolution as a fast path runs it: its shape, its stride, and `(low, high)` padding, of zeros
 /// or (`circular`) wrapped from the other end of the scan.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ConvGeometry {
@@ -17,9 +20,8 @@ pub struct ConvGeometry {
     pub circular: bool,
 }
 
-/// Each layer's geometry, if torch can run every one of them as burn would: a bias, unit
+/// Each layer's geometry, if a fast path can run every one of them as burn would: a bias, unit
 /// dilation, one group, and explicit or valid padding.
-#[cfg_attr(not(feature = "tch"), allow(dead_code))]
 pub(crate) fn geometry(convs: &[Conv1d], circular: &[(usize, usize)]) -> Option<Vec<ConvGeometry>> {
     convs
         .iter()
@@ -44,6 +46,34 @@ pub(crate) fn geometry(convs: &[Conv1d], circular: &[(usize, usize)]) -> Option<
             })
         })
         .collect()
+}
+
+/// The stack's shape: its convolutions, then the token projection's input and output widths.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct StackShape {
+    pub layers: Vec<ConvGeometry>,
+    pub token_in: usize,
+    pub token_out: usize,
+}
+
+/// The stack's shape and its parameters in packing order (each layer's weight [out, in, k] and
+/// bias [out], then the projection's weight [in, out] and bias [out], each flattened), if a fast
+/// path can run every layer as burn's layers do.
+pub(crate) fn stack_params(
+    convs: &[Conv1d],
+    circular: &[(usize, usize)],
+    token: &Linear,
+) -> Option<(StackShape, Vec<Tensor<1>>)> {
+    let layers = geometry(convs, circular)?;
+    let [token_in, token_out] = token.weight.dims();
+    let mut params = Vec::with_capacity(2 * convs.len() + 2);
+    for conv in convs {
+        params.push(conv.weight.val().flatten::<1>(0, 2));
+        params.push(conv.bias.as_ref()?.val());
+    }
+    params.push(token.weight.val().flatten::<1>(0, 1));
+    params.push(token.bias.as_ref()?.val());
+    Some((StackShape { layers, token_in, token_out }, params))
 }
 
 #[cfg(test)]

@@ -1,7 +1,5 @@
 //! Operations on a module's gradients before an optimiser step: the global-norm clip (one L2
-//! norm over every tensor, torch's `clip_grad_norm_`; burn's own clipping is per tensor) and
-//! the sum of two gradient sets of the same module (so that a shared encoder takes one Adam
-//! step on g_critic + s·g_actor instead of two steps).
+//! norm over every tensor, torch's `clip_grad_norm_`; burn's own clipping is per tensor).
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
@@ -55,38 +53,6 @@ pub fn clip_global_norm<M: Module>(module: &M, grads: &mut GradientsParams, max_
     total
 }
 
-/// Adds `scale`·`other` into `into`, parameter by parameter of `module` (a parameter with a
-/// gradient in only one of them keeps that one, scaled if it came from `other`).
-struct AddScaled<'a> {
-    into: &'a mut GradientsParams,
-    other: &'a mut GradientsParams,
-    scale: f32,
-}
-
-impl ModuleMapper for AddScaled<'_> {
-    fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        let extra = self.other.remove::<D>(p.id).map(|g| g.mul_scalar(self.scale));
-        let sum = match (self.into.remove::<D>(p.id), extra) {
-            (Some(a), Some(b)) => Some(a + b),
-            (a, b) => a.or(b),
-        };
-        if let Some(g) = sum {
-            self.into.register::<D>(p.id, g);
-        }
-        p
-    }
-}
-
-/// `into` ← `into` + `scale`·`other` over `module`'s parameters.
-pub fn add_scaled<M: Module>(
-    module: &M,
-    into: &mut GradientsParams,
-    other: &mut GradientsParams,
-    scale: f32,
-) {
-    let _ = module.clone().map(&mut AddScaled { into, other, scale });
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -125,22 +91,5 @@ mod tests {
         let mut params = GradientsParams::from_module(&mut (m.a.val().mul_scalar(0.3)).backward(), &m);
         assert!((clip_global_norm(&m, &mut params, 1.0) - 0.3).abs() < 1e-6);
         assert!((grad(&params, &m.a) - 0.3).abs() < 1e-6);
-    }
-
-    #[test]
-    fn gradient_sets_add_with_a_scale() {
-        // (3, 4) + 0.1·(10, only a): (4, 4); a parameter missing from `into` is taken from `other`.
-        let m = two();
-        let mut g1 = GradientsParams::from_module(
-            &mut (m.a.val().mul_scalar(3.0) + m.b.val().mul_scalar(4.0)).backward(),
-            &m,
-        );
-        let mut g2 = GradientsParams::from_module(&mut m.a.val().mul_scalar(10.0).backward(), &m);
-        add_scaled(&m, &mut g1, &mut g2, 0.1);
-        assert!((grad(&g1, &m.a) - 4.0).abs() < 1e-5 && (grad(&g1, &m.b) - 4.0).abs() < 1e-5);
-        let mut only_b = GradientsParams::from_module(&mut m.b.val().mul_scalar(2.0).backward(), &m);
-        let mut only_a = GradientsParams::from_module(&mut m.a.val().mul_scalar(5.0).backward(), &m);
-        add_scaled(&m, &mut only_b, &mut only_a, 2.0);
-        assert!((grad(&only_b, &m.a) - 10.0).abs() < 1e-5 && (grad(&only_b, &m.b) - 2.0).abs() < 1e-5);
     }
 }

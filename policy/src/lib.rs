@@ -11,7 +11,7 @@
 //! - [`quantile`]: TQC's quantile Huber loss, as tensors and as a fused CPU pass.
 //! - [`device`]: which burn backend a learner runs on (`flex`, or LibTorch / CUDA behind features).
 //! - [`checkpoint`]: policy files (safetensors + header) and exact-resume trainer checkpoints.
-//! - [`grads`]: global-norm gradient clipping and sums of gradient sets.
+//! - [`grads`]: global-norm gradient clipping.
 //! - [`ppo`]: PPO (GAE, clipped surrogate, global gradient-norm clipping) on any encoder.
 //! - [`train`]: the single-process off-policy loop over any [`legnav_sim::batch::BatchEnv`].
 
@@ -23,7 +23,9 @@ mod conv_geometry;
 pub mod device;
 pub mod durable;
 pub mod encoder;
+mod flex_calf;
 pub mod frame_tokens;
+mod gemm;
 pub mod grads;
 pub mod nets;
 pub mod offpolicy;
@@ -32,6 +34,7 @@ pub mod ppo;
 pub mod quantile;
 pub mod replay;
 pub mod run_dir;
+mod stack_kernels;
 pub mod tagd;
 pub mod tensors;
 #[cfg(feature = "tch")]

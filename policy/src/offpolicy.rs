@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::acting::{ActMode, Policy, normal_noise};
 use crate::calf::CalfConfig;
 use crate::encoder::{Encoder, EncoderSpec};
-use crate::grads::{add_scaled, clip_global_norm, global_norm};
+use crate::grads::{clip_global_norm, global_norm};
 use crate::nets::{ActionHead, Actor, Critic, Critics, LogAlpha};
 use crate::quantile::{fused_quantile_huber, quantile_huber_loss};
 use crate::replay::{Batch, FramePrecision, ObsLayout, ReplayBuffer};
@@ -549,14 +549,20 @@ impl OffPolicy {
             }
         };
 
-        // 2. Critics. Their loss's gradient into the encoder is kept for the encoder's step.
-        let features = self.nets.encoder.forward(obs.clone());
-        let features = if grads_cfg.from_critic { features } else { features.detach() };
-        // Without actor → encoder gradient the actor reads this embedding (detached) instead of
-        // a second encoder pass: one CNN forward fewer per update, and the same values, since
-        // the encoder only steps after the actor.
-        let reuse = (has_encoder && grads_cfg.actor_scale == 0.0).then(|| features.clone().detach());
-        let current = self.nets.critics.forward_all(features, actions); // [B, N, out]
+        // 2. Critics. The encoder runs once per update: its graph waits for the one backward
+        // pass that carries both losses' gradients into it (step 3). The critics, and then the
+        // actor, read its embedding as a leaf of their own graphs and report the gradient at it;
+        // the encoder's gradient is linear in that gradient, so one pass on
+        // g_critic + s·g_actor is the sum of two passes, at the cost of one.
+        let embedding = self.nets.encoder.forward(obs);
+        let critic_trains_encoder = has_encoder && grads_cfg.from_critic;
+        let actor_trains_encoder = has_encoder && grads_cfg.actor_scale != 0.0;
+        let leaf = |tracked: bool| {
+            let features = embedding.clone().detach();
+            if tracked { features.require_grad() } else { features }
+        };
+        let critic_features = leaf(critic_trains_encoder);
+        let current = self.nets.critics.forward_all(critic_features.clone(), actions); // [B, N, out]
         // (what backward runs on, the loss's value)
         let (critic_loss, critic_loss_value) = match self.cfg.critic {
             CriticKind::Twin => {
@@ -584,21 +590,16 @@ impl OffPolicy {
             return self.skip(SkippedStep::Critic, critic_loss_value, f32::NAN, alpha);
         }
         self.nets.critics = self.optimisers.critic.step(lr, self.nets.critics.clone(), critic_grads);
-        let mut encoder_grads = if has_encoder && grads_cfg.from_critic {
-            GradientsParams::from_module(&mut grads, &self.nets.encoder)
-        } else {
-            GradientsParams::new()
-        };
+        let from_critic = critic_trains_encoder.then(|| critic_features.grad(&grads)).flatten();
 
-        // 3. Actor, against the updated critics, on the encoder as the update found it.
-        let actor_trains_encoder = has_encoder && grads_cfg.actor_scale != 0.0;
-        let features = match reuse {
-            Some(f) => f,
-            None if actor_trains_encoder => self.nets.encoder.forward(obs),
-            None => obs,
-        };
-        let pi = self.nets.actor.sample(features.clone(), noise);
-        let q_pi = self.nets.critics.forward_all(features, pi.action);
+        // 3. Actor, against the updated critics, on the embedding of the encoder as the update
+        // found it; then the encoder's one backward pass.
+        let actor_features = leaf(actor_trains_encoder);
+        let pi = self.nets.actor.sample(actor_features.clone(), noise);
+        // The critics as constants: the actor's loss needs their gradient at the action only,
+        // not at their weights (one product per layer fewer in its backward pass).
+        let frozen_critics = self.nets.critics.clone().no_grad();
+        let q_pi = frozen_critics.forward_all(actor_features.clone(), pi.action);
         let q_pi = match self.cfg.critic {
             CriticKind::Twin => q_pi.min_dim(1).reshape([b, 1]),
             CriticKind::Quantile { .. } => q_pi.mean_dims(&[1, 2]).reshape([b, 1]),
@@ -608,14 +609,22 @@ impl OffPolicy {
         let actor_loss = (pi.log_prob.mul_scalar(alpha) - q_pi).mean();
         let actor_loss_value = scalar(actor_loss.clone());
         let mut grads = actor_loss.backward();
+        let from_actor = actor_trains_encoder.then(|| actor_features.grad(&grads)).flatten();
         let mut actor_grads = GradientsParams::from_module(&mut grads, &self.nets.actor);
         let actor_norm = self.clip(&self.nets.actor, &mut actor_grads);
 
-        // The encoder: one step on g_critic + s·g_actor.
-        if actor_trains_encoder {
-            let mut from_actor = GradientsParams::from_module(&mut grads, &self.nets.encoder);
-            add_scaled(&self.nets.encoder, &mut encoder_grads, &mut from_actor, grads_cfg.actor_scale);
-        }
+        // The encoder: one step on g_critic + s·g_actor, from one backward pass.
+        let scale = grads_cfg.actor_scale;
+        let at_embedding = match (from_critic, from_actor) {
+            (Some(critic), Some(actor)) => Some(critic + actor.mul_scalar(scale)),
+            (Some(critic), None) => Some(critic),
+            (None, Some(actor)) => Some(actor.mul_scalar(scale)),
+            (None, None) => None,
+        };
+        let mut encoder_grads = match at_embedding {
+            Some(g) => GradientsParams::from_grads((embedding * g).sum().backward(), &self.nets.encoder),
+            None => GradientsParams::new(),
+        };
         let encoder_norm =
             if encoder_grads.is_empty() { 0.0 } else { self.clip(&self.nets.encoder, &mut encoder_grads) };
         if !(actor_loss_value.is_finite() && actor_norm.is_finite() && encoder_norm.is_finite()) {

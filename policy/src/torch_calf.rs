@@ -31,16 +31,8 @@ use burn::nn::{LayerNorm, Linear};
 use burn::prelude::*;
 
 use crate::attention::FrameAttention;
-use crate::conv_geometry::{ConvGeometry, geometry};
+use crate::conv_geometry::{StackShape, stack_params};
 use crate::nets::{Activation, Mlp};
-
-/// The stack's shape: its convolutions, then the token projection's input and output widths.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct StackShape {
-    pub layers: Vec<ConvGeometry>,
-    pub token_in: usize,
-    pub token_out: usize,
-}
 
 impl StackShape {
     /// The parameters in the order they are packed: each layer's weight [out, in, k] and bias
@@ -103,25 +95,6 @@ pub trait TorchCalf: Backend {
 
 fn on_libtorch(x: &Tensor<2>) -> bool {
     matches!(x.device().as_dispatch().clone().inner(), DispatchDevice::LibTorch(_))
-}
-
-/// The stack's shape and its parameters in packing order, if torch can run every layer as
-/// burn's layers do.
-fn stack_params(
-    convs: &[Conv1d],
-    circular: &[(usize, usize)],
-    token: &Linear,
-) -> Option<(StackShape, Vec<Tensor<1>>)> {
-    let layers = geometry(convs, circular)?;
-    let [token_in, token_out] = token.weight.dims();
-    let mut params = Vec::with_capacity(2 * convs.len() + 2);
-    for conv in convs {
-        params.push(conv.weight.val().flatten::<1>(0, 2));
-        params.push(conv.bias.as_ref()?.val());
-    }
-    params.push(token.weight.val().flatten::<1>(0, 1));
-    params.push(token.bias.as_ref()?.val());
-    Some((StackShape { layers, token_in, token_out }, params))
 }
 
 /// [`crate::frame_tokens::frame_tokens`] on a LibTorch device; `None` elsewhere, or for a stack
@@ -401,6 +374,7 @@ pub(crate) mod tests {
     use rand::{RngExt, SeedableRng};
 
     use crate::calf::{Calf, CalfConfig, ScanPadding};
+    pub(crate) use crate::frame_tokens::tests::assert_close;
 
     fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         t.into_data().try_to_vec::<f32>().unwrap_or_default()
@@ -434,15 +408,6 @@ pub(crate) mod tests {
         match crate::device::ComputeDevice::Libtorch.device() {
             Ok(device) => device,
             Err(error) => panic!("libtorch device: {error}"),
-        }
-    }
-
-    /// `got` (torch) equals `expected` (flex) value by value, to `tolerance` relative to 1 + |e|.
-    pub(crate) fn assert_close(expected: &[f32], got: &[f32], tolerance: f32, what: &str) {
-        assert_eq!(expected.len(), got.len(), "{what}: lengths");
-        assert!(!expected.is_empty(), "{what}: empty");
-        for (j, (e, g)) in expected.iter().zip(got).enumerate() {
-            assert!((e - g).abs() <= tolerance * (1.0 + e.abs()), "{what}[{j}]: flex {e}, torch {g}");
         }
     }
 
