@@ -16,7 +16,7 @@ use legnav_sim::reward::Outcome;
 use legnav_sim::{EpisodeSettings, SimConfig, SimModel, VecEnv};
 use legnav_transport::auth::Credentials;
 use legnav_transport::grpc::{AuthChannel, GrpcDataPlane, connect_channel};
-use legnav_transport::shm::ShmDataPlane;
+use legnav_transport::shm::{ShmDataPlane, ShmKey};
 use legnav_transport::{DataPlane, TransportError, TransportKind};
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
@@ -99,7 +99,8 @@ fn data_plane(
             if reply.shm_prefix.is_empty() {
                 return Err(ActorError::NoSharedMemory);
             }
-            Box::new(ShmDataPlane::open(&reply.shm_prefix, id, timeout)?)
+            let key = ShmKey::from_bytes(&reply.shm_key)?;
+            Box::new(ShmDataPlane::open(&reply.shm_prefix, key, id, timeout)?)
         }
     })
 }
@@ -296,6 +297,7 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
                         &format!("weights v{}", w.version),
                     )
                     .map_err(|e| ActorError::Weights(e.to_string()))?;
+                    check_layout(&p, w.version, o, 2)?;
                     policy = Some(p);
                     weights_version = w.version;
                     cache.invalidate();
@@ -403,9 +405,43 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
     }
 }
 
+/// Weights for the observations this actor's simulator writes and the actions it takes, or an
+/// error naming both layouts (acting on others would read past the rows or mean nothing).
+fn check_layout(
+    policy: &legnav_policy::acting::Policy,
+    version: u64,
+    observation_len: usize,
+    action_len: usize,
+) -> Result<(), ActorError> {
+    if policy.observation_len() == observation_len && policy.action_len() == action_len {
+        return Ok(());
+    }
+    Err(ActorError::Weights(format!(
+        "weights v{version} read {} observation values and write {} actions; this actor's \
+         simulator makes {observation_len} and takes {action_len}",
+        policy.observation_len(),
+        policy.action_len()
+    )))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Weights of another layout are refused before the actor acts on them.
+    #[test]
+    fn weights_of_another_layout_are_refused() {
+        use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
+        let mut learner = OffPolicy::new(OffPolicyConfig::sac(), 10, 2, 3).expect("a flat SAC learner");
+        let policy = learner.policy();
+        assert!(check_layout(policy, 1, 10, 2).is_ok());
+        let refused = check_layout(policy, 4, 12, 2);
+        assert!(
+            matches!(&refused, Err(ActorError::Weights(m)) if m.contains("v4") && m.contains("10 observation") && m.contains("makes 12")),
+            "{refused:?}"
+        );
+        assert!(check_layout(policy, 4, 10, 3).is_err(), "another action count");
+    }
 
     #[test]
     fn only_what_registering_again_can_cure_is_retried() {

@@ -61,8 +61,8 @@ pub struct Shared {
     pub stopped: bool,
     /// Mini-batch size (for samples per insert).
     pub batch_size: usize,
-    /// The iceoryx2 service prefix when the learner serves shared memory.
-    pub shm_prefix: Option<String>,
+    /// The iceoryx2 data plane (prefix and key) when the learner serves shared memory.
+    pub shm: Option<legnav_proto::ShmAccess>,
     /// The curriculum's exploration level, when the orchestrator shares this process: the
     /// learner thread hands it to the learner after each update (it moves SAC/TQC's entropy
     /// target). A separate orchestrator does not reach it; the level then stays at 1.
@@ -86,7 +86,8 @@ impl Shared {
             alpha_loss: l.alpha_loss,
             alpha: l.alpha,
             entropy: l.entropy,
-            shm_prefix: self.shm_prefix.clone().unwrap_or_default(),
+            shm_prefix: self.shm.as_ref().map(|s| s.prefix.clone()).unwrap_or_default(),
+            shm_key: self.shm.as_ref().map(|s| s.key.clone()).unwrap_or_default().into(),
         }
     }
 }

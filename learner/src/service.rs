@@ -6,6 +6,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use legnav_proto::chunk::{Expect, validate};
+use legnav_proto::rate::PeerBuckets;
 use legnav_proto::v1 as pb;
 use legnav_proto::v1::learner_server::Learner;
 use legnav_transport::{LearnerEndpoint, UNDECODABLE};
@@ -68,16 +69,19 @@ impl StandIn {
             registration_grace: Duration::ZERO,
             token: None,
             stopped: Arc::new(tokio::sync::Notify::new()),
+            peer_limits: Default::default(),
         };
         Self { service, shared, registered, inserted }
     }
 
     /// Serves this stand-in on both data planes: gRPC on a free port of 127.0.0.1 (spawned on
-    /// `rt`) and iceoryx2 under `prefix`. Returns the gRPC URL and the shared-memory server.
+    /// `rt`) and iceoryx2 under `prefix` with `key`. Returns the gRPC URL and the shared-memory
+    /// server.
     pub fn serve_both(
         &self,
         rt: &tokio::runtime::Runtime,
         prefix: &str,
+        key: legnav_transport::shm::ShmKey,
     ) -> Result<(String, legnav_transport::shm::ShmServer), legnav_transport::TransportError> {
         let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).map_err(|e| {
             legnav_transport::TransportError::Disconnected(format!("binding 127.0.0.1:0: {e}"))
@@ -94,7 +98,8 @@ impl StandIn {
                 .add_service(grpc)
                 .serve_with_incoming(legnav_transport::grpc::incoming(listener)),
         );
-        let shm = legnav_transport::shm::ShmServer::spawn(prefix, self.service.clone(), rt.handle().clone())?;
+        let shm =
+            legnav_transport::shm::ShmServer::spawn(prefix, key, self.service.clone(), rt.handle().clone())?;
         Ok((format!("http://{addr}"), shm))
     }
 
@@ -131,6 +136,41 @@ pub struct LearnerService {
     pub token: Option<String>,
     /// Notified once the learner has written its final checkpoint on a shutdown request.
     pub stopped: Arc<tokio::sync::Notify>,
+    /// Rate limits per peer address on weight fetches and trajectory streams.
+    pub peer_limits: Arc<Mutex<PeerLimits>>,
+}
+
+/// Weight replies that carry the policy file (about 1 MB each) from one peer address: a burst of
+/// this many (a host's actors starting at once), then this many per second. An actor fetches
+/// the file once per published version.
+pub const WEIGHT_FILE_BURST: f64 = 128.0;
+pub const WEIGHT_FILES_PER_SECOND: f64 = 32.0;
+/// Every weights call from one peer address. An actor asks once per chunk, and while the
+/// version its last ack announced has not reached it, every millisecond for up to 2 s; 64
+/// actors on one host stay well inside this, a client in a tight loop does not.
+pub const WEIGHT_CALL_BURST: f64 = 4096.0;
+pub const WEIGHT_CALLS_PER_SECOND: f64 = 2048.0;
+/// Trajectory streams opened from one peer address (an actor opens one per connection).
+pub const STREAM_BURST: f64 = 64.0;
+pub const STREAMS_PER_SECOND: f64 = 4.0;
+
+/// The learner's per-peer-address rate limits; a call beyond them is refused with
+/// `RESOURCE_EXHAUSTED` and counted as `rate_limited`.
+#[derive(Debug)]
+pub struct PeerLimits {
+    weight_files: PeerBuckets,
+    weight_calls: PeerBuckets,
+    streams: PeerBuckets,
+}
+
+impl Default for PeerLimits {
+    fn default() -> Self {
+        Self {
+            weight_files: PeerBuckets::new(WEIGHT_FILE_BURST, WEIGHT_FILES_PER_SECOND),
+            weight_calls: PeerBuckets::new(WEIGHT_CALL_BURST, WEIGHT_CALLS_PER_SECOND),
+            streams: PeerBuckets::new(STREAM_BURST, STREAMS_PER_SECOND),
+        }
+    }
 }
 
 fn rejected(seq: u64, reason: String, version: u64) -> pb::ChunkAck {
@@ -138,6 +178,28 @@ fn rejected(seq: u64, reason: String, version: u64) -> pb::ChunkAck {
 }
 
 impl LearnerService {
+    /// Takes one call of `peer` from `pick`'s buckets, or the refusal (counted, logged).
+    fn admit<T>(
+        &self,
+        request: &Request<T>,
+        pick: impl Fn(&mut PeerLimits) -> &mut PeerBuckets,
+        what: &str,
+    ) -> Result<(), Status> {
+        let Some(peer) = request.remote_addr().map(|a| a.ip()) else {
+            return Ok(());
+        };
+        let admitted = {
+            let mut limits = self.peer_limits.lock().unwrap_or_else(|p| p.into_inner());
+            pick(&mut limits).admit(peer)
+        };
+        if admitted {
+            return Ok(());
+        }
+        locked(&self.shared).reject("rate_limited");
+        tracing::warn!(%peer, "{what} from one address beyond its rate; refused");
+        Err(Status::resource_exhausted(format!("{peer}: too many {what}")))
+    }
+
     /// Validates, applies back-pressure, hands the chunk to the learner thread and waits until
     /// it is in replay.
     async fn ingest_chunk(self, chunk: pb::TrajectoryChunk) -> Result<pb::ChunkAck, Status> {
@@ -238,6 +300,7 @@ impl Learner for LearnerService {
         &self,
         request: Request<Streaming<pb::TrajectoryChunk>>,
     ) -> Result<Response<Self::PushTrajectoriesStream>, Status> {
+        self.admit(&request, |l| &mut l.streams, "trajectory streams")?;
         let mut inbound = request.into_inner();
         let (tx, rx) = tokio::sync::mpsc::channel(4);
         let this = self.clone();
@@ -291,11 +354,18 @@ impl Learner for LearnerService {
         &self,
         request: Request<pb::WeightsRequest>,
     ) -> Result<Response<pb::Weights>, Status> {
+        self.admit(&request, |l| &mut l.weight_calls, "weights calls")?;
         let have = request.get_ref().have_version;
-        let s = locked(&self.shared);
-        match &s.weights {
-            Some(w) if w.version > have => Ok(Response::new((**w).clone())),
-            _ => Ok(Response::new(pb::Weights { version: s.weights_version, ..Default::default() })),
+        let (newer, version) = {
+            let s = locked(&self.shared);
+            (s.weights.as_ref().filter(|w| w.version > have).cloned(), s.weights_version)
+        };
+        match newer {
+            Some(w) => {
+                self.admit(&request, |l| &mut l.weight_files, "weight files")?;
+                Ok(Response::new((*w).clone()))
+            }
+            None => Ok(Response::new(pb::Weights { version, ..Default::default() })),
         }
     }
 

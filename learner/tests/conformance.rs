@@ -14,7 +14,7 @@ use legnav_learner::service::{LearnerService, StandIn};
 use legnav_proto::chunk::{ChunkBuilder, Expect, Layout, ValueRanges};
 use legnav_proto::v1 as pb;
 use legnav_transport::grpc::GrpcDataPlane;
-use legnav_transport::shm::{ShmDataPlane, ShmServer, service_prefix};
+use legnav_transport::shm::{ShmDataPlane, ShmKey, ShmServer, service_prefix};
 use legnav_transport::{DataPlane, TransportError, TransportKind};
 
 const KINDS: [TransportKind; 2] = [TransportKind::Grpc, TransportKind::Shm];
@@ -35,6 +35,7 @@ struct Harness {
     stand_in: StandIn,
     grpc_addr: String,
     prefix: String,
+    key: ShmKey,
     shm: Option<ShmServer>,
     _dir: tempfile::TempDir,
 }
@@ -49,12 +50,13 @@ impl Harness {
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
         let stand_in = StandIn::new(expect());
         let prefix = service_prefix("conformance", dir.path());
-        let (grpc_addr, shm) = stand_in.serve_both(&rt, &prefix).unwrap();
-        Self { rt, stand_in, grpc_addr, prefix, shm: Some(shm), _dir: dir }
+        let key = ShmKey::generate().unwrap();
+        let (grpc_addr, shm) = stand_in.serve_both(&rt, &prefix, key.clone()).unwrap();
+        Self { rt, stand_in, grpc_addr, prefix, key, shm: Some(shm), _dir: dir }
     }
 
     fn client(&self, kind: TransportKind, actor: u32) -> Box<dyn DataPlane> {
-        client(kind, self.rt.handle(), &self.grpc_addr, &self.prefix, actor)
+        client(kind, self.rt.handle(), &self.grpc_addr, &self.prefix, &self.key, actor)
     }
 
     fn register(&self, actor: u32) {
@@ -83,13 +85,16 @@ fn client(
     rt: &tokio::runtime::Handle,
     grpc_addr: &str,
     prefix: &str,
+    key: &ShmKey,
     actor: u32,
 ) -> Box<dyn DataPlane> {
     match kind {
         TransportKind::Grpc => Box::new(
             GrpcDataPlane::connect(rt.clone(), grpc_addr, actor, None, Duration::from_secs(10)).unwrap(),
         ),
-        TransportKind::Shm => Box::new(ShmDataPlane::open(prefix, actor, Duration::from_secs(10)).unwrap()),
+        TransportKind::Shm => {
+            Box::new(ShmDataPlane::open(prefix, key.clone(), actor, Duration::from_secs(10)).unwrap())
+        }
     }
 }
 
@@ -169,7 +174,7 @@ fn undecodable_messages_are_refused_and_counted() {
     let h = Harness::start();
     h.register(2);
     let garbage = [0xffu8; 64];
-    let mut shm = ShmDataPlane::open(&h.prefix, 2, Duration::from_secs(10)).unwrap();
+    let mut shm = ShmDataPlane::open(&h.prefix, h.key.clone(), 2, Duration::from_secs(10)).unwrap();
     let ack = shm.push_bytes(garbage.len(), |b| b.copy_from_slice(&garbage)).unwrap();
     assert!(!ack.accepted && ack.reason.contains("undecodable"), "{ack:?}");
     assert!(shm.push(&chunk(2, 1, 1)).unwrap().accepted);
@@ -234,9 +239,10 @@ fn back_pressure_withholds_the_ack_and_a_stopping_learner_says_so() {
         // Owes 10 updates, allows 1: inserting must wait.
         h.shared().limiter = RateLimiter { inserted: 10, ..RateLimiter::new(1.0, 0.0, 0) };
         let (tx, rx) = std::sync::mpsc::channel();
-        let (handle, addr, prefix) = (h.rt.handle().clone(), h.grpc_addr.clone(), h.prefix.clone());
+        let (handle, addr, prefix, key) =
+            (h.rt.handle().clone(), h.grpc_addr.clone(), h.prefix.clone(), h.key.clone());
         let pusher = std::thread::spawn(move || {
-            let mut c = client(kind, &handle, &addr, &prefix, 5);
+            let mut c = client(kind, &handle, &addr, &prefix, &key, 5);
             for seq in 0..2 {
                 let _ = tx.send(c.push(&chunk(5, seq, 1)));
             }
@@ -262,6 +268,28 @@ fn back_pressure_withholds_the_ack_and_a_stopping_learner_says_so() {
     }
 }
 
+/// A shared-memory request that does not start with the run's key (none, or another run's) is
+/// refused as `unauthenticated` before it is decoded, counted, and nothing reaches replay; the
+/// same chunk behind the key is taken.
+#[test]
+fn shared_memory_requests_without_the_runs_key_are_refused() {
+    let h = Harness::start();
+    h.register(3);
+    let honest = chunk(3, 0, 1);
+    let encoded = prost::Message::encode_to_vec(&honest);
+    let mut forger =
+        ShmDataPlane::open(&h.prefix, ShmKey::generate().unwrap(), 3, Duration::from_secs(10)).unwrap();
+    let ack = forger.push(&honest).unwrap();
+    assert!(!ack.accepted && ack.reason.contains("unauthenticated"), "another key: {ack:?}");
+    let ack = forger.push_raw(encoded.len(), |b| b.copy_from_slice(&encoded)).unwrap();
+    assert!(!ack.accepted && ack.reason.contains("unauthenticated"), "no key: {ack:?}");
+    assert_eq!(h.inserted(), 0, "a refused chunk reached replay");
+    assert_eq!(h.rejected("unauthenticated"), 2);
+    let mut actor = h.client(TransportKind::Shm, 3);
+    assert!(actor.push(&honest).unwrap().accepted);
+    assert_eq!(h.inserted(), 1);
+}
+
 /// A learner that goes away while an actor waits for its ack: the actor learns of it in
 /// bounded time and, once a new server is up, reconnects and carries on.
 #[test]
@@ -270,9 +298,9 @@ fn a_vanished_server_is_reported_and_a_new_one_reached() {
     h.register(6);
     h.shared().limiter = RateLimiter { inserted: 10, ..RateLimiter::new(1.0, 0.0, 0) };
     let (tx, rx) = std::sync::mpsc::channel();
-    let prefix = h.prefix.clone();
+    let (prefix, key) = (h.prefix.clone(), h.key.clone());
     let pusher = std::thread::spawn(move || {
-        let mut c = ShmDataPlane::open(&prefix, 6, Duration::from_secs(10)).unwrap();
+        let mut c = ShmDataPlane::open(&prefix, key, 6, Duration::from_secs(10)).unwrap();
         let _ = tx.send(c.push(&chunk(6, 0, 1)).map(|a| a.accepted));
         // Reconnects by itself on the next push.
         let _ = tx.send(c.push(&chunk(6, 1, 1)).map(|a| a.accepted));
@@ -286,10 +314,67 @@ fn a_vanished_server_is_reported_and_a_new_one_reached() {
     h.shared().limiter = RateLimiter::new(0.0, 0.0, u64::MAX);
     // A new server on the same services (a restarted learner).
     let service = restarted_service(&h);
-    h.shm = Some(ShmServer::spawn(&h.prefix, service, h.rt.handle().clone()).unwrap());
+    h.shm = Some(ShmServer::spawn(&h.prefix, h.key.clone(), service, h.rt.handle().clone()).unwrap());
     let second = rx.recv_timeout(Duration::from_secs(10)).expect("no answer from the new server");
     assert!(second.unwrap(), "the new server rejected the chunk");
     pusher.join().unwrap();
+}
+
+/// A client that asks for the whole policy file over and over gets a burst of them, then
+/// `RESOURCE_EXHAUSTED` (counted as `rate_limited`), while an up-to-date actor's calls, which
+/// carry no file, still pass; trajectory streams opened in a loop are refused likewise.
+#[test]
+fn weight_fetches_and_stream_openings_are_rate_limited_per_peer() {
+    use legnav_learner::service::{STREAM_BURST, WEIGHT_CALL_BURST, WEIGHT_FILE_BURST};
+    let h = Harness::start();
+    h.publish(1);
+    let mut client = h.rt.block_on(pb::learner_client::LearnerClient::connect(h.grpc_addr.clone())).unwrap();
+    let ask = |have| pb::WeightsRequest { actor_id: 9, have_version: have };
+    let (served, refused) = h.rt.block_on(async {
+        let mut served = 0usize;
+        loop {
+            match client.get_weights(ask(0)).await {
+                Ok(_) => served += 1,
+                Err(status) => break (served, status),
+            }
+            assert!(served < 10 * WEIGHT_FILE_BURST as usize, "never refused");
+        }
+    });
+    assert_eq!(refused.code(), tonic::Code::ResourceExhausted, "{refused:?}");
+    // The burst, plus what refilled at 32/s while the loop ran.
+    assert!(served >= WEIGHT_FILE_BURST as usize && served < 2 * WEIGHT_FILE_BURST as usize, "{served}");
+    assert!(h.rt.block_on(client.get_weights(ask(1))).is_ok(), "an up-to-date call was refused");
+    // Calls without a file have their own, larger allowance.
+    let light = h.rt.block_on(async {
+        let mut served = 0usize;
+        loop {
+            match client.get_weights(ask(1)).await {
+                Ok(_) => served += 1,
+                Err(status) => {
+                    assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+                    break served;
+                }
+            }
+            assert!(served < 10 * WEIGHT_CALL_BURST as usize, "never refused");
+        }
+    });
+    assert!(light >= WEIGHT_CALL_BURST as usize / 2, "{light}");
+
+    let opened = h.rt.block_on(async {
+        let mut opened = 0usize;
+        loop {
+            match client.push_trajectories(tokio_stream::empty()).await {
+                Ok(_) => opened += 1,
+                Err(status) => {
+                    assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+                    break opened;
+                }
+            }
+            assert!(opened < 10 * STREAM_BURST as usize, "never refused");
+        }
+    });
+    assert!(opened >= STREAM_BURST as usize && opened < STREAM_BURST as usize + 16, "{opened}");
+    assert_eq!(h.rejected("rate_limited"), 3);
 }
 
 fn restarted_service(h: &Harness) -> LearnerService {

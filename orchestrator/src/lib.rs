@@ -5,6 +5,7 @@
 pub mod curriculum;
 pub mod history;
 
+use legnav_proto::rate::{Bucket, PeerBuckets};
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -109,34 +110,6 @@ pub const CALLS_PER_SECOND: f64 = 500.0;
 pub const REGISTER_BURST: f64 = 64.0;
 pub const REGISTERS_PER_SECOND: f64 = 4.0;
 
-/// Peers whose registration allowance is tracked; beyond it the idle (full) ones are dropped.
-const MAX_TRACKED_PEERS: usize = 4096;
-
-/// A token bucket: `allowance` calls now, refilled at `rate` per second up to `burst`.
-#[derive(Clone, Copy, Debug)]
-struct Bucket {
-    allowance: f64,
-    refilled: Instant,
-}
-
-impl Bucket {
-    fn full(burst: f64) -> Self {
-        Self { allowance: burst, refilled: Instant::now() }
-    }
-
-    /// Takes one call if the bucket has one.
-    fn take(&mut self, burst: f64, rate: f64) -> bool {
-        let now = Instant::now();
-        self.allowance = (self.allowance + (now - self.refilled).as_secs_f64() * rate).min(burst);
-        self.refilled = now;
-        if self.allowance < 1.0 {
-            return false;
-        }
-        self.allowance -= 1.0;
-        true
-    }
-}
-
 /// The last `limit` finished episodes (a sliding window, so rates move smoothly).
 #[derive(Clone, Debug, Default)]
 struct OutcomeWindow {
@@ -174,10 +147,10 @@ pub struct Orchestrator {
     recent: OutcomeWindow,
     recent_limit: u64,
     rejected: BTreeMap<String, u64>,
-    /// The learner's shared-memory service prefix, handed to registering actors.
-    pub shm_prefix: Option<String>,
+    /// The learner's shared-memory data plane (prefix and key), handed to registering actors.
+    pub shm: Option<legnav_proto::ShmAccess>,
     /// Registration allowance per peer address.
-    registrations: std::collections::HashMap<std::net::IpAddr, Bucket>,
+    registrations: PeerBuckets,
 }
 
 impl Orchestrator {
@@ -192,8 +165,8 @@ impl Orchestrator {
             recent: OutcomeWindow::default(),
             recent_limit: 500,
             rejected: BTreeMap::new(),
-            shm_prefix: None,
-            registrations: std::collections::HashMap::new(),
+            shm: None,
+            registrations: PeerBuckets::new(REGISTER_BURST, REGISTERS_PER_SECOND),
         }
     }
 
@@ -212,14 +185,7 @@ impl Orchestrator {
     /// Whether `peer` may register now ([`REGISTER_BURST`], then [`REGISTERS_PER_SECOND`]);
     /// a refusal is counted as `rate_limited`.
     pub fn admit_registration(&mut self, peer: std::net::IpAddr) -> Result<(), Status> {
-        if self.registrations.len() >= MAX_TRACKED_PEERS {
-            let now = Instant::now();
-            self.registrations.retain(|_, b| {
-                b.allowance + (now - b.refilled).as_secs_f64() * REGISTERS_PER_SECOND < REGISTER_BURST
-            });
-        }
-        let bucket = self.registrations.entry(peer).or_insert_with(|| Bucket::full(REGISTER_BURST));
-        if bucket.take(REGISTER_BURST, REGISTERS_PER_SECOND) {
+        if self.registrations.admit(peer) {
             return Ok(());
         }
         self.reject("rate_limited");
@@ -311,7 +277,8 @@ impl Orchestrator {
             actor_id: id,
             run_seed: self.run_seed,
             curriculum: Some(self.curriculum.to_proto()),
-            shm_prefix: self.shm_prefix.clone().unwrap_or_default(),
+            shm_prefix: self.shm.as_ref().map(|s| s.prefix.clone()).unwrap_or_default(),
+            shm_key: self.shm.as_ref().map(|s| s.key.clone()).unwrap_or_default().into(),
         })
     }
 
@@ -542,8 +509,8 @@ mod tests {
         }
         assert_eq!(o.admit_registration(a).unwrap_err().code(), tonic::Code::ResourceExhausted);
         assert!(o.admit_registration(b).is_ok(), "another address is not limited");
-        if let Some(bucket) = o.registrations.get_mut(&a) {
-            bucket.refilled -= Duration::from_secs_f64(1.0 / REGISTERS_PER_SECOND);
+        if let Some(bucket) = o.registrations.bucket_mut(a) {
+            bucket.rewind(Duration::from_secs_f64(1.0 / REGISTERS_PER_SECOND));
         }
         assert!(o.admit_registration(a).is_ok(), "the allowance came back");
         let s = o.status(&LearnerSnapshot::default());

@@ -9,6 +9,7 @@ pub mod v1 {
 }
 
 pub mod chunk;
+pub mod rate;
 
 /// Bumped with every incompatible change of the messages' meaning.
 pub const PROTOCOL_VERSION: u32 = 1;
@@ -41,6 +42,21 @@ impl std::fmt::Debug for Secret {
     }
 }
 
+/// Where a learner's shared-memory data plane is: the services' name prefix and the run's key
+/// that leads every request (`legnav_transport::shm`), as the learner hands them to the
+/// orchestrator and the orchestrator to registering actors. `Debug` does not print the key.
+#[derive(Clone, PartialEq, Eq)]
+pub struct ShmAccess {
+    pub prefix: String,
+    pub key: Vec<u8>,
+}
+
+impl std::fmt::Debug for ShmAccess {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ShmAccess").field("prefix", &self.prefix).field("key", &"<redacted>").finish()
+    }
+}
+
 /// Whether two secrets (run tokens) are equal, in time independent of where they first
 /// differ: every role compares tokens with this, never with `==`.
 pub fn same_secret(a: &[u8], b: &[u8]) -> bool {
@@ -53,6 +69,13 @@ pub fn same_secret(a: &[u8], b: &[u8]) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn shared_memory_keys_never_print() {
+        let access = ShmAccess { prefix: "legnav/run".into(), key: b"0123456789abcdef".to_vec() };
+        let shown = format!("{access:?}");
+        assert!(shown.contains("legnav/run") && !shown.contains("0123") && shown.contains("redacted"));
+    }
 
     #[test]
     fn secrets_compare_and_never_print() {

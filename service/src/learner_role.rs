@@ -139,20 +139,27 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         registration_grace,
         token: opts.token.clone(),
         stopped: stopped.clone(),
+        peer_limits: Default::default(),
     };
     let shm_server = match opts.transport {
         TransportKind::Shm => {
             let prefix = legnav_transport::shm::service_prefix(&run_id, &opts.run_dir);
+            // A fresh key per learner process: a restarted learner's actors register again
+            // (the orchestrator forgets them with it) and receive the new one.
+            let key =
+                legnav_transport::shm::ShmKey::generate().doing(|| "drawing the shared-memory key".into())?;
+            let access = legnav_proto::ShmAccess { prefix: prefix.clone(), key: key.as_bytes().to_vec() };
             let server = legnav_transport::shm::ShmServer::spawn(
                 &prefix,
+                key,
                 learner_service.clone(),
                 rt.handle().clone(),
             )
             .doing(|| "opening the shared-memory data plane (use --transport grpc to go without)".into())?;
             if let Some(o) = &embedded {
-                lock(o).shm_prefix = Some(prefix.clone());
+                lock(o).shm = Some(access.clone());
             }
-            lock(&shared).shm_prefix = Some(prefix);
+            lock(&shared).shm = Some(access);
             Some(server)
         }
         TransportKind::Grpc => None,

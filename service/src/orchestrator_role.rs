@@ -193,7 +193,10 @@ async fn poll_learner(
             match c.get_stats(pb::LearnerStatsRequest {}).await {
                 Ok(s) => {
                     let s = s.into_inner();
-                    lock(&orchestrator).shm_prefix = (!s.shm_prefix.is_empty()).then(|| s.shm_prefix.clone());
+                    lock(&orchestrator).shm = (!s.shm_prefix.is_empty()).then(|| legnav_proto::ShmAccess {
+                        prefix: s.shm_prefix.clone(),
+                        key: s.shm_key.to_vec(),
+                    });
                     *lock(&latest) = s;
                 }
                 Err(e) => {

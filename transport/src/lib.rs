@@ -86,6 +86,8 @@ pub trait DataPlane {
 /// Why a message was refused before it reached validation (both transports count these).
 pub const UNDECODABLE: &str = "malformed";
 pub const OVERSIZE: &str = "oversize";
+/// A shared-memory request without the run's key.
+pub const UNAUTHENTICATED: &str = "unauthenticated";
 
 /// What both servers call: the learner implements this once.
 pub trait LearnerEndpoint: Clone + Send + Sync + 'static {
@@ -96,7 +98,8 @@ pub trait LearnerEndpoint: Clone + Send + Sync + 'static {
         &self,
         chunk: pb::TrajectoryChunk,
     ) -> impl Future<Output = Result<pb::ChunkAck, tonic::Status>> + Send + 'static;
-    /// Counts (and logs) a message refused before decoding: [`UNDECODABLE`] or [`OVERSIZE`].
+    /// Counts (and logs) a message refused before decoding: [`UNDECODABLE`], [`OVERSIZE`] or
+    /// [`UNAUTHENTICATED`].
     fn refuse(&self, reason: &'static str, detail: &str);
     /// The newest published weights, if any.
     fn newest_weights(&self) -> Option<Arc<pb::Weights>>;

@@ -10,6 +10,16 @@
 //!   overflow: the newest `Weights` message replaces older ones, and an actor that subscribes
 //!   late is handed the current version on connection.
 //!
+//! Authentication: the run's [`ShmKey`] (32 random bytes the learner draws at start) leads every
+//! request, and the server compares it in constant time before decoding anything; a request
+//! without it is refused (reason `unauthenticated`, counted) and never reaches replay. Actors
+//! learn the key only from the token-authenticated `Register` reply, so a process that cannot
+//! present the run's token cannot feed the learner, although iceoryx2's service names are
+//! visible to every process of the user. The weights service admits one publisher, which the
+//! learner holds for its lifetime: nobody else can publish weights while it runs. (A process of
+//! the same user that reads the actors' memory, or the run's token file, is beyond this: it
+//! could read the key as well.)
+//!
 //! Every participant must open a service with identical settings or the open fails as
 //! incompatible, so [`chunk_service`] and [`weights_service`] are the only places they are
 //! written. Ports of `ipc::Service` are not `Send`: the server lives on its own thread and
@@ -34,12 +44,64 @@ use prost::Message;
 use tokio::runtime::Handle;
 
 use crate::{
-    DataPlane, LearnerEndpoint, OVERSIZE, TransportError, TransportKind, UNDECODABLE, verify_weights,
+    DataPlane, LearnerEndpoint, OVERSIZE, TransportError, TransportKind, UNAUTHENTICATED, UNDECODABLE,
+    verify_weights,
 };
 
 /// At most this many actors per host share one learner's services (it sizes the segments,
 /// which are sparse: only touched pages cost memory).
 pub const MAX_ACTORS_PER_HOST: usize = 64;
+
+/// How long an actor waits for the ack of a chunk the learner took: far beyond the longest
+/// back-pressure wait of a healthy learner (it holds acks while it catches up on updates), so
+/// that only a learner that stopped answering without dropping the request runs into it.
+pub const ACK_DEADLINE: Duration = Duration::from_secs(120);
+
+/// Bytes of the run's shared-memory key.
+pub const SHM_KEY_BYTES: usize = 32;
+
+/// The run's shared-memory key: leads every chunk request (module docs). Its `Debug` does not
+/// print it.
+#[derive(Clone, PartialEq, Eq)]
+pub struct ShmKey([u8; SHM_KEY_BYTES]);
+
+impl std::fmt::Debug for ShmKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ShmKey(<redacted>)")
+    }
+}
+
+impl ShmKey {
+    /// A fresh key from the kernel's random source.
+    pub fn generate() -> Result<Self, TransportError> {
+        use std::io::Read;
+        let mut key = [0u8; SHM_KEY_BYTES];
+        std::fs::File::open("/dev/urandom")
+            .and_then(|mut f| f.read_exact(&mut key))
+            .map_err(|e| shm_error("drawing the shared-memory key from /dev/urandom", e))?;
+        Ok(Self(key))
+    }
+
+    /// The key as it travels in `RegisterReply` and `LearnerStats`.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, TransportError> {
+        let key: [u8; SHM_KEY_BYTES] = bytes.try_into().map_err(|_| {
+            TransportError::BadReply(format!(
+                "a shared-memory key of {} bytes (expected {SHM_KEY_BYTES}; a learner older than this actor?)",
+                bytes.len()
+            ))
+        })?;
+        Ok(Self(key))
+    }
+
+    pub fn as_bytes(&self) -> &[u8] {
+        &self.0
+    }
+
+    /// Whether `request` starts with this key (constant time in the key's bytes).
+    fn leads(&self, request: &[u8]) -> bool {
+        request.len() >= SHM_KEY_BYTES && legnav_proto::same_secret(&request[..SHM_KEY_BYTES], &self.0)
+    }
+}
 
 /// First request slice reserved per actor; segments grow by powers of two beyond it.
 const INITIAL_CHUNK_BYTES: usize = 1 << 20;
@@ -110,7 +172,9 @@ pub fn chunk_service(node: &Node<ipc::Service>, prefix: &str) -> Result<ChunkSer
 pub fn weights_service(node: &Node<ipc::Service>, prefix: &str) -> Result<WeightsService, TransportError> {
     node.service_builder(&service_name(prefix, "weights")?)
         .publish_subscribe::<[u8]>()
-        .max_publishers(2)
+        // One publisher: the learner. A dead predecessor's is removed before it opens
+        // (`remove_dead_nodes`), so a restart does not need a second slot.
+        .max_publishers(1)
         .max_subscribers(MAX_ACTORS_PER_HOST)
         .max_nodes(MAX_ACTORS_PER_HOST + 4)
         .history_size(1)
@@ -209,6 +273,7 @@ impl ShmServer {
     /// on a new thread until [`ShmServer::stop`]. `runtime` runs the endpoint's async ingest.
     pub fn spawn<E: LearnerEndpoint>(
         prefix: &str,
+        key: ShmKey,
         endpoint: E,
         runtime: Handle,
     ) -> Result<Self, TransportError> {
@@ -219,7 +284,7 @@ impl ShmServer {
         let thread = std::thread::Builder::new()
             .name("shm-server".into())
             .spawn(move || {
-                let ports = ServerPorts::open(&prefix);
+                let ports = ServerPorts::open(&prefix, key);
                 match ports {
                     Ok(ports) => {
                         let _ = ready_tx.send(Ok(()));
@@ -262,6 +327,7 @@ impl Drop for ShmServer {
 
 struct ServerPorts {
     node: Node<ipc::Service>,
+    key: ShmKey,
     // The factories keep the services open for the ports' lifetime.
     _chunks: ChunkService,
     _weights: WeightsService,
@@ -272,7 +338,7 @@ struct ServerPorts {
 type Active = iceoryx2::active_request::ActiveRequest<ipc::Service, [u8], (), [u8], ()>;
 
 impl ServerPorts {
-    fn open(prefix: &str) -> Result<Self, TransportError> {
+    fn open(prefix: &str, key: ShmKey) -> Result<Self, TransportError> {
         remove_dead_nodes();
         let node = node(&format!("legnav-learner-{}", std::process::id()))?;
         let chunks = chunk_service(&node, prefix)?;
@@ -291,7 +357,7 @@ impl ServerPorts {
             .create()
             .map_err(|e| shm_error("creating the weights publisher", e))?;
         tracing::info!(prefix, "shared-memory data plane open");
-        Ok(Self { node, _chunks: chunks, _weights: weights, server, publisher })
+        Ok(Self { node, key, _chunks: chunks, _weights: weights, server, publisher })
     }
 
     fn respond(request: &Active, reply: &Result<pb::ChunkAck, String>) {
@@ -324,6 +390,12 @@ impl ServerPorts {
                 };
                 busy = true;
                 let bytes = request.payload();
+                if !self.key.leads(bytes) {
+                    endpoint.refuse(UNAUTHENTICATED, "a shared-memory request without the run's key");
+                    Self::respond(&request, &Ok(rejected(0, "unauthenticated: not the run's key".into())));
+                    continue;
+                }
+                let bytes = &bytes[SHM_KEY_BYTES..];
                 if bytes.len() > legnav_proto::MAX_MESSAGE_BYTES {
                     let detail = format!("{} bytes, limit {}", bytes.len(), legnav_proto::MAX_MESSAGE_BYTES);
                     endpoint.refuse(OVERSIZE, &detail);
@@ -399,6 +471,7 @@ fn rejected(seq: u64, reason: String) -> pb::ChunkAck {
 /// An actor's side of the shared-memory data plane.
 pub struct ShmDataPlane {
     prefix: String,
+    key: ShmKey,
     actor_id: u32,
     timeout: Duration,
     ports: Option<ClientPorts>,
@@ -435,9 +508,9 @@ impl ClientPorts {
 impl ShmDataPlane {
     /// Opens the run's services as actor `actor_id`. `timeout` bounds how long a push waits
     /// for a server to appear (a learner that is starting or restarting).
-    pub fn open(prefix: &str, actor_id: u32, timeout: Duration) -> Result<Self, TransportError> {
+    pub fn open(prefix: &str, key: ShmKey, actor_id: u32, timeout: Duration) -> Result<Self, TransportError> {
         let ports = ClientPorts::open(prefix, actor_id)?;
-        Ok(Self { prefix: prefix.to_string(), actor_id, timeout, ports: Some(ports) })
+        Ok(Self { prefix: prefix.to_string(), key, actor_id, timeout, ports: Some(ports) })
     }
 
     fn ports(&mut self) -> Result<&mut ClientPorts, TransportError> {
@@ -447,13 +520,24 @@ impl ShmDataPlane {
         self.ports.as_mut().ok_or_else(|| TransportError::Shm("ports".into()))
     }
 
-    /// Sends raw bytes as one request and waits for the reply: what [`DataPlane::push`] does
-    /// with an encoded chunk (public so tests can send what no honest actor would).
+    /// Sends raw bytes after the run's key as one request and waits for the reply: what
+    /// [`DataPlane::push`] does with an encoded chunk (public so tests can send what no honest
+    /// actor would).
     pub fn push_bytes(
         &mut self,
         len: usize,
         fill: impl Fn(&mut [u8]),
     ) -> Result<pb::ChunkAck, TransportError> {
+        let key = self.key.clone();
+        self.push_raw(SHM_KEY_BYTES + len, |request| {
+            let (lead, rest) = request.split_at_mut(SHM_KEY_BYTES);
+            lead.copy_from_slice(key.as_bytes());
+            fill(rest);
+        })
+    }
+
+    /// Sends exactly these bytes as one request, key or not (tests: a request without the key).
+    pub fn push_raw(&mut self, len: usize, fill: impl Fn(&mut [u8])) -> Result<pb::ChunkAck, TransportError> {
         let timeout = self.timeout;
         let ports = self.ports()?;
         let start = Instant::now();
@@ -489,12 +573,12 @@ impl ShmDataPlane {
             // A learner killed with SIGKILL stays "connected" until its node is cleaned up.
             let _ = node.try_cleanup_dead_nodes();
         };
-        wait_for_reply(|| pending.is_connected(), receive, cleanup)?
+        wait_for_reply(|| pending.is_connected(), receive, cleanup, ACK_DEADLINE)?
     }
 }
 
-/// Waits for the reply to one request. `connected` says whether the server still holds the
-/// request, `receive` looks for the reply, `maintenance` runs about once a second.
+/// Waits for the reply to one request, at most `deadline`. `connected` says whether the server
+/// still holds the request, `receive` looks for the reply, `maintenance` runs about once a second.
 ///
 /// The state is read *before* each look: the server sends its reply and only then lets go of
 /// the request, so a reply can land between a look and a state read. Read in this order,
@@ -503,9 +587,11 @@ fn wait_for_reply<R>(
     connected: impl Fn() -> bool,
     receive: impl Fn() -> Result<Option<R>, TransportError>,
     maintenance: impl Fn(),
+    deadline: Duration,
 ) -> Result<R, TransportError> {
     let mut backoff = Backoff::new(Duration::from_millis(2));
-    let mut last_maintenance = Instant::now();
+    let start = Instant::now();
+    let mut last_maintenance = start;
     loop {
         let still_connected = connected();
         if let Some(reply) = receive()? {
@@ -513,6 +599,12 @@ fn wait_for_reply<R>(
         }
         if !still_connected {
             return Err(TransportError::Disconnected("the learner dropped the request".into()));
+        }
+        if start.elapsed() > deadline {
+            return Err(TransportError::Disconnected(format!(
+                "no ack within {} s of a chunk the learner holds",
+                deadline.as_secs()
+            )));
         }
         if last_maintenance.elapsed() > Duration::from_secs(1) {
             maintenance();
@@ -582,7 +674,7 @@ mod tests {
             answered.set(true);
             Ok(None)
         };
-        let reply = wait_for_reply(|| !answered.get(), receive, || {});
+        let reply = wait_for_reply(|| !answered.get(), receive, || {}, ACK_DEADLINE);
         assert_eq!(reply.ok(), Some("ack"));
         assert_eq!(looks.get(), 2);
     }
@@ -595,11 +687,57 @@ mod tests {
             looks.set(looks.get() + 1);
             Ok(None::<()>)
         };
-        let reply = wait_for_reply(|| looks.get() < 3, receive, || {});
+        let reply = wait_for_reply(|| looks.get() < 3, receive, || {}, ACK_DEADLINE);
         assert!(
             matches!(&reply, Err(TransportError::Disconnected(m)) if m.contains("dropped the request")),
             "{reply:?}"
         );
         assert_eq!(looks.get(), 4);
+    }
+
+    /// A server that keeps the request and never answers (a wedged learner) is a disconnect
+    /// once the deadline passes: the actor reconnects instead of waiting for ever.
+    #[test]
+    fn an_ack_that_never_comes_ends_at_the_deadline() {
+        let start = Instant::now();
+        let reply = wait_for_reply(|| true, || Ok(None::<()>), || {}, Duration::from_millis(50));
+        assert!(
+            matches!(&reply, Err(TransportError::Disconnected(m)) if m.contains("no ack within")),
+            "{reply:?}"
+        );
+        assert!(start.elapsed() >= Duration::from_millis(50));
+    }
+
+    /// The key leads a request or the request is refused; its `Debug` keeps it secret; a key
+    /// of the wrong length from a reply is an error that says so.
+    #[test]
+    fn the_key_must_lead_the_request() {
+        let key = ShmKey::generate().expect("a key from /dev/urandom");
+        let other = ShmKey::generate().expect("a key from /dev/urandom");
+        assert_ne!(key, other, "two draws of 256 bits");
+        let mut request = key.as_bytes().to_vec();
+        request.extend_from_slice(b"chunk");
+        assert!(key.leads(&request));
+        assert!(!other.leads(&request));
+        assert!(!key.leads(&request[..SHM_KEY_BYTES - 1]), "a request shorter than the key");
+        assert!(!key.leads(b"chunk"));
+        assert_eq!(format!("{key:?}"), "ShmKey(<redacted>)");
+        assert_eq!(ShmKey::from_bytes(key.as_bytes()).ok(), Some(key));
+        let short = ShmKey::from_bytes(&[0; 16]);
+        assert!(matches!(&short, Err(TransportError::BadReply(m)) if m.contains("16 bytes")), "{short:?}");
+    }
+
+    /// While a learner serves a run, no other process can publish weights on its service.
+    #[test]
+    fn the_learner_is_the_only_weights_publisher() {
+        let prefix =
+            service_prefix(&format!("one-publisher-{}", std::process::id()), std::path::Path::new("/"));
+        let ports =
+            ServerPorts::open(&prefix, ShmKey::generate().expect("a key")).expect("the learner's ports");
+        let rogue = node("legnav-test-rogue").expect("a node");
+        let weights = weights_service(&rogue, &prefix).expect("the service opens for subscribers");
+        assert!(weights.publisher_builder().create().is_err(), "a second weights publisher was created");
+        assert!(weights.subscriber_builder().create().is_ok(), "subscribers are still welcome");
+        drop(ports);
     }
 }

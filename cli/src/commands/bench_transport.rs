@@ -18,7 +18,7 @@ use legnav_learner::service::StandIn;
 use legnav_proto::chunk::{ChunkBuilder, Expect, Layout};
 use legnav_proto::v1 as pb;
 use legnav_transport::grpc::GrpcDataPlane;
-use legnav_transport::shm::{ShmDataPlane, ShmServer, service_prefix};
+use legnav_transport::shm::{ShmDataPlane, ShmKey, ShmServer, service_prefix};
 use legnav_transport::{DataPlane, TransportKind};
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
@@ -74,6 +74,7 @@ struct Servers {
     stand_in: StandIn,
     grpc_addr: String,
     prefix: String,
+    key: ShmKey,
     _shm: ShmServer,
     _dir: tempfile::TempDir,
 }
@@ -84,12 +85,13 @@ impl Servers {
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
         let stand_in = StandIn::new(Expect { layout: LAYOUT, action_len: 2, max_transitions, ranges: None });
         let prefix = service_prefix("bench-transport", dir.path());
-        let (grpc_addr, shm) = stand_in.serve_both(&rt, &prefix)?;
-        Ok(Self { rt, stand_in, grpc_addr, prefix, _shm: shm, _dir: dir })
+        let key = ShmKey::generate()?;
+        let (grpc_addr, shm) = stand_in.serve_both(&rt, &prefix, key.clone())?;
+        Ok(Self { rt, stand_in, grpc_addr, prefix, key, _shm: shm, _dir: dir })
     }
 
     fn client(&self, kind: TransportKind, actor: u32) -> Result<Box<dyn DataPlane>> {
-        connect(kind, self.rt.handle().clone(), &self.grpc_addr, &self.prefix, actor)
+        connect(kind, self.rt.handle().clone(), &self.grpc_addr, &self.prefix, &self.key, actor)
     }
 }
 
@@ -98,12 +100,13 @@ fn connect(
     rt: tokio::runtime::Handle,
     grpc_addr: &str,
     prefix: &str,
+    key: &ShmKey,
     actor: u32,
 ) -> Result<Box<dyn DataPlane>> {
     let timeout = Duration::from_secs(10);
     Ok(match kind {
         TransportKind::Grpc => Box::new(GrpcDataPlane::connect(rt, grpc_addr, actor, None, timeout)?),
-        TransportKind::Shm => Box::new(ShmDataPlane::open(prefix, actor, timeout)?),
+        TransportKind::Shm => Box::new(ShmDataPlane::open(prefix, key.clone(), actor, timeout)?),
     })
 }
 
@@ -148,10 +151,10 @@ fn chunks(
         let actor = 1000 + c as u32;
         s.stand_in.register(actor);
         let chunk = pb::TrajectoryChunk { actor_id: actor, ..template.clone() };
-        let (rt, addr, prefix, barrier) =
-            (s.rt.handle().clone(), s.grpc_addr.clone(), s.prefix.clone(), barrier.clone());
+        let (rt, addr, prefix, key, barrier) =
+            (s.rt.handle().clone(), s.grpc_addr.clone(), s.prefix.clone(), s.key.clone(), barrier.clone());
         threads.push(std::thread::spawn(move || -> Result<(Vec<f64>, f64)> {
-            let mut plane = connect(kind, rt, &addr, &prefix, actor)?;
+            let mut plane = connect(kind, rt, &addr, &prefix, &key, actor)?;
             plane.push(&chunk)?; // connection set-up is not timed
             barrier.wait();
             let start = Instant::now();
@@ -206,10 +209,11 @@ fn weights(
     let done = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let mut threads = Vec::new();
     for i in 0..subscribers {
-        let (rt, addr, prefix) = (s.rt.handle().clone(), s.grpc_addr.clone(), s.prefix.clone());
+        let (rt, addr, prefix, key) =
+            (s.rt.handle().clone(), s.grpc_addr.clone(), s.prefix.clone(), s.key.clone());
         let (published, ready, done) = (published.clone(), ready.clone(), done.clone());
         threads.push(std::thread::spawn(move || -> Result<Vec<f64>> {
-            let mut plane = connect(kind, rt, &addr, &prefix, 2000 + i as u32)?;
+            let mut plane = connect(kind, rt, &addr, &prefix, &key, 2000 + i as u32)?;
             let mut have = base;
             // Take the current version first so only new ones are timed.
             while let Some(w) = plane.newer_weights(have)? {
