@@ -818,6 +818,42 @@ fn sigterm_with_a_token_gets_a_final_checkpoint() {
     assert!(run.join("checkpoint/state.postcard").exists());
 }
 
+/// SIGTERM to the whole process group of `legnav train` (what `timeout`, Ctrl-C in a terminal
+/// and job schedulers send): the learner, in a group of its own, hears it from the supervisor
+/// only, so its final checkpoint is confirmed (it stopped by itself before, and the supervisor's
+/// shutdown call went unanswered: "did not confirm its final checkpoint", exit status 1).
+#[test]
+fn a_signal_to_the_runs_process_group_gets_a_confirmed_checkpoint() {
+    use std::os::unix::process::CommandExt;
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let log = dir.path().join("train.err");
+    let train = legnav()
+        .args(["train", "--preset", "smoke", "--run-dir", run.to_str().unwrap()])
+        .env("NO_COLOR", "1")
+        .stderr(std::fs::File::create(&log).unwrap())
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    let mut procs = Killed(vec![train]);
+    wait_addr(&run);
+    std::thread::sleep(Duration::from_secs(3));
+    let group = nix::unistd::Pid::from_raw(-(procs.0[0].id() as i32));
+    nix::sys::signal::kill(group, nix::sys::signal::Signal::SIGTERM).unwrap();
+    let start = Instant::now();
+    let status = loop {
+        if let Some(status) = procs.0[0].try_wait().unwrap() {
+            break status;
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "did not stop on SIGTERM");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "exit {status}:\n{text}");
+    assert!(text.contains("learner stopped") && text.contains("checkpoint=true"), "{text}");
+    assert!(!text.contains("did not confirm"), "{text}");
+}
+
 /// A default `legnav train` is authenticated: it makes a random token in RUN_DIR/token,
 /// readable by its owner only, for its children; `legnav status` without it is refused, and
 /// `legnav status --run-dir` finds both the address and the token there.

@@ -2,6 +2,7 @@
 //! `legnav` binary (`legnav learner …`, `legnav actor …`: those command lines are its contract
 //! with the binary).
 
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
@@ -29,9 +30,21 @@ fn exe() -> Result<PathBuf> {
     std::env::current_exe().doing(|| "locating the legnav binary".into())
 }
 
+/// A child role's command in a process group of its own. A signal meant for the whole run (Ctrl-C
+/// in a terminal, `timeout`, a scheduler killing the job's group) then reaches the supervisor
+/// alone, which stops the learner with a confirmed final checkpoint and then the actors; had it
+/// reached the learner as well, the learner would stop by itself and leave the supervisor's
+/// shutdown call without an answer. A child whose supervisor is gone stops by itself
+/// (`--supervisor-pid`), so its own group orphans nothing.
+fn child_command() -> Result<Command> {
+    let mut cmd = Command::new(exe()?);
+    cmd.process_group(0);
+    Ok(cmd)
+}
+
 fn spawn_learner(o: &TrainServiceOptions, resume: bool) -> Result<Child> {
     let _ = std::fs::remove_file(RunDir::new(&o.run_dir).learner_addr());
-    let mut cmd = Command::new(exe()?);
+    let mut cmd = child_command()?;
     cmd.arg("learner")
         .arg("--config")
         .arg(RunDir::new(&o.run_dir).config())
@@ -72,7 +85,7 @@ fn wait_for_addr(run_dir: &Path, learner: &mut Child) -> Result<String> {
 
 fn spawn_actor(o: &TrainServiceOptions, addr: &str, id: usize) -> Result<Child> {
     let s = &o.preset.service;
-    let mut cmd = Command::new(exe()?);
+    let mut cmd = child_command()?;
     cmd.args(["actor", "--learner", addr, "--id", &id.to_string(), "--name", &format!("actor-{id}")])
         .args(["--envs", &s.envs_per_actor.to_string(), "--chunk-steps", &s.chunk_steps.to_string()])
         .args(["--profile", &o.preset.sim.profile])
