@@ -321,10 +321,61 @@ pub struct Critics {
 impl Critics {
     /// [B, N, outputs].
     pub fn forward_all(&self, obs: Tensor<2>, action: Tensor<2>) -> Tensor<3> {
+        if let Some(layers) = self.uniform_layers() {
+            return batched(&layers, Tensor::cat(vec![obs, action], 1));
+        }
+        self.one_by_one(obs, action)
+    }
+
+    /// Each critic on its own, then side by side.
+    pub fn one_by_one(&self, obs: Tensor<2>, action: Tensor<2>) -> Tensor<3> {
         let outs: Vec<Tensor<3>> =
             self.nets.iter().map(|c| c.forward(obs.clone(), action.clone()).unsqueeze_dim(1)).collect();
         Tensor::cat(outs, 1)
     }
+
+    /// The critics' layers, layer-major, if the ensemble can run as batched products: two or
+    /// more ReLU critics without LayerNorm whose layers all have the same shapes and biases.
+    fn uniform_layers(&self) -> Option<Vec<Vec<&Linear>>> {
+        let first = self.nets.first()?;
+        let shapes =
+            |c: &Critic| -> Vec<[usize; 2]> { c.net.layers().iter().map(|l| l.weight.dims()).collect() };
+        let uniform = self.nets.len() >= 2
+            && self.nets.iter().all(|c| {
+                c.norms.is_empty()
+                    && c.net.activation() == Activation::Relu
+                    && !c.net.is_empty()
+                    && shapes(c) == shapes(first)
+                    && c.net.layers().iter().all(|l| l.bias.is_some())
+            });
+        uniform.then(|| {
+            (0..first.net.layers().len())
+                .map(|i| self.nets.iter().map(|c| &c.net.layers()[i]).collect())
+                .collect()
+        })
+    }
+}
+
+/// The ensemble as batched products, the same function as each critic's `forward`: the first
+/// layer (whose input every critic shares) as one product against the weights side by side,
+/// each later layer as one product batched over the critics ([N, B, in] · [N, in, out]), which
+/// flex spreads over the critics instead of splitting N small products.
+fn batched(layers: &[Vec<&Linear>], x: Tensor<2>) -> Tensor<3> {
+    let bias = |l: &Linear| l.bias.as_ref().map(|b| b.val());
+    let (b, n) = (x.dims()[0], layers[0].len());
+    let first = &layers[0];
+    let width = first[0].weight.dims()[1];
+    let weights = Tensor::cat(first.iter().map(|l| l.weight.val()).collect(), 1); // [in, N·w]
+    let biases: Vec<Tensor<1>> = first.iter().filter_map(|l| bias(l)).collect();
+    let y = x.matmul(weights) + Tensor::cat(biases, 0).unsqueeze_dim::<2>(0);
+    let mut h = y.reshape([b, n, width]).swap_dims(0, 1); // [N, B, w]
+    for layer in &layers[1..] {
+        h = relu(h);
+        let weights = Tensor::stack::<3>(layer.iter().map(|l| l.weight.val()).collect(), 0); // [N, in, out]
+        let biases: Vec<Tensor<1>> = layer.iter().filter_map(|l| bias(l)).collect();
+        h = h.matmul(weights) + Tensor::stack::<2>(biases, 0).unsqueeze_dim::<3>(1);
+    }
+    h.swap_dims(0, 1) // [B, N, out]
 }
 
 /// log α as a module so that an optimiser can step it.
@@ -347,6 +398,58 @@ mod tests {
     /// With LayerNorm the critic is Dense → ReLU → LayerNorm per hidden layer: fresh norms
     /// (γ = 1, β = 0) make every hidden activation row zero-mean, unit-variance, so scaling the
     /// input's hidden pre-activations by a positive factor leaves the output unchanged.
+    /// The batched ensemble is the critics one by one: values and the gradients at the inputs
+    /// and at every weight, for TQC's shape (5 critics, 25 atoms) and for two scalar critics.
+    #[test]
+    fn batched_critics_equal_the_critics_one_by_one() {
+        use burn::module::ModuleVisitor;
+        use rand::{RngExt, SeedableRng};
+        struct Grads<'a>(&'a burn::tensor::Gradients, Vec<Vec<f32>>);
+        impl ModuleVisitor for Grads<'_> {
+            fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+                let g = p.val().grad(self.0).map(|g| g.into_data().try_to_vec::<f32>().unwrap_or_default());
+                self.1.push(g.unwrap_or_default());
+            }
+        }
+        let device = crate::cpu_device().autodiff();
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(5);
+        for (count, hidden, outputs) in [(5, vec![32, 16], 25), (2, vec![24], 1)] {
+            let critics =
+                Critics { nets: (0..count).map(|_| Critic::new(9, 2, &hidden, outputs, &device)).collect() };
+            assert!(critics.uniform_layers().is_some());
+            let random = |rng: &mut rand_pcg::Pcg64Mcg, cols: usize| {
+                let v: Vec<f32> = (0..7 * cols).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+                Tensor::<1>::from_floats(v.as_slice(), &device).reshape([7, cols])
+            };
+            let (obs, action) = (random(&mut rng, 9), random(&mut rng, 2));
+            let probe: Vec<f32> = (0..7 * count * outputs).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let probe = Tensor::<1>::from_floats(probe.as_slice(), &device).reshape([7, count, outputs]);
+            let run = |batched: bool| {
+                let (o, a) = (obs.clone().require_grad(), action.clone().require_grad());
+                let y = if batched {
+                    critics.forward_all(o.clone(), a.clone())
+                } else {
+                    critics.one_by_one(o.clone(), a.clone())
+                };
+                let value = y.clone().into_data().try_to_vec::<f32>().unwrap_or_default();
+                let grads = (y * probe.clone()).sum().backward();
+                let mut visitor = Grads(&grads, Vec::new());
+                critics.visit(&mut visitor);
+                let at = |t: &Tensor<2>| {
+                    t.grad(&grads).map(|g| g.into_data().try_to_vec::<f32>().unwrap_or_default())
+                };
+                let mut all = vec![value, at(&o).unwrap_or_default(), at(&a).unwrap_or_default()];
+                all.extend(visitor.1);
+                all
+            };
+            let (expected, got) = (run(false), run(true));
+            assert_eq!(expected.len(), 3 + count * 2 * (hidden.len() + 1));
+            for (i, (e, g)) in expected.iter().zip(&got).enumerate() {
+                crate::frame_tokens::tests::assert_close(e, g, 1e-5, &format!("{count} critics, value {i}"));
+            }
+        }
+    }
+
     #[test]
     fn layer_norm_critics_normalise_each_hidden_layer() {
         let device = crate::cpu_device();

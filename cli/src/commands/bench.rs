@@ -87,6 +87,10 @@ pub enum BenchCommand {
         /// Deterministic evaluation episodes after training.
         #[arg(long, default_value_t = 30)]
         episodes: usize,
+        /// TQC's critics (25 atoms each, 2 dropped per critic): 5 as in the TQC paper and the
+        /// public code, 2 as sb3-contrib's default and the RL Zoo's published Pendulum figure.
+        #[arg(long, default_value_t = 5)]
+        critics: usize,
         #[arg(long)]
         json: bool,
     },
@@ -129,8 +133,8 @@ pub enum BenchCommand {
 
 pub fn run(args: Args) -> Result<()> {
     match args.what {
-        BenchCommand::Rl { env, algo, steps, seed, episodes, json } => {
-            print(&run_rl(env, algo, steps, seed, episodes)?, json, rl_lines)
+        BenchCommand::Rl { env, algo, steps, seed, episodes, critics, json } => {
+            print(&run_rl(env, algo, steps, seed, episodes, critics)?, json, rl_lines)
         }
         BenchCommand::Learner {
             model,
@@ -197,8 +201,9 @@ fn print<R: serde::Serialize>(report: &R, json: bool, text: fn(&R)) -> Result<()
 }
 
 fn rl_lines(r: &RlBench) {
+    let critics = r.critics.map_or_else(String::new, |n| format!(" ({n} critics)"));
     println!(
-        "{} {} steps {} seed {}: mean return {:.1} ± {:.1} over {} episodes, {:.0} env-steps/s",
+        "{}{critics} {} steps {} seed {}: mean return {:.1} ± {:.1} over {} episodes, {:.0} env-steps/s",
         r.algo, r.env, r.steps, r.seed, r.mean_return, r.std_return, r.episodes, r.env_steps_per_s
     );
 }

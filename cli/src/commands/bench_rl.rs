@@ -60,24 +60,41 @@ pub struct RlBench {
     pub env_steps_per_s: f64,
     /// Gradient steps (PPO: minibatches).
     pub updates: u64,
+    /// TQC: its critics.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub critics: Option<usize>,
     /// SAC / TQC: the entropy coefficient at the end.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub final_alpha: Option<f32>,
 }
 
-/// Trains from scratch for `steps` env steps, then evaluates the deterministic policy.
-pub fn run_rl(env: RlEnv, algo: RlBenchAlgo, steps: usize, seed: u64, episodes: usize) -> Result<RlBench> {
-    use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
+/// Trains from scratch for `steps` env steps, then evaluates the deterministic policy; TQC with
+/// `critics` critics.
+pub fn run_rl(
+    env: RlEnv,
+    algo: RlBenchAlgo,
+    steps: usize,
+    seed: u64,
+    episodes: usize,
+    critics: usize,
+) -> Result<RlBench> {
+    use legnav_policy::offpolicy::{CriticKind, OffPolicy, OffPolicyConfig};
     use legnav_policy::trainer::{evaluate_policy, train_off_policy};
     use legnav_sim::pendulum::{PendulumBatch, TIME_LIMIT};
-    if steps <= 100 || episodes == 0 {
-        bail!("--steps must exceed the 100 warm-up steps and --episodes must be at least 1");
+    if steps <= 100 || episodes == 0 || critics == 0 {
+        bail!("--steps must exceed the 100 warm-up steps; --episodes and --critics must be at least 1");
     }
     let RlEnv::Pendulum = env;
     let start = Instant::now();
     let (policy, env_steps, updates, final_alpha) = match algo {
         RlBenchAlgo::Sac | RlBenchAlgo::Tqc => {
-            let cfg = if algo == RlBenchAlgo::Sac { OffPolicyConfig::sac() } else { OffPolicyConfig::tqc() };
+            let cfg = match algo {
+                RlBenchAlgo::Tqc => OffPolicyConfig {
+                    critic: CriticKind::Quantile { critics, quantiles: 25, drop_per_critic: 2 },
+                    ..OffPolicyConfig::tqc()
+                },
+                _ => OffPolicyConfig::sac(),
+            };
             let learner = OffPolicy::new(cfg, 3, 1, seed).map_err(anyhow::Error::msg)?;
             let mut train_env = PendulumBatch::new(1, seed);
             let (mut learner, progress) = train_off_policy(&mut train_env, learner, steps, seed)?;
@@ -105,6 +122,7 @@ pub fn run_rl(env: RlEnv, algo: RlBenchAlgo, steps: usize, seed: u64, episodes: 
         episodes,
         env_steps_per_s: env_steps as f64 / elapsed,
         updates,
+        critics: (algo == RlBenchAlgo::Tqc).then_some(critics),
         final_alpha,
     })
 }
