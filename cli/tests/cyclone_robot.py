@@ -83,6 +83,12 @@ class Pose_(IdlStruct, typename="geometry_msgs::msg::dds_::Pose_"):
 
 
 @dataclass
+class PoseStamped_(IdlStruct, typename="geometry_msgs::msg::dds_::PoseStamped_"):
+    header: Header_
+    pose: Pose_
+
+
+@dataclass
 class PoseWithCovariance_(IdlStruct, typename="geometry_msgs::msg::dds_::PoseWithCovariance_"):
     pose: Pose_
     covariance: array[float64, 36]
@@ -128,6 +134,10 @@ def main():
     scan_w = DataWriter(dp, Topic(dp, "rt/scan", LaserScan_))
     odom_w = DataWriter(dp, Topic(dp, "rt/odom", Odometry_))
     cmd_r = DataReader(dp, Topic(dp, "rt/cmd_vel", Twist_))
+    # A goal no f32 holds (finite as f64), sent three times once the driver is commanding: it
+    # must be refused while the robot drives on.
+    goal_w = DataWriter(dp, Topic(dp, "rt/goal_pose", PoseStamped_))
+    bad_goals = 0
 
     x = y = theta = 0.0
     v = omega = 0.0
@@ -191,9 +201,22 @@ def main():
                     intensities=[],
                 )
             )
+        if first_command is not None and bad_goals < 3 and k % 10 == 0:
+            goal_w.write(
+                PoseStamped_(
+                    header=Header_(stamp=now, frame_id="odom"),
+                    pose=Pose_(
+                        position=Point_(x=1e300, y=0.0, z=0.0),
+                        orientation=Quaternion_(x=0.0, y=0.0, z=0.0, w=1.0),
+                    ),
+                )
+            )
+            bad_goals += 1
         k += 1
         time.sleep(dt)
-    print(json.dumps({"commands": received, "max_v": max_v, "first_command": first_command, "pose": [x, y, theta]}))
+    report = {"commands": received, "max_v": max_v, "first_command": first_command, "pose": [x, y, theta]}
+    report["bad_goals"] = bad_goals
+    print(json.dumps(report))
 
 
 if __name__ == "__main__":

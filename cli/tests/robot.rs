@@ -234,6 +234,8 @@ fn cyclone_python() -> Option<String> {
 /// The other DDS: a robot made of Eclipse Cyclone DDS (the DDS of rmw_cyclonedds_cpp) with
 /// ROS 2's topic and type names, a 360-ray LiDAR yawed +π/2 and its own clock, in a round room
 /// of radius 6 m. The driver must read its scans and odometry, and the robot its commands.
+/// While it drives, the robot sends goals at x = 10³⁰⁰ m (finite as f64, infinite as the
+/// driver's f32) on `/goal_pose`: refused and counted, and the commands go on to the goal.
 #[test]
 fn a_cyclone_dds_robot_is_driven_to_its_goal() {
     if !can_isolate() {
@@ -255,6 +257,9 @@ fn a_cyclone_dds_robot_is_driven_to_its_goal() {
     assert_eq!(summary["arrivals"], 1, "{summary}");
     assert_eq!(summary["scans_rejected"], 0, "{summary}");
     let robot: serde_json::Value = serde_json::from_str(read("robot.out").trim()).expect("robot report");
+    assert_eq!(robot["bad_goals"], 3, "{robot}");
+    let refused = summary["goals_rejected"].as_u64().expect("goals_rejected");
+    assert!((1..=3).contains(&refused), "{refused} of 3 overflowing goals refused: {summary}");
     // `straight` drives at v_max towards a goal dead ahead; the robot stopped at the goal radius.
     assert_eq!(robot["first_command"], serde_json::json!([0.5, 0.0]), "{robot}");
     assert_eq!(robot["max_v"], 0.5, "{robot}");
