@@ -99,8 +99,15 @@ fn reference(
 }
 
 /// One lock-step episode over ROS 2 with the LiDAR mounted yawed as on a TurtleBot 4: the
-/// simulated robot must receive exactly the commands of the in-process episode.
-fn lockstep_matches_in_process(dir: &Path, profile: &str, controller: &str, scenario: &str, seed: u64) {
+/// simulated robot must receive exactly the commands of the in-process episode. Returns the
+/// episode's outcome.
+fn lockstep_matches_in_process(
+    dir: &Path,
+    profile: &str,
+    controller: &str,
+    scenario: &str,
+    seed: u64,
+) -> String {
     let script = format!(
         "$LEGNAV robot sim --profile {profile} --scenario {scenario} --seed {seed} --vmax 0.9 --lockstep \
            --lidar-yaw 1.5707964 --waypoints-out w.json --record sim.jsonl > sim.out 2> sim.err &\n\
@@ -140,6 +147,7 @@ fn lockstep_matches_in_process(dir: &Path, profile: &str, controller: &str, scen
     for resolved in ["drive.jsonl.config.toml", "drive.jsonl.robot.toml", "sim.jsonl.config.toml"] {
         assert!(dir.join(resolved).is_file(), "{resolved} missing");
     }
+    outcome
 }
 
 #[test]
@@ -163,6 +171,14 @@ fn a_policy_drives_the_simulated_robot_exactly_as_in_process() {
     let policy = learned.join("calf.safetensors");
     std::fs::write(&policy, learner.policy_bytes(0, Some("paper")).expect("bytes")).expect("write");
     lockstep_matches_in_process(&learned, "paper", policy.to_str().expect("utf-8"), "random", 7);
+    // The shipped CALF-SAC policy drives the robot to its goal over ROS 2: a Random episode it
+    // completes in process (of seeds 1–7 at v_max 0.9 it completes 3, 4 and 5; it collides in
+    // the others), and must complete over DDS with the same commands.
+    let shipped = dir.path().join("shipped");
+    std::fs::create_dir(&shipped).expect("mkdir");
+    let file = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/calf-sac.safetensors");
+    let outcome = lockstep_matches_in_process(&shipped, "paper", file, "random", 3);
+    assert_eq!(outcome, "goal", "the shipped policy over ROS 2");
 }
 
 /// Real time, plain Twist: the driver steers the simulated robot at the policy's period; when
