@@ -23,7 +23,10 @@ const LINE: i32 = 17;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
-    #[error("image size {0}×{1} is not drawable (each side must be 64..=4096 px)")]
+    #[error(
+        "image size {0}×{1} is not drawable: each side must be 64..=4096 px and the width more than \
+         the height (the world is drawn height × height, the panel beside it)"
+    )]
     Size(u32, u32),
     #[error("encoding: {0}")]
     Encode(String),
@@ -494,7 +497,8 @@ mod tests {
     #[test]
     fn sizes_are_checked() {
         assert!(Renderer::new(10, 10).is_err());
-        assert!(Renderer::new(480, 480).is_err(), "the panel needs width > height");
+        let square = Renderer::new(480, 480).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(square.contains("width more than"), "the panel needs width > height, and says so: {square}");
         assert!(Renderer::new(720, 480).is_ok());
     }
 }
