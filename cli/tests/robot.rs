@@ -171,14 +171,20 @@ fn a_policy_drives_the_simulated_robot_exactly_as_in_process() {
     let policy = learned.join("calf.safetensors");
     std::fs::write(&policy, learner.policy_bytes(0, Some("paper")).expect("bytes")).expect("write");
     lockstep_matches_in_process(&learned, "paper", policy.to_str().expect("utf-8"), "random", 7);
-    // The shipped CALF-SAC policy drives the robot to its goal over ROS 2: a Random episode it
-    // completes in process (of seeds 1–7 at v_max 0.9 it completes 3, 4 and 5; it collides in
-    // the others), and must complete over DDS with the same commands.
-    let shipped = dir.path().join("shipped");
-    std::fs::create_dir(&shipped).expect("mkdir");
+    // The shipped CALF-SAC policy drives the robot to its goal over ROS 2, with the commands of
+    // the same episode in process. Random at v_max 0.9: of seeds 1–7 it completed 3, 4 and 5
+    // here (it collides in the others); two of those three must reach the goal, so that a
+    // machine whose floating point turns one marginal episode the other way does not fail it.
     let file = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/calf-sac.safetensors");
-    let outcome = lockstep_matches_in_process(&shipped, "paper", file, "random", 3);
-    assert_eq!(outcome, "goal", "the shipped policy over ROS 2");
+    let reached = [3, 4, 5]
+        .into_iter()
+        .filter(|&seed| {
+            let shipped = dir.path().join(format!("shipped-{seed}"));
+            std::fs::create_dir(&shipped).expect("mkdir");
+            lockstep_matches_in_process(&shipped, "paper", file, "random", seed) == "goal"
+        })
+        .count();
+    assert!(reached >= 2, "the shipped policy reached {reached} of 3 goals over ROS 2");
 }
 
 /// Real time, plain Twist: the driver steers the simulated robot at the policy's period; when
