@@ -77,9 +77,10 @@ pub struct Plan {
     token_out: usize,
 }
 
-/// The parameters rearranged for channels-last products: each layer's weight as
-/// [kernel · channels_in, channels_out] (row j·C_in + c) and its bias; the projection's weight
-/// with its rows in (position, channel) order instead of burn's (channel, position).
+/// The parameters (or their gradients) rearranged for channels-last products: each layer's
+/// weight as [kernel · channels_in, channels_out] (row j·C_in + c) and its bias; the
+/// projection's weight with its rows in (position, channel) order instead of burn's (channel,
+/// position).
 #[derive(Clone, Debug)]
 pub(crate) struct Weights {
     convs: Vec<(Vec<f32>, Vec<f32>)>,
@@ -101,13 +102,6 @@ pub(crate) struct Activations {
 pub(crate) struct StackGradients {
     pub scans: Vec<f32>,
     pub params: Vec<f32>,
-}
-
-/// One group's parameter gradients, in the rearranged layout of [`Weights`].
-struct GroupGradients {
-    convs: Vec<(Vec<f32>, Vec<f32>)>,
-    token: Vec<f32>,
-    token_bias: Vec<f32>,
 }
 
 impl Plan {
@@ -175,33 +169,46 @@ impl Plan {
         };
         let mut convs = Vec::with_capacity(self.layers.len());
         for l in &self.layers {
-            let (c_in, c_out, k) = (l.geometry.channels_in, l.geometry.channels_out, l.geometry.kernel);
-            let w = take(c_out * c_in * k);
-            let mut r = vec![0.0; c_out * c_in * k];
-            for o in 0..c_out {
-                for c in 0..c_in {
-                    for j in 0..k {
-                        r[(j * c_in + c) * c_out + o] = w[(o * c_in + c) * k + j];
-                    }
-                }
+            let w = take(l.window() * l.geometry.channels_out);
+            let mut r = vec![0.0; w.len()];
+            for (ours, burns) in conv_indices(&l.geometry) {
+                r[ours] = w[burns];
             }
-            convs.push((r, take(c_out).to_vec()));
+            convs.push((r, take(l.geometry.channels_out).to_vec()));
         }
-        let (len, channels) = self.last_shape();
-        let w = take(self.token_in * self.token_out);
+        let (t, w) = (self.token_out, take(self.token_in * self.token_out));
         let mut token = vec![0.0; w.len()];
-        for c in 0..channels {
-            for p in 0..len {
-                let (ours, burns) = ((p * channels + c) * self.token_out, (c * len + p) * self.token_out);
-                token[ours..ours + self.token_out].copy_from_slice(&w[burns..burns + self.token_out]);
-            }
+        for (ours, burns) in self.token_rows() {
+            token[ours..ours + t].copy_from_slice(&w[burns..burns + t]);
         }
         Some(Weights { convs, token, token_bias: take(self.token_out).to_vec() })
     }
 
-    /// Length and channels of the last convolution's output.
-    fn last_shape(&self) -> (usize, usize) {
-        self.layers.last().map_or((0, 0), |l| (l.len_out, l.geometry.channels_out))
+    /// Where each projection row of `token_out` values starts, ours and burn's: the last
+    /// convolution's output flattened as (position, channel) here, (channel, position) in burn.
+    fn token_rows(&self) -> impl Iterator<Item = (usize, usize)> {
+        let (len, channels) = self.layers.last().map_or((0, 0), |l| (l.len_out, l.geometry.channels_out));
+        let t = self.token_out;
+        (0..channels).flat_map(move |c| (0..len).map(move |p| ((p * channels + c) * t, (c * len + p) * t)))
+    }
+
+    /// The input of layer `i` for the `ns` scans from `sub`: the scans themselves for the first,
+    /// else the previous layer's block of `earlier` (a group's activations up to layer `i`).
+    fn layer_input<'a>(
+        &self,
+        i: usize,
+        sub: usize,
+        ns: usize,
+        scans: &'a [f32],
+        earlier: &'a [f32],
+        blocks: &[usize],
+    ) -> &'a [f32] {
+        let len = self.layers[i].input_len();
+        if i == 0 {
+            &scans[sub * len..(sub + ns) * len]
+        } else {
+            &earlier[blocks[i - 1] + sub * len..][..ns * len]
+        }
     }
 
     /// Tokens [m, token_out] of `m` scans ([m, rays], row-major), and the activations the
@@ -239,11 +246,7 @@ impl Plan {
             let ns = SUB_SCANS.min(n - sub);
             for (i, (l, (w, b))) in self.layers.iter().zip(&weights.convs).enumerate() {
                 let (before, after) = values.split_at_mut(blocks[i]);
-                let input = if i == 0 {
-                    &scans[sub * self.rays..(sub + ns) * self.rays]
-                } else {
-                    &before[blocks[i - 1] + sub * l.input_len()..][..ns * l.input_len()]
-                };
+                let input = self.layer_input(i, sub, ns, scans, before, &blocks);
                 let output = &mut after[sub * l.output_len()..][..ns * l.output_len()];
                 im2col(l, input, ns, &mut col);
                 let (rows, c_out) = (ns * l.len_out, l.geometry.channels_out);
@@ -294,7 +297,7 @@ impl Plan {
         } else {
             (0..m.div_ceil(gs)).map(|_| <&mut [f32]>::default()).collect()
         };
-        let groups: Vec<GroupGradients> = d_scan_chunks
+        let groups: Vec<Weights> = d_scan_chunks
             .into_par_iter()
             .zip(scans.par_chunks(gs * self.rays))
             .zip(activations.values.par_chunks(gs * self.per_scan()))
@@ -307,8 +310,8 @@ impl Plan {
         StackGradients { scans: d_scans, params: self.pack(groups) }
     }
 
-    fn zero_gradients(&self) -> GroupGradients {
-        GroupGradients {
+    fn zero_gradients(&self) -> Weights {
+        Weights {
             convs: self
                 .layers
                 .iter()
@@ -330,7 +333,7 @@ impl Plan {
         tokens: &[f32],
         d_tokens: &[f32],
         d_scans: &mut [f32],
-    ) -> GroupGradients {
+    ) -> Weights {
         let n = scans.len() / self.rays;
         let blocks = self.blocks(n);
         let mut grads = self.zero_gradients();
@@ -380,11 +383,7 @@ impl Plan {
                 }
                 let (w, db) = &mut grads.convs[i];
                 column_sums(&d_output, c_out, db);
-                let input = if i == 0 {
-                    &scans[sub * self.rays..(sub + ns) * self.rays]
-                } else {
-                    &values[blocks[i - 1] + sub * l.input_len()..][..ns * l.input_len()]
-                };
+                let input = self.layer_input(i, sub, ns, scans, values, &blocks);
                 im2col(l, input, ns, &mut col);
                 matmul(
                     w,
@@ -424,7 +423,7 @@ impl Plan {
     }
 
     /// The groups' gradients added in group order, packed in burn's layout.
-    fn pack(&self, groups: Vec<GroupGradients>) -> Vec<f32> {
+    fn pack(&self, groups: Vec<Weights>) -> Vec<f32> {
         let mut total = self.zero_gradients();
         for g in groups {
             for ((tw, tb), (w, b)) in total.convs.iter_mut().zip(g.convs) {
@@ -436,31 +435,29 @@ impl Plan {
         }
         let mut packed = Vec::with_capacity(self.param_count());
         for (l, (w, b)) in self.layers.iter().zip(&total.convs) {
-            let (c_in, c_out, k) = (l.geometry.channels_in, l.geometry.channels_out, l.geometry.kernel);
             let start = packed.len();
-            packed.resize(start + c_out * c_in * k, 0.0);
-            for o in 0..c_out {
-                for c in 0..c_in {
-                    for j in 0..k {
-                        packed[start + (o * c_in + c) * k + j] = w[(j * c_in + c) * c_out + o];
-                    }
-                }
+            packed.resize(start + w.len(), 0.0);
+            for (ours, burns) in conv_indices(&l.geometry) {
+                packed[start + burns] = w[ours];
             }
             packed.extend_from_slice(b);
         }
-        let (len, channels) = self.last_shape();
-        let start = packed.len();
-        packed.resize(start + self.token_in * self.token_out, 0.0);
-        for c in 0..channels {
-            for p in 0..len {
-                let (ours, burns) = ((p * channels + c) * self.token_out, (c * len + p) * self.token_out);
-                packed[start + burns..start + burns + self.token_out]
-                    .copy_from_slice(&total.token[ours..ours + self.token_out]);
-            }
+        let (t, start) = (self.token_out, packed.len());
+        packed.resize(start + self.token_in * t, 0.0);
+        for (ours, burns) in self.token_rows() {
+            packed[start + burns..start + burns + t].copy_from_slice(&total.token[ours..ours + t]);
         }
         packed.extend_from_slice(&total.token_bias);
         packed
     }
+}
+
+/// (ours, burn's) index of every weight of a layer: ours [j·C_in + c, o], burn's [o, c, j].
+fn conv_indices(g: &ConvGeometry) -> impl Iterator<Item = (usize, usize)> {
+    let (c_in, c_out, k) = (g.channels_in, g.channels_out, g.kernel);
+    (0..c_out).flat_map(move |o| {
+        (0..c_in).flat_map(move |c| (0..k).map(move |j| ((j * c_in + c) * c_out + o, (o * c_in + c) * k + j)))
+    })
 }
 
 /// The im2col matrix of `n` scans' channels-last inputs: row (scan, p) holds the receptive
