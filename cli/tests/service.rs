@@ -72,8 +72,16 @@ fn children(pid: u32, needle: &str) -> Vec<u32> {
 
 fn terminate(child: &mut Child) {
     signal(child.id(), nix::sys::signal::Signal::SIGTERM);
+    wait_stopped(child);
+}
+
+/// Waits (at most 60 s) for `child` to exit after a SIGTERM, and its status.
+fn wait_stopped(child: &mut Child) -> std::process::ExitStatus {
     let start = Instant::now();
-    while child.try_wait().unwrap().is_none() {
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
         assert!(start.elapsed() < Duration::from_secs(60), "did not stop on SIGTERM");
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -840,14 +848,7 @@ fn a_signal_to_the_runs_process_group_gets_a_confirmed_checkpoint() {
     std::thread::sleep(Duration::from_secs(3));
     let group = nix::unistd::Pid::from_raw(-(procs.0[0].id() as i32));
     nix::sys::signal::kill(group, nix::sys::signal::Signal::SIGTERM).unwrap();
-    let start = Instant::now();
-    let status = loop {
-        if let Some(status) = procs.0[0].try_wait().unwrap() {
-            break status;
-        }
-        assert!(start.elapsed() < Duration::from_secs(60), "did not stop on SIGTERM");
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let status = wait_stopped(&mut procs.0[0]);
     let text = std::fs::read_to_string(&log).unwrap();
     assert!(status.success(), "exit {status}:\n{text}");
     assert!(text.contains("learner stopped") && text.contains("checkpoint=true"), "{text}");

@@ -140,7 +140,7 @@ fn panic_at_update() -> Option<u64> {
     std::env::var(PANIC_AT_UPDATE_ENV).ok().and_then(|v| v.parse().ok())
 }
 
-fn locked(shared: &Mutex<Shared>) -> std::sync::MutexGuard<'_, Shared> {
+fn locked<T>(shared: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     // A panic elsewhere while holding the lock leaves plain counters behind; keep going.
     shared.lock().unwrap_or_else(|p| p.into_inner())
 }

@@ -189,7 +189,7 @@ impl LearnerService {
             return Ok(());
         };
         let admitted = {
-            let mut limits = self.peer_limits.lock().unwrap_or_else(|p| p.into_inner());
+            let mut limits = locked(&self.peer_limits);
             pick(&mut limits).admit(peer)
         };
         if admitted {

@@ -57,6 +57,14 @@ impl std::fmt::Debug for ShmAccess {
     }
 }
 
+/// `N` bytes from the kernel's random source, for secrets (run tokens, shared-memory keys).
+pub fn random_secret<const N: usize>() -> std::io::Result<[u8; N]> {
+    use std::io::Read;
+    let mut bytes = [0u8; N];
+    std::fs::File::open("/dev/urandom")?.read_exact(&mut bytes)?;
+    Ok(bytes)
+}
+
 /// Whether two secrets (run tokens) are equal, in time independent of where they first
 /// differ: every role compares tokens with this, never with `==`.
 pub fn same_secret(a: &[u8], b: &[u8]) -> bool {

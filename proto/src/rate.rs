@@ -71,10 +71,6 @@ impl PeerBuckets {
     pub fn bucket_mut(&mut self, peer: IpAddr) -> Option<&mut Bucket> {
         self.peers.get_mut(&peer)
     }
-
-    pub fn rate(&self) -> f64 {
-        self.rate
-    }
 }
 
 #[cfg(test)]

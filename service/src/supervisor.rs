@@ -137,13 +137,8 @@ pub fn run_token(run: &RunDir) -> Result<String> {
         return Ok(token);
     }
     let path = run.token();
-    let mut random = [0u8; TOKEN_BYTES];
-    {
-        use std::io::Read;
-        std::fs::File::open("/dev/urandom")
-            .and_then(|mut f| f.read_exact(&mut random))
-            .doing(|| "drawing a run token from /dev/urandom".into())?;
-    }
+    let random: [u8; TOKEN_BYTES] =
+        legnav_proto::random_secret().doing(|| "drawing a run token from /dev/urandom".into())?;
     let token: String = random.iter().map(|b| format!("{b:02x}")).collect();
     // Written beside, readable by the owner only from the start, then renamed into place: a
     // crash leaves either no token or the whole one.

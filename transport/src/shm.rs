@@ -74,12 +74,9 @@ impl std::fmt::Debug for ShmKey {
 impl ShmKey {
     /// A fresh key from the kernel's random source.
     pub fn generate() -> Result<Self, TransportError> {
-        use std::io::Read;
-        let mut key = [0u8; SHM_KEY_BYTES];
-        std::fs::File::open("/dev/urandom")
-            .and_then(|mut f| f.read_exact(&mut key))
-            .map_err(|e| shm_error("drawing the shared-memory key from /dev/urandom", e))?;
-        Ok(Self(key))
+        legnav_proto::random_secret()
+            .map(Self)
+            .map_err(|e| shm_error("drawing the shared-memory key from /dev/urandom", e))
     }
 
     /// The key as it travels in `RegisterReply` and `LearnerStats`.
