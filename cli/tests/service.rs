@@ -897,6 +897,9 @@ fn a_default_train_run_makes_its_own_token() {
     assert!(!refused.status.success(), "status without the run's token was served");
     terminate(&mut procs.0[0]);
     assert!(procs.0[0].wait().unwrap().success());
+    // The learner exited by itself (it removes its address file last), not killed by the
+    // supervisor's deadline.
+    assert!(!run.join("learner.addr").exists(), "the learner was killed instead of exiting");
 }
 
 /// A learner or an orchestrator told to listen beyond loopback with neither a token nor TLS

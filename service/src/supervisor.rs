@@ -195,12 +195,25 @@ pub fn run_train(mut o: TrainServiceOptions) -> Result<()> {
         .build()
         .doing(|| "starting the runtime".into())?;
     {
+        // The handlers are installed here, before any child starts: a task of this
+        // current-thread runtime runs only inside `block_on`, and a SIGTERM arriving before
+        // the main loop's first one would otherwise end the supervisor unconfirmed.
+        use tokio::signal::unix::{SignalKind, signal};
+        let (mut term, mut interrupt) = {
+            let _runtime = rt.enter();
+            (signal(SignalKind::terminate()).ok(), signal(SignalKind::interrupt()).ok())
+        };
         let stop = stop.clone();
         rt.spawn(async move {
-            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+            async fn next(s: Option<&mut tokio::signal::unix::Signal>) -> Option<()> {
+                match s {
+                    Some(s) => s.recv().await,
+                    None => std::future::pending().await,
+                }
+            }
             tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                Some(()) = async { match term.as_mut() { Some(t) => t.recv().await, None => std::future::pending().await } } => {}
+                Some(()) = next(interrupt.as_mut()) => {}
+                Some(()) = next(term.as_mut()) => {}
             }
             stop.store(true, std::sync::atomic::Ordering::SeqCst);
         });
@@ -302,6 +315,10 @@ pub fn run_train(mut o: TrainServiceOptions) -> Result<()> {
             }
         }
     };
+    // The runtime goes first: its tasks include the connection of the shutdown call, which
+    // only this runtime's `block_on` would close, and the learner's server waits for its
+    // connections to end before the learner exits (it did, for the whole 30 s below).
+    drop(rt);
     for a in &mut actors {
         if let Some(mut c) = a.child.take() {
             let _ = c.kill();
@@ -315,6 +332,7 @@ pub fn run_train(mut o: TrainServiceOptions) -> Result<()> {
         std::thread::sleep(Duration::from_millis(100));
     }
     if learner.try_wait().doing(|| "watching a child process".into())?.is_none() {
+        tracing::warn!("the learner did not exit within 30 s of stopping: killing it");
         let _ = learner.kill();
     }
     outcome
