@@ -232,17 +232,66 @@ impl Calf {
 
     /// The full forward pass on observations [B, g + N·R].
     pub fn forward(&self, obs: Tensor<2>) -> Tensor<2> {
+        self.forward_with_tokens(obs).0
+    }
+
+    /// The forward pass, also giving the frame tokens [B, N, token] where the device's path
+    /// computes them on their own (LibTorch's fused embedding does not: `None`).
+    pub fn forward_with_tokens(&self, obs: Tensor<2>) -> (Tensor<2>, Option<Tensor<3>>) {
         #[cfg(feature = "tch")]
         if let Some(embedding) = crate::torch_calf::embedding(&self.layers(), &obs) {
-            return embedding;
+            return (embedding, None);
         }
         let [b, _] = obs.dims();
         let global = obs.clone().narrow(1, 0, self.global_len);
         let scans =
             obs.narrow(1, self.global_len, self.frames * self.rays).reshape([b * self.frames, self.rays]);
         let tokens = self.frame_tokens(scans).reshape([b, self.frames, self.token_len]);
-        self.embed_tokens(tokens, global)
+        (self.embed_tokens(tokens.clone(), global), Some(tokens))
     }
+
+    /// The embedding of each row's successor observation, `next` (host values, `B` rows), given
+    /// `obs` (host values) and `tokens` [B, N, token], the frame tokens this same network gave
+    /// `obs`. A successor's N − 1 older scans are its predecessor's newest N − 1 (the frame
+    /// stack shifts by one per step): where they are equal bit for bit, their tokens are taken
+    /// from `tokens` and only the newest scan goes through the per-frame stack, a third of the
+    /// stack's work at N = 3. Rows that differ (none, unless the data was built otherwise) run
+    /// all their scans. Equals [`Calf::forward`] on `next` to rounding.
+    pub fn successor_forward(&self, obs: &[f32], next: &[f32], tokens: Tensor<3>) -> Tensor<2> {
+        let (g, n, r, w) = (self.global_len, self.frames, self.rays, self.token_len);
+        let len = g + n * r;
+        let b = next.len() / len;
+        debug_assert_eq!(obs.len(), next.len());
+        debug_assert_eq!(tokens.dims(), [b, n, w]);
+        let device = tokens.device();
+        let mut global = Vec::with_capacity(b * g);
+        let mut fresh = Vec::new();
+        // Row of each successor frame's token in [tokens of `obs` (B·N rows) | fresh tokens].
+        let mut rows = Vec::with_capacity(b * n);
+        let mut fresh_rows = b * n;
+        for (i, (prev, succ)) in obs.chunks_exact(len).zip(next.chunks_exact(len)).enumerate() {
+            global.extend_from_slice(&succ[..g]);
+            let shifted = bitwise_equal(&prev[g + r..], &succ[g..g + (n - 1) * r]);
+            for f in 0..n {
+                if shifted && f + 1 < n {
+                    rows.push((i * n + f + 1) as i64);
+                } else {
+                    fresh.extend_from_slice(&succ[g + f * r..g + (f + 1) * r]);
+                    rows.push(fresh_rows as i64);
+                    fresh_rows += 1;
+                }
+            }
+        }
+        let fresh = self.frame_tokens(crate::tensors::matrix(&fresh, fresh.len() / r, r, &device));
+        let known = tokens.reshape([b * n, w]);
+        let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [b * n]), &device);
+        let successor = Tensor::cat(vec![known, fresh], 0).select(0, rows).reshape([b, n, w]);
+        self.embed_tokens(successor, crate::tensors::matrix(&global, b, g, &device))
+    }
+}
+
+fn bitwise_equal(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
 }
 
 #[cfg(test)]
@@ -284,6 +333,48 @@ mod tests {
         // The public code's SharedEncoder has 236,096 parameters; ours adds the Q/K/V/output
         // projections without biases exactly as it does, so the counts agree.
         assert_eq!(calf.num_params(), 236_096);
+    }
+
+    /// The successor's embedding from its predecessor's tokens equals the plain forward pass,
+    /// for rows whose stack shifted by one step and for rows that did not (their scans differ).
+    #[test]
+    fn successor_embedding_reuses_tokens_and_equals_the_forward_pass() {
+        use rand::{RngExt, SeedableRng};
+        let dev = crate::cpu_device();
+        dev.seed(11);
+        let cfg = CalfConfig::paper(216, 3, 14);
+        let calf = Calf::new(&cfg, &dev).valid();
+        let (g, n, r, len) = (14, 3, 216, cfg.observation_len());
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(4);
+        // 40 rows (the stack's fast path and its groups), every fourth one not a successor.
+        let rows = 40;
+        let mut obs = vec![0.0f32; rows * len];
+        let mut next = vec![0.0f32; rows * len];
+        for i in 0..rows {
+            obs[i * len..(i + 1) * len].iter_mut().for_each(|v| *v = rng.random::<f32>());
+            next[i * len..(i + 1) * len].iter_mut().for_each(|v| *v = rng.random::<f32>());
+            if i % 4 != 0 {
+                let (o, s) = (&obs[i * len..(i + 1) * len], &mut next[i * len..(i + 1) * len]);
+                s[g..g + (n - 1) * r].copy_from_slice(&o[g + r..]);
+            }
+        }
+        let (_, tokens) = calf.forward_with_tokens(crate::tensors::matrix(&obs, rows, len, &dev));
+        let reused = calf.successor_forward(&obs, &next, tokens.expect("flex gives the tokens"));
+        let plain = calf.forward(crate::tensors::matrix(&next, rows, len, &dev));
+        let (reused, plain) = (values(reused), values(plain));
+        assert_eq!(reused.len(), rows * 128);
+        for (k, (u, v)) in reused.iter().zip(&plain).enumerate() {
+            assert!((u - v).abs() < 1e-5, "row {} value {}: {u} vs {v}", k / 128, k % 128);
+        }
+        // The shifted rows read the tokens given (here another batch's), the others do not.
+        let other = vec![0.5f32; rows * len];
+        let (_, wrong) = calf.forward_with_tokens(crate::tensors::matrix(&other, rows, len, &dev));
+        let misled = values(calf.successor_forward(&obs, &next, wrong.expect("tokens")));
+        for i in 0..rows {
+            let row = |v: &[f32]| v[i * 128..(i + 1) * 128].to_vec();
+            let gap = row(&misled).iter().zip(row(&plain)).map(|(u, v)| (u - v).abs()).fold(0.0, f32::max);
+            assert_eq!(gap < 1e-5, i % 4 == 0, "row {i}: gap {gap}");
+        }
     }
 
     /// A circular scan shifted by one stride-product of rays is the same scene rotated: with

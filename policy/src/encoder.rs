@@ -132,6 +132,31 @@ impl Encoder {
         }
     }
 
+    /// [`Encoder::forward`], with CALF's frame tokens where it has them, for
+    /// [`Encoder::successor_forward`].
+    pub fn forward_with_tokens(&self, obs: Tensor<2>) -> (Tensor<2>, Option<Tensor<3>>) {
+        match &self.calf {
+            Some(calf) => calf.forward_with_tokens(obs),
+            None => (self.forward(obs), None),
+        }
+    }
+
+    /// The embedding of `next` (as a tensor and as host values), whose rows are the successors
+    /// of `obs`'s rows, given the frame tokens this same network gave `obs`: CALF reuses them
+    /// ([`Calf::successor_forward`]); otherwise, or without tokens, the plain forward pass.
+    pub fn successor_forward(
+        &self,
+        obs: &[f32],
+        next: &[f32],
+        next_tensor: Tensor<2>,
+        tokens: Option<Tensor<3>>,
+    ) -> Tensor<2> {
+        match (&self.calf, tokens) {
+            (Some(calf), Some(tokens)) => calf.successor_forward(obs, next, tokens),
+            _ => self.forward(next_tensor),
+        }
+    }
+
     pub fn is_identity(&self) -> bool {
         self.calf.is_none() && self.tagd.is_none()
     }

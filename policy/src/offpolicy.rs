@@ -333,6 +333,74 @@ pub struct OffPolicy {
     acting: Option<Policy>,
     pub(crate) updates: u64,
     skipped_updates: u64,
+    phases: UpdatePhases,
+}
+
+/// Where the updates' wall time went, in seconds summed over every update of this learner, by
+/// part of [`OffPolicy::update`]. A CPU device computes as it is called, so these are compute
+/// times there; a GPU device queues its work, and they are mostly launch times.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct UpdatePhases {
+    /// The online encoder's forward pass on the batch (its graph kept for the backward pass).
+    pub encoder_forward: f64,
+    /// The TD target: target encoder, the actor at s', the target critics.
+    pub target: f64,
+    /// The critics' forward pass, loss, backward pass and clipping.
+    pub critics: f64,
+    /// The actor's loss through the frozen critics, its backward pass and clipping.
+    pub actor: f64,
+    /// The encoder's one backward pass and clipping.
+    pub encoder_backward: f64,
+    /// The critics', actor's and encoder's Adam steps.
+    pub adam: f64,
+    /// The entropy coefficient's loss and step.
+    pub alpha: f64,
+    /// Polyak averaging of the target networks.
+    pub polyak: f64,
+}
+
+impl UpdatePhases {
+    /// Each part with its seconds, in the update's order.
+    pub fn parts(&self) -> [(&'static str, f64); 8] {
+        [
+            ("encoder_forward", self.encoder_forward),
+            ("target", self.target),
+            ("critics", self.critics),
+            ("actor", self.actor),
+            ("encoder_backward", self.encoder_backward),
+            ("adam", self.adam),
+            ("alpha", self.alpha),
+            ("polyak", self.polyak),
+        ]
+    }
+
+    /// Each part as a fraction of their sum (all 0 before any update).
+    pub fn shares(&self) -> Self {
+        let total: f64 = self.parts().iter().map(|(_, s)| s).sum();
+        let share = |s: f64| if total > 0.0 { s / total } else { 0.0 };
+        Self {
+            encoder_forward: share(self.encoder_forward),
+            target: share(self.target),
+            critics: share(self.critics),
+            actor: share(self.actor),
+            encoder_backward: share(self.encoder_backward),
+            adam: share(self.adam),
+            alpha: share(self.alpha),
+            polyak: share(self.polyak),
+        }
+    }
+}
+
+/// Seconds since the last lap.
+struct Laps(std::time::Instant);
+
+impl Laps {
+    fn lap(&mut self) -> f64 {
+        let now = std::time::Instant::now();
+        let seconds = now.duration_since(self.0).as_secs_f64();
+        self.0 = now;
+        seconds
+    }
 }
 
 pub(crate) struct Networks {
@@ -436,6 +504,7 @@ impl OffPolicy {
             acting: None,
             updates: 0,
             skipped_updates: 0,
+            phases: UpdatePhases::default(),
         })
     }
 
@@ -483,6 +552,11 @@ impl OffPolicy {
     }
 
     /// Updates that stopped at a non-finite loss or gradient since this learner was built.
+    /// Where the updates' time went so far (see [`UpdatePhases`]).
+    pub fn phases(&self) -> UpdatePhases {
+        self.phases
+    }
+
     pub fn skipped_updates(&self) -> u64 {
         self.skipped_updates
     }
@@ -526,12 +600,24 @@ impl OffPolicy {
         let noise = normal_noise(&mut self.rng, b, a, &self.device);
         // α of this step is read before its own update (SB3's order).
         let alpha = self.alpha();
+        let mut laps = Laps(std::time::Instant::now());
 
-        // 1. Target, without gradients: the current actor at s', the target critics.
+        // The encoder runs once per update: its graph waits for the one backward pass that
+        // carries both losses' gradients into it (step 3).
+        let (embedding, obs_tokens) = self.nets.encoder.forward_with_tokens(obs);
+        self.phases.encoder_forward += laps.lap();
+
+        // 1. Target, without gradients: the current actor at s', the target critics. The
+        // online encoder at s' reuses the frame tokens s and s' share.
         let target_features = self.nets.target_encoder.forward(next_obs.clone());
         let next_features = match self.cfg.next_action_features {
             NextActionFeatures::Target => target_features.clone(),
-            NextActionFeatures::Online => self.nets.encoder.valid().forward(next_obs),
+            NextActionFeatures::Online => self.nets.encoder.valid().successor_forward(
+                &batch.obs,
+                &batch.next_obs,
+                next_obs,
+                obs_tokens.map(Tensor::inner),
+            ),
         };
         let next = self.nets.actor.valid().sample(next_features, next_noise);
         let atoms = self.nets.targets.forward_all(target_features, next.action); // [B, N, out]
@@ -548,13 +634,12 @@ impl OffPolicy {
                 reward + discount * (pooled - soft)
             }
         };
+        self.phases.target += laps.lap();
 
-        // 2. Critics. The encoder runs once per update: its graph waits for the one backward
-        // pass that carries both losses' gradients into it (step 3). The critics, and then the
-        // actor, read its embedding as a leaf of their own graphs and report the gradient at it;
-        // the encoder's gradient is linear in that gradient, so one pass on
-        // g_critic + s·g_actor is the sum of two passes, at the cost of one.
-        let embedding = self.nets.encoder.forward(obs);
+        // 2. Critics. They, and then the actor, read the encoder's embedding as a leaf of their
+        // own graphs and report the gradient at it; the encoder's gradient is linear in that
+        // gradient, so one pass on g_critic + s·g_actor is the sum of two passes, at the cost
+        // of one.
         let critic_trains_encoder = has_encoder && grads_cfg.from_critic;
         let actor_trains_encoder = has_encoder && grads_cfg.actor_scale != 0.0;
         let leaf = |tracked: bool| {
@@ -586,10 +671,12 @@ impl OffPolicy {
         let mut grads = critic_loss.backward();
         let mut critic_grads = GradientsParams::from_module(&mut grads, &self.nets.critics);
         let critic_norm = self.clip(&self.nets.critics, &mut critic_grads);
+        self.phases.critics += laps.lap();
         if !(critic_loss_value.is_finite() && critic_norm.is_finite()) {
             return self.skip(SkippedStep::Critic, critic_loss_value, f32::NAN, alpha);
         }
         self.nets.critics = self.optimisers.critic.step(lr, self.nets.critics.clone(), critic_grads);
+        self.phases.adam += laps.lap();
         let from_critic = critic_trains_encoder.then(|| critic_features.grad(&grads)).flatten();
 
         // 3. Actor, against the updated critics, on the embedding of the encoder as the update
@@ -612,6 +699,7 @@ impl OffPolicy {
         let from_actor = actor_trains_encoder.then(|| actor_features.grad(&grads)).flatten();
         let mut actor_grads = GradientsParams::from_module(&mut grads, &self.nets.actor);
         let actor_norm = self.clip(&self.nets.actor, &mut actor_grads);
+        self.phases.actor += laps.lap();
 
         // The encoder: one step on g_critic + s·g_actor, from one backward pass.
         let scale = grads_cfg.actor_scale;
@@ -627,6 +715,7 @@ impl OffPolicy {
         };
         let encoder_norm =
             if encoder_grads.is_empty() { 0.0 } else { self.clip(&self.nets.encoder, &mut encoder_grads) };
+        self.phases.encoder_backward += laps.lap();
         if !(actor_loss_value.is_finite() && actor_norm.is_finite() && encoder_norm.is_finite()) {
             return self.skip(SkippedStep::Actor, critic_loss_value, actor_loss_value, alpha);
         }
@@ -635,6 +724,7 @@ impl OffPolicy {
             self.nets.encoder = self.optimisers.encoder.step(lr, self.nets.encoder.clone(), encoder_grads);
         }
         self.acting = None;
+        self.phases.adam += laps.lap();
 
         // 4. Entropy coefficient, on the batch's log π (no gradient into the actor).
         let log_alpha = self.nets.log_alpha.value.val().unsqueeze_dim::<2>(0);
@@ -643,6 +733,7 @@ impl OffPolicy {
         let grads = GradientsParams::from_grads(alpha_loss.backward(), &self.nets.log_alpha);
         let alpha_lr = self.cfg.alpha_learning_rate.unwrap_or(lr);
         self.nets.log_alpha = self.optimisers.alpha.step(alpha_lr, self.nets.log_alpha.clone(), grads);
+        self.phases.alpha += laps.lap();
 
         // 5. Polyak averaging of the targets.
         self.nets.targets = polyak(self.nets.targets.clone(), &self.nets.critics, self.cfg.tau);
@@ -650,6 +741,7 @@ impl OffPolicy {
             self.nets.target_encoder =
                 polyak(self.nets.target_encoder.clone(), &self.nets.encoder, self.cfg.tau);
         }
+        self.phases.polyak += laps.lap();
         self.updates += 1;
         Losses {
             critic: critic_loss_value,
@@ -758,6 +850,20 @@ mod tests {
         l.nets.targets.visit(&mut Collect(&mut t));
         l.nets.target_encoder.visit(&mut Collect(&mut t));
         t
+    }
+
+    /// Every part of an update is timed, and the shares of their sum add up to one.
+    #[test]
+    fn every_part_of_the_update_is_timed() {
+        let mut l = learner(EncoderGradients { from_critic: true, actor_scale: 0.1 });
+        assert_eq!(l.phases().shares(), UpdatePhases::default());
+        l.update(&batch());
+        l.update(&batch());
+        for (name, seconds) in l.phases().parts() {
+            assert!(seconds > 0.0, "{name} took no time");
+        }
+        let shares: f64 = l.phases().shares().parts().iter().map(|(_, s)| s).sum();
+        assert!((shares - 1.0).abs() < 1e-12, "{shares}");
     }
 
     /// A reward of 3e38 is finite, but its squared TD error is not: the update stops before

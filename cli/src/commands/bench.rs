@@ -212,8 +212,14 @@ fn learner_lines(r: &bench_learner::LearnerBench) {
     println!("backend {} threads {}", r.backend, r.threads);
     for x in &r.results {
         match x {
-            bench_learner::LearnerResult::Update { algo, model, batch, grad_steps_per_s, .. } => {
-                println!("{model} {algo} batch {batch:>4}: {grad_steps_per_s:>8.2} gradient steps/s")
+            bench_learner::LearnerResult::Update { algo, model, batch, grad_steps_per_s, phases, .. } => {
+                println!("{model} {algo} batch {batch:>4}: {grad_steps_per_s:>8.2} gradient steps/s");
+                let parts: Vec<String> = phases
+                    .parts()
+                    .iter()
+                    .map(|(name, share)| format!("{name} {:.1} %", 100.0 * share))
+                    .collect();
+                println!("    {}", parts.join(", "));
             }
             bench_learner::LearnerResult::Act { act_batch, token_cache, obs_per_s, .. } => println!(
                 "act batch {act_batch:>4} token cache {token_cache:<5}: {obs_per_s:>10.0} observations/s"

@@ -8,7 +8,7 @@ use legnav_policy::acting::{ActMode, TokenCache};
 use legnav_policy::calf::{CalfConfig, ScanPadding};
 use legnav_policy::device::ComputeDevice;
 use legnav_policy::encoder::EncoderSpec;
-use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
+use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig, UpdatePhases};
 use legnav_policy::ppo::{Ppo, PpoConfig};
 use legnav_policy::replay::{Batch, ReplayBuffer};
 use legnav_policy::tagd::TagdConfig;
@@ -159,7 +159,8 @@ pub fn summary(
 #[derive(Debug, Serialize)]
 #[serde(untagged)]
 pub enum LearnerResult {
-    /// `grad_steps_per_s` is the median of `rounds` (one rate per timed window).
+    /// `grad_steps_per_s` is the median of `rounds` (one rate per timed window); `phases`,
+    /// each part's share of the update's wall time over every update timed.
     Update {
         algo: &'static str,
         model: &'static str,
@@ -167,6 +168,7 @@ pub enum LearnerResult {
         grad_steps_per_s: f64,
         rounds: Vec<f64>,
         timed: u64,
+        phases: UpdatePhases,
     },
     /// `obs_per_s` is the median of `rounds`.
     Act { act_batch: usize, token_cache: bool, obs_per_s: f64, rounds: Vec<f64>, timed: u64 },
@@ -289,6 +291,7 @@ pub fn bench(
                 grad_steps_per_s: timing.median,
                 rounds: timing.per_round,
                 timed: timing.iterations,
+                phases: learner.phases().shares(),
             });
         }
     }
