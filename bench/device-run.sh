@@ -8,7 +8,9 @@
 #   DEVICE   the learner's device: cuda:0 (default) on the GPU host; flex for the CPU dry run
 #
 # Environment:
-#   LEGNAV         the binary (default target/release/legnav)
+#   LEGNAV         the binary (default dist/legnav-cuda from bench/device-pack.sh where it
+#                  exists, else target/release/legnav)
+#   PYTHON         the Python whose torch a LibTorch binary loads (default python3)
 #   SCALE          multiplies every timed window (default 1; the CPU dry run uses 0.1)
 #   TRAIN_SECONDS  the training run's wall time (default 300 × SCALE)
 #   ACTORS         actor processes of the training run (default: cores − 2, at least 1)
@@ -27,7 +29,10 @@ cd "$(dirname "$0")/.."
 
 out="${1:?usage: bench/device-run.sh OUT [DEVICE]}"
 device="${2:-cuda:0}"
-legnav="${LEGNAV:-target/release/legnav}"
+# bench/device-pack.sh's GPU binary where it was carried here, else the local build.
+if [ -x dist/legnav-cuda ]; then default_legnav=dist/legnav-cuda; else default_legnav=target/release/legnav; fi
+legnav="${LEGNAV:-$default_legnav}"
+python="${PYTHON:-python3}"
 scale="${SCALE:-1}"
 cores="$(nproc)"
 actors="${ACTORS:-$(( cores > 3 ? cores - 2 : 1 ))}"
@@ -36,6 +41,10 @@ episodes="${EVAL_EPISODES:-16}"
 seconds() { awk -v s="$scale" -v base="$1" 'BEGIN { v = base * s; if (v < 1) v = 1; printf "%g", v }'; }
 train_seconds="${TRAIN_SECONDS:-$(seconds 300)}"
 
+# A LibTorch build loads libtorch from the host's PyTorch (bench/device-pack.sh says why).
+torch_lib="$("$python" -c 'import os, torch; print(os.path.join(os.path.dirname(torch.__file__), "lib"))' 2>/dev/null)" \
+  && export LD_LIBRARY_PATH="$torch_lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+
 mkdir -p "$out"
 summary="$out/summary.txt"
 : > "$summary"
@@ -43,7 +52,16 @@ summary="$out/summary.txt"
   echo "device-run on $(hostname) at $(date -u +%FT%TZ): device $device, $cores cores, scale $scale"
   echo "binary: $legnav ($("$legnav" --version 2>&1 | head -1))"
   echo "commit: $(git rev-parse --short HEAD 2>/dev/null || echo unknown)"
+  echo "host C library: $(ldd --version 2>&1 | head -1)"
 } >> "$summary"
+if [ -n "${torch_lib:-}" ]; then
+  echo "torch: $("$python" -c 'import torch; print(torch.__version__, "cuda", torch.version.cuda, "available", torch.cuda.is_available())' 2>&1 | tail -1) at $torch_lib" >> "$summary"
+else
+  echo "torch: not importable by $python (a flex binary needs none)" >> "$summary"
+fi
+if [ -f "$legnav.torch" ]; then
+  echo "binary linked against torch $(cat "$legnav.torch")" >> "$summary"
+fi
 
 # part NAME CMD...: runs CMD with its output in NAME.txt / NAME.err and its status in the summary.
 part() {
@@ -78,6 +96,7 @@ rm -rf "$run"
 # and policy file; SIGKILL 60 s later if that hangs.
 part train timeout -s TERM -k 60 "$train_seconds" "$legnav" train --preset "$preset" --device "$device" \
   --actors "$actors" --run-dir "$run"
+echo "  (train: rc=124 is timeout's status for a run it stopped at the window's end, as planned; its log says whether the final checkpoint was confirmed)" >> "$summary"
 part report "$legnav" report "$run" --out "$out/learning-curves.png"
 if [ -f "$run/policy.safetensors" ]; then
   part eval "$legnav" eval --policy "calf=$run/policy.safetensors" --suite table \

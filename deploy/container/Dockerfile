@@ -1,10 +1,10 @@
 # The `legnav` binary in a small runtime image. Build from the repository root:
 #   docker build -f deploy/container/Dockerfile -t legnav:dev .
 # GPU variant for the learner (docs/cluster.md): the `cuda` feature (burn's LibTorch backend
-# with the CUDA device) links libtorch from the PyPI torch==2.9.0 wheel, which also carries the
+# with the CUDA device) links libtorch from the PyPI torch==2.11.0 wheel, which also carries the
 # CUDA libraries, so the runtime base only needs the driver (the NVIDIA container toolkit):
 #   docker build -f deploy/container/Dockerfile \
-#     --build-arg RUNTIME_IMAGE=nvidia/cuda:12.8.1-base-ubuntu24.04 \
+#     --build-arg RUNTIME_IMAGE=nvidia/cuda:13.0.0-base-ubuntu24.04 \
 #     --build-arg CARGO_FEATURES=cuda -t legnav:cuda .
 # Run the learner there with `--device cuda:0`.
 ARG RUNTIME_IMAGE=debian:bookworm-slim
@@ -19,10 +19,10 @@ ARG CARGO_FEATURES=""
 # Only the LibTorch builds (`tch`, `cuda`) need torch; /opt/torch stays empty otherwise.
 RUN mkdir -p /opt/torch \
  && case ",${CARGO_FEATURES}," in \
-      *,tch,*|*,cuda,*) python3 -m venv /opt/torch && /opt/torch/bin/pip install --no-cache-dir torch==2.9.0 ;; \
+      *,tch,*|*,cuda,*) python3 -m venv /opt/torch && /opt/torch/bin/pip install --no-cache-dir torch==2.11.0 ;; \
     esac
 # torch-sys finds libtorch through this python; the binary records its lib dir as rpath.
-ENV LIBTORCH_USE_PYTORCH=1 PATH=/opt/torch/bin:$PATH
+ENV LIBTORCH_USE_PYTORCH=1 LIBTORCH_BYPASS_VERSION_CHECK=1 PATH=/opt/torch/bin:$PATH
 WORKDIR /src
 COPY . .
 RUN cargo build --release --locked -p legnav ${CARGO_FEATURES:+--features "$CARGO_FEATURES"} \
