@@ -551,12 +551,12 @@ impl OffPolicy {
         }
     }
 
-    /// Updates that stopped at a non-finite loss or gradient since this learner was built.
     /// Where the updates' time went so far (see [`UpdatePhases`]).
     pub fn phases(&self) -> UpdatePhases {
         self.phases
     }
 
+    /// Updates that stopped at a non-finite loss or gradient since this learner was built.
     pub fn skipped_updates(&self) -> u64 {
         self.skipped_updates
     }
