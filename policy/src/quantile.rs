@@ -53,26 +53,52 @@ pub fn quantile_huber_value_and_gradient(
         .par_chunks_mut(per_row)
         .zip(current.par_chunks(per_row))
         .zip(target.par_chunks(keep))
-        .map(|((g_row, theta_row), y_row)| {
-            let mut row_sum = 0.0f64;
-            for (j, (g, &theta)) in g_row.iter_mut().zip(theta_row).enumerate() {
-                let tau = taus[j % quantiles];
-                let (mut value, mut slope) = (0.0f32, 0.0f32);
-                for &y in y_row {
-                    let delta = y - theta;
-                    let weight = if delta < 0.0 { 1.0 - tau } else { tau };
-                    let c = delta.clamp(-1.0, 1.0);
-                    value += weight * c * (delta - 0.5 * c);
-                    slope += weight * c;
-                }
-                *g = -slope * scale;
-                row_sum += f64::from(value);
-            }
-            row_sum
-        })
+        .map(|((g_row, theta_row), y_row)| row_value_and_gradient(g_row, theta_row, y_row, &taus, scale))
         .collect();
     let total: f64 = row_sums.iter().sum();
     ((total * f64::from(scale)) as f32, grad)
+}
+
+/// How many target atoms one atom's sums run over side by side: independent accumulators
+/// that the compiler keeps in vector registers (two AVX2 registers), instead of one serial
+/// chain of additions per atom.
+const LANES: usize = 16;
+
+/// One row of [`quantile_huber_value_and_gradient`]: writes ∂L/∂θ for the row's atoms into
+/// `g_row` and returns the row's unscaled loss sum. Compiled for AVX2+FMA and SSE4.1 with
+/// runtime dispatch; no operation is fused, so every version gives the same bits.
+#[multiversion::multiversion(targets("x86_64+avx2+fma", "x86_64+sse4.1"))]
+fn row_value_and_gradient(
+    g_row: &mut [f32],
+    theta_row: &[f32],
+    y_row: &[f32],
+    taus: &[f32],
+    scale: f32,
+) -> f64 {
+    let (whole, rest) = y_row.split_at(y_row.len() / LANES * LANES);
+    let mut row_sum = 0.0f64;
+    for (j, (g, &theta)) in g_row.iter_mut().zip(theta_row).enumerate() {
+        let tau = taus[j % taus.len()];
+        let (mut value, mut slope) = ([0.0f32; LANES], [0.0f32; LANES]);
+        let mut add = |lane: usize, y: f32| {
+            let delta = y - theta;
+            let weight = if delta < 0.0 { 1.0 - tau } else { tau };
+            let c = delta.clamp(-1.0, 1.0);
+            value[lane] += weight * c * (delta - 0.5 * c);
+            slope[lane] += weight * c;
+        };
+        for chunk in whole.chunks_exact(LANES) {
+            for (lane, &y) in chunk.iter().enumerate() {
+                add(lane, y);
+            }
+        }
+        for (lane, &y) in rest.iter().enumerate() {
+            add(lane, y);
+        }
+        *g = -slope.iter().sum::<f32>() * scale;
+        row_sum += f64::from(value.iter().sum::<f32>());
+    }
+    row_sum
 }
 
 /// The fused form on a CPU device: the value from one pass, and a surrogate whose gradient
