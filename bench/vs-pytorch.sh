@@ -23,7 +23,8 @@ esac
 first_rate() { "$python" -c 'import json, sys; print(json.load(sys.stdin)["results"][0]["grad_steps_per_s"])'; }
 ours=() theirs=()
 for _ in $(seq "$rounds"); do
-  ours+=("$("$legnav" bench learner --device "$device" --algo sac --batch "$batch" --no-acting \
+  # Two threads on both sides (legnav's learner commands otherwise take one more than the cores).
+  ours+=("$("$legnav" --threads 2 bench learner --device "$device" --algo sac --batch "$batch" --no-acting \
     --seconds "$seconds" --json | first_rate)")
   theirs+=("$(env "${torch_env[@]}" "$python" bench/calf_sac_torch.py --batch "$batch" --seconds "$seconds" --threads 2 | first_rate)")
 done

@@ -14,11 +14,31 @@ use legnav::commands::{
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// Tells mimalloc never to give freed pages back to the kernel. By default it does so a
+/// second after they are freed, and the learner's multi-megabyte tensors (a CALF update's
+/// im2col buffers reach 26 MB) then come back as fresh pages that the kernel zeroes on first
+/// touch: 15 k page faults in 5 s of CALF-TQC updates, 5 % of the update in `clear_page`,
+/// against 0.5 k with the pages kept. The process holds its peak, which it reaches on every
+/// update anyway.
+fn keep_freed_pages() {
+    // SAFETY: `mi_option_set` only stores an integer option; it is thread-safe and valid at any
+    // time, and `mi_option_purge_delay` is one of its options (−1: never purge).
+    #[allow(unsafe_code)]
+    unsafe {
+        libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1);
+    }
+}
+
+/// `mi_option_purge_delay` in mimalloc's `mi_option_e` (v2 and v3), which `libmimalloc-sys`
+/// does not name.
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
 /// LegNav: train and evaluate robots that navigate among pedestrians seen as legs by a 2D LiDAR.
 #[derive(Parser)]
 #[command(name = "legnav", version, about)]
 struct Cli {
-    /// Worker threads for batched simulation (default: one per core).
+    /// Worker threads (default: one per core, and one more for commands whose work is learner
+    /// updates: `learner`, `train --single-process`, `bench learner`, `bench rl`).
     #[arg(long, global = true)]
     threads: Option<usize>,
     /// Log format on stderr.
@@ -71,6 +91,7 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
+    keep_freed_pages();
     match run(Cli::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
@@ -79,6 +100,31 @@ fn main() -> std::process::ExitCode {
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+impl Command {
+    /// Whether this command's own work is the learner's gradient steps (see [`learner_threads`]).
+    fn runs_learner_updates(&self) -> bool {
+        match self {
+            Self::Learner(_) => true,
+            Self::Train(args) => args.single_process,
+            Self::Bench(args) => {
+                matches!(args.what, bench::BenchCommand::Learner { .. } | bench::BenchCommand::Rl { .. })
+            }
+            _ => false,
+        }
+    }
+}
+
+/// The thread pool of a process that runs learner updates, when `--threads` does not say: one
+/// thread more than the cores. flex runs a batched product of four or more matrices one matrix
+/// per thread, so TQC's five critics on two threads go three and two, and one core idles for a
+/// fifth of every critic product; three threads let the kernel share two cores out evenly.
+/// Measured on 2 cores: Pendulum TQC 42 → 47 env-steps/s, CALF-TQC 8.1 → 9.2 gradient steps/s,
+/// CALF-SAC (whose two critics split evenly) unchanged. Values do not depend on the thread
+/// count, so this changes speed only.
+fn learner_threads(cores: usize) -> usize {
+    cores + 1
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -97,7 +143,11 @@ fn run(cli: Cli) -> Result<()> {
         Some(refused) if refused.is_empty() => {}
         Some(refused) => tracing::warn!(?refused, "glibc refused heap settings for LibTorch's tensors"),
     }
-    if let Some(n) = cli.threads {
+    let threads = cli.threads.or_else(|| {
+        let cores = std::thread::available_parallelism().map_or(1, usize::from);
+        cli.command.runs_learner_updates().then(|| learner_threads(cores))
+    });
+    if let Some(n) = threads {
         rayon::ThreadPoolBuilder::new()
             .num_threads(n)
             .build_global()
@@ -118,5 +168,39 @@ fn run(cli: Cli) -> Result<()> {
         Command::Status(args) => status::run(args),
         Command::Model(args) => model::run(args),
         Command::Bench(args) => bench::run(args),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// Option 15 is the purge delay: its default, 1000 ms, is no other option's, and setting it
+    /// reads back.
+    use clap::Parser;
+
+    /// Learner updates get one thread more than the cores, nothing else does.
+    #[test]
+    fn only_learner_commands_get_the_extra_thread() {
+        let runs = |line: &str| {
+            let cli = super::Cli::try_parse_from(line.split_whitespace()).unwrap();
+            cli.command.runs_learner_updates()
+        };
+        assert!(runs("legnav bench rl --env pendulum --algo tqc"));
+        assert!(runs("legnav bench learner --algo sac,tqc"));
+        assert!(runs("legnav train --single-process --preset smoke"));
+        assert!(!runs("legnav train --preset smoke"));
+        assert!(!runs("legnav bench sim"));
+        assert!(!runs("legnav eval --policy mppi --out out"));
+        assert_eq!(super::learner_threads(2), 3);
+    }
+
+    #[test]
+    #[allow(unsafe_code)]
+    fn the_option_set_is_the_purge_delay() {
+        // SAFETY: reading an integer option.
+        let default = unsafe { libmimalloc_sys::mi_option_get(super::MI_OPTION_PURGE_DELAY) };
+        assert_eq!(default, 1000, "not mimalloc's purge delay (or MIMALLOC_PURGE_DELAY is set)");
+        super::keep_freed_pages();
+        // SAFETY: as above.
+        assert_eq!(unsafe { libmimalloc_sys::mi_option_get(super::MI_OPTION_PURGE_DELAY) }, -1);
     }
 }
