@@ -38,7 +38,8 @@ const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 #[command(name = "legnav", version, about)]
 struct Cli {
     /// Worker threads (default: one per core, and one more for commands whose work is learner
-    /// updates: `learner`, `train --single-process`, `bench learner`, `bench rl`).
+    /// updates: `learner`, `train --single-process`, `bench learner`, `bench rl`; the learner
+    /// that `legnav train` starts beside its actors keeps one per core).
     #[arg(long, global = true)]
     threads: Option<usize>,
     /// Log format on stderr.
