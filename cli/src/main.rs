@@ -174,8 +174,6 @@ fn run(cli: Cli) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    /// Option 15 is the purge delay: its default, 1000 ms, is no other option's, and setting it
-    /// reads back.
     use clap::Parser;
 
     /// Learner updates get one thread more than the cores, nothing else does.
@@ -194,6 +192,8 @@ mod tests {
         assert_eq!(super::learner_threads(2), 3);
     }
 
+    /// Option 15 is the purge delay: its default, 1000 ms, is no other option's, and setting it
+    /// reads back.
     #[test]
     #[allow(unsafe_code)]
     fn the_option_set_is_the_purge_delay() {
