@@ -105,9 +105,12 @@ fn main() -> std::process::ExitCode {
 
 impl Command {
     /// Whether this command's own work is the learner's gradient steps (see [`learner_threads`]).
+    /// Not the learner `legnav train` starts (`--supervisor-pid`): it shares its cores with the
+    /// actors (`bench train --preset smoke --actors 1`: 509 / 515 env-steps/s with the extra
+    /// thread, 547 / 566 without).
     fn runs_learner_updates(&self) -> bool {
         match self {
-            Self::Learner(_) => true,
+            Self::Learner(args) => args.supervisor_pid.is_none(),
             Self::Train(args) => args.single_process,
             Self::Bench(args) => {
                 matches!(args.what, bench::BenchCommand::Learner { .. } | bench::BenchCommand::Rl { .. })
@@ -187,6 +190,8 @@ mod tests {
         assert!(runs("legnav bench learner --algo sac,tqc"));
         assert!(runs("legnav train --single-process --preset smoke"));
         assert!(!runs("legnav train --preset smoke"));
+        assert!(runs("legnav learner --config c.toml --run-dir run"));
+        assert!(!runs("legnav learner --config c.toml --run-dir run --supervisor-pid 1"));
         assert!(!runs("legnav bench sim"));
         assert!(!runs("legnav eval --policy mppi --out out"));
         assert_eq!(super::learner_threads(2), 3);

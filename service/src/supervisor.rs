@@ -56,10 +56,7 @@ fn spawn_learner(o: &TrainServiceOptions, resume: bool) -> Result<Child> {
         .arg(o.metrics_addr.map_or_else(|| "off".to_string(), |a| a.to_string()))
         .arg("--supervisor-pid")
         .arg(std::process::id().to_string())
-        .args(["--transport", o.transport.name()])
-        // One thread per core: the learner shares this host with the actors (a learner alone
-        // on its host takes one more by default, for TQC's five critics).
-        .args(["--threads", &local_cores().to_string()]);
+        .args(["--transport", o.transport.name()]);
     if resume {
         cmd.arg("--resume");
     }
@@ -68,10 +65,6 @@ fn spawn_learner(o: &TrainServiceOptions, resume: bool) -> Result<Child> {
         cmd.env("LEGNAV_TOKEN", t);
     }
     cmd.stdin(Stdio::null()).spawn().doing(|| "starting the learner process".into())
-}
-
-fn local_cores() -> usize {
-    std::thread::available_parallelism().map_or(1, usize::from)
 }
 
 fn wait_for_addr(run_dir: &Path, learner: &mut Child) -> Result<String> {
