@@ -16,6 +16,16 @@ fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
+/// `legnav eval` of `what` (`--policy P`, `--snapshots RUN`) over two episodes of Random at
+/// v_max 1 m/s, into `out`.
+fn tiny_eval(what: &[&str], out: &Path) -> Output {
+    let mut args = vec!["eval"];
+    args.extend_from_slice(what);
+    args.extend(["--suite", "custom", "--scenarios", "random", "--vmax", "1", "--episodes", "2"]);
+    args.extend(["--out", out.to_str().unwrap()]);
+    legnav(&args)
+}
+
 fn write(dir: &Path, name: &str, text: &str) -> String {
     let p = dir.join(name);
     std::fs::write(&p, text).unwrap();
@@ -458,21 +468,7 @@ fn train_single_process_ppo_writes_a_run_and_resumes_it() {
     }
     // The policy evaluates like any other.
     let eval_dir = dir.path().join("eval");
-    let out = legnav(&[
-        "eval",
-        "--policy",
-        run_s,
-        "--suite",
-        "custom",
-        "--scenarios",
-        "random",
-        "--vmax",
-        "1",
-        "--episodes",
-        "2",
-        "--out",
-        eval_dir.to_str().unwrap(),
-    ]);
+    let out = tiny_eval(&["--policy", run_s], &eval_dir);
     assert!(out.status.success(), "{}", stderr(&out));
     // The service's learner is off-policy: it refuses the preset and says what to do.
     let out = legnav(&["train", "--config", &config, "--run-dir", dir.path().join("svc").to_str().unwrap()]);
@@ -488,7 +484,7 @@ fn train_single_process_writes_a_run_and_resumes_it() {
         .replace("envs = 16", "envs = 4")
         .replace("total_env_steps = 200_000", "total_env_steps = 480")
         .replace("checkpoint_every_env_steps = 20_000", "checkpoint_every_env_steps = 240")
-        .replace("log_every_env_steps = 2_000", "log_every_env_steps = 160")
+        .replace("log_every_env_steps = 2_000", "log_every_env_steps = 160\nkeep_policy_snapshots = true")
         .replace("batch_size = 128", "batch_size = 8")
         .replace("learning_starts = 2_000", "learning_starts = 80")
         .replace("updates_per_transition = 0.0625", "updates_per_transition = 0.25");
@@ -531,6 +527,34 @@ fn train_single_process_writes_a_run_and_resumes_it() {
         let alpha = series["train/alpha"][3][1].as_f64().unwrap();
         assert!(alpha > 0.0 && alpha < 1.0, "α {alpha}");
     }
+    // Every checkpoint kept its policy (240 and 480 env steps, then 640 after the resume),
+    // named by its counts, each the policy of those updates.
+    let kept = legnav_policy::run_dir::RunDir::new(&run).list_snapshots().unwrap();
+    let counts: Vec<(u64, u64)> = kept.iter().map(|k| (k.updates, k.env_steps)).collect();
+    assert_eq!(counts, [(40, 240), (100, 480), (140, 640)]);
+    for k in &kept {
+        let header =
+            legnav_policy::policy_file::read_policy_header(&std::fs::read(&k.path).unwrap(), "snapshot")
+                .unwrap();
+        assert_eq!(header.updates, k.updates, "{}", k.path.display());
+    }
+    // `eval --snapshots` scores each of them into the run's test-suite curve.
+    let curve_dir = dir.path().join("curve");
+    let out = tiny_eval(&["--snapshots", run_s], &curve_dir);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let csv = std::fs::read_to_string(curve_dir.join("snapshots.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().skip(1).collect();
+    assert_eq!(rows.len(), 3, "{csv}");
+    for (row, (updates, steps)) in rows.iter().zip(counts) {
+        assert!(row.starts_with(&format!("{updates},{steps},2,")), "{csv}");
+    }
+    let table = std::fs::read_to_string(curve_dir.join("table.md")).unwrap();
+    assert!(table.contains("| run@100 |"), "{table}");
+    assert_eq!(&std::fs::read(curve_dir.join("snapshots.png")).unwrap()[1..4], b"PNG");
+    // A run that kept none says how to keep them.
+    let out =
+        legnav(&["eval", "--snapshots", dir.path().to_str().unwrap(), "--out", curve_dir.to_str().unwrap()]);
+    assert!(!out.status.success() && stderr(&out).contains("keep_policy_snapshots"), "{}", stderr(&out));
     // The learning curves from the run's TensorBoard scalars.
     let out = legnav(&["report", run_s]);
     assert!(out.status.success(), "{}", stderr(&out));

@@ -934,3 +934,45 @@ fn serving_beyond_loopback_needs_a_token_or_tls() {
         assert!(!run.exists(), "{args:?} created its run directory");
     }
 }
+
+/// A service run whose preset keeps policy snapshots: every learner checkpoint, the final one
+/// at SIGTERM included, leaves the policy of exactly its updates in `snapshots/`, named by its
+/// updates and env steps.
+#[test]
+fn a_service_run_keeps_a_policy_snapshot_at_each_checkpoint() {
+    let mut preset = legnav_service::preset::TrainPreset::builtin("smoke").unwrap();
+    preset.run.keep_policy_snapshots = true;
+    preset.service.checkpoint_every_updates = 20;
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let config = dir.path().join("snapshots.toml");
+    std::fs::write(&config, preset.to_toml()).unwrap();
+    let train = legnav()
+        .args(["train", "--config", config.to_str().unwrap(), "--run-dir", run.to_str().unwrap()])
+        .env("LEGNAV_TOKEN", SUPERVISED_TOKEN)
+        .spawn()
+        .unwrap();
+    let mut procs = Killed(vec![train]);
+    let addr = wait_addr(&run);
+    let s = wait_status(&addr, 120, "two checkpoints' worth of updates", |s| u(s, "learner_updates") >= 45);
+    terminate(&mut procs.0[0]);
+    assert!(wait_stopped(&mut procs.0[0]).success());
+    let kept = legnav_policy::run_dir::RunDir::new(&run).list_snapshots().unwrap();
+    let updates: Vec<u64> = kept.iter().map(|k| k.updates).collect();
+    assert!(updates.len() >= 3 && updates[..2] == [20, 40], "kept at {updates:?}");
+    let last = kept.last().unwrap();
+    assert!(last.updates >= u(&s, "learner_updates"), "the final checkpoint kept no snapshot: {updates:?}");
+    assert!(kept.windows(2).all(|w| w[0].env_steps <= w[1].env_steps), "{kept:?}");
+    assert!(kept[0].env_steps > 0);
+    for k in &kept {
+        let header =
+            legnav_policy::policy_file::read_policy_header(&std::fs::read(&k.path).unwrap(), "snapshot")
+                .unwrap();
+        assert_eq!(header.updates, k.updates, "{}", k.path.display());
+    }
+    // The last snapshot is the final checkpoint's policy, byte for byte.
+    assert_eq!(
+        std::fs::read(&last.path).unwrap(),
+        std::fs::read(run.join("checkpoint/policy.safetensors")).unwrap()
+    );
+}

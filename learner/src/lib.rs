@@ -42,6 +42,8 @@ pub struct LearnerSettings {
     pub tolerance_updates: f64,
     pub publish_every_updates: u64,
     pub checkpoint_every_updates: u64,
+    /// Keep each checkpoint's policy in the run's `snapshots/`.
+    pub keep_policy_snapshots: bool,
     pub max_policy_lag: u64,
     pub replay_capacity: usize,
     pub seed: u64,
@@ -283,6 +285,15 @@ impl LearnerCore {
                 &legnav_policy::run_dir::RunDir::new(&self.settings.run_dir).policy(),
                 &w.policy,
             )?;
+        }
+        if self.settings.keep_policy_snapshots {
+            // The checkpoint's own policy file: the networks just saved, not the last weights
+            // published (which may be a few updates older).
+            let policy = dir.join(legnav_policy::run_dir::RunDir::POLICY_FILE);
+            let bytes = std::fs::read(&policy)
+                .map_err(|source| CheckpointError::Io { path: policy.clone(), source })?;
+            let run = legnav_policy::run_dir::RunDir::new(&self.settings.run_dir);
+            run.keep_snapshot(self.learner.updates(), self.state.limiter.inserted, &bytes)?;
         }
         tracing::info!(updates = self.learner.updates(), dir = %dir.display(), "checkpoint written");
         Ok(())

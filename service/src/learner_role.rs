@@ -286,6 +286,7 @@ fn learner_core(
         tolerance_updates: preset.service.tolerance_updates,
         publish_every_updates: preset.service.publish_every_updates,
         checkpoint_every_updates: preset.service.checkpoint_every_updates,
+        keep_policy_snapshots: preset.run.keep_policy_snapshots,
         max_policy_lag: preset.service.max_policy_lag,
         replay_capacity: preset.run.replay_capacity,
         seed: preset.seed,

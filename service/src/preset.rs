@@ -106,6 +106,10 @@ pub struct RunSection {
     /// [`crate::device`]). Actors always act on `flex`.
     #[serde(default)]
     pub device: legnav_policy::device::ComputeDevice,
+    /// Keep the policy of every checkpoint in `RUN_DIR/snapshots/` (about 1 MB each), for
+    /// `legnav eval --snapshots` and so that no good policy of a long run is overwritten.
+    #[serde(default)]
+    pub keep_policy_snapshots: bool,
 }
 
 const BUILTIN: [(&str, &str); 7] = [
@@ -146,6 +150,9 @@ pub struct PpoRunSection {
     /// Checkpoints and log lines come after the first rollout that reaches each multiple.
     pub checkpoint_every_env_steps: usize,
     pub log_every_env_steps: usize,
+    /// As [`RunSection::keep_policy_snapshots`].
+    #[serde(default)]
+    pub keep_policy_snapshots: bool,
 }
 
 impl PpoPreset {

@@ -7,9 +7,11 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use legnav_control::ControllerSpec;
+use legnav_control::{ControllerKind, ControllerSpec};
+use legnav_eval::report::snapshots::{self, Reference, SnapshotPoint};
 use legnav_eval::report::{self, dashboard};
 use legnav_eval::runner::{self, ControllerRun, Suite, SuiteKind};
+use legnav_policy::run_dir::RunDir;
 use legnav_sim::SimConfig;
 use serde_json::json;
 
@@ -24,6 +26,8 @@ pub struct EvalOptions {
     pub first_waypoint: bool,
     pub scenario_files: Vec<PathBuf>,
     pub batch: usize,
+    /// A run directory whose kept policy snapshots are evaluated too, into a curve.
+    pub snapshots: Option<PathBuf>,
     pub out: PathBuf,
 }
 
@@ -34,10 +38,16 @@ pub struct EvalOutput {
 }
 
 pub fn evaluate(opts: &EvalOptions) -> Result<EvalOutput> {
-    if opts.policies.is_empty() {
-        bail!("give at least one --policy (zero, straight, dwa, mppi, or a policy file)");
+    if opts.policies.is_empty() && opts.snapshots.is_none() {
+        bail!(
+            "give at least one --policy (zero, straight, dwa, mppi, or a policy file) or --snapshots RUN_DIR"
+        );
     }
-    let specs = opts.policies.iter().map(|p| ControllerSpec::parse(p)).collect::<Result<Vec<_>, _>>()?;
+    let mut specs = opts.policies.iter().map(|p| ControllerSpec::parse(p)).collect::<Result<Vec<_>, _>>()?;
+    let points = match &opts.snapshots {
+        Some(dir) => snapshot_specs(dir, &mut specs)?,
+        None => Vec::new(),
+    };
     let mut labels = std::collections::HashSet::new();
     if let Some(dup) = specs.iter().find(|s| !labels.insert(s.label.clone())) {
         bail!("two policies are labelled {:?}; name them with LABEL=SPEC", dup.label);
@@ -72,8 +82,71 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalOutput> {
         runs.push(run);
     }
     bar.finish_and_clear();
-    let files = write_outputs(&opts.out, &suite, &runs)?;
+    let mut files = write_outputs(&opts.out, &suite, &runs)?;
+    if let Some(dir) = &opts.snapshots {
+        files.extend(write_curve(&opts.out, &suite, dir, &points, &runs)?);
+    }
     Ok(EvalOutput { runs, files })
+}
+
+/// Adds a controller per snapshot the run at `dir` kept, labelled `RUN@UPDATES`.
+fn snapshot_specs(dir: &Path, specs: &mut Vec<ControllerSpec>) -> Result<Vec<SnapshotPoint>> {
+    let run = RunDir::new(dir);
+    let kept = run.list_snapshots().with_context(|| format!("listing {}", run.snapshots().display()))?;
+    if kept.is_empty() {
+        bail!(
+            "{} holds no policy snapshots: a run keeps them when its preset sets `keep_policy_snapshots = true` \
+             under [run]",
+            run.snapshots().display()
+        );
+    }
+    let id = run.run_id();
+    Ok(kept
+        .into_iter()
+        .map(|s| {
+            let label = format!("{id}@{}", s.updates);
+            specs.push(ControllerSpec { label: label.clone(), kind: ControllerKind::Learned(s.path) });
+            SnapshotPoint { label, updates: s.updates, env_steps: s.env_steps }
+        })
+        .collect())
+}
+
+/// `snapshots.md`, `.csv` and `.png`: the snapshots' scores against env steps.
+fn write_curve(
+    out: &Path,
+    suite: &Suite,
+    run_dir: &Path,
+    points: &[SnapshotPoint],
+    runs: &[ControllerRun],
+) -> Result<Vec<PathBuf>> {
+    let records: Vec<_> = runs.iter().flat_map(|r| r.records.iter().cloned()).collect();
+    let rows = snapshots::curve_rows(points, &records);
+    let protocol = if suite.first_waypoint_only { "first waypoint only" } else { "full waypoint chains" };
+    let caption = format!(
+        "Policy snapshots of {}: {} episodes per cell, seed {}, {protocol}.",
+        run_dir.display(),
+        suite.episodes_per_cell,
+        suite.seed
+    );
+    // The paper's CALF-SAC row (Table 3) is the bar for the table suite.
+    let reference = (suite.kind == SuiteKind::Table).then(|| Reference {
+        name: "paper CALF-SAC".into(),
+        sr: 88.3,
+        acr: 10.1,
+    });
+    let mut files = Vec::new();
+    for (name, text) in [
+        ("snapshots.md", snapshots::curve_markdown(&rows, &caption)),
+        ("snapshots.csv", snapshots::curve_csv(&rows)),
+    ] {
+        let path = out.join(name);
+        write(&path, text.as_bytes())?;
+        files.push(path);
+    }
+    let path = out.join("snapshots.png");
+    snapshots::write_curve_png(&rows, reference.as_ref(), &caption, &path)?;
+    files.push(path);
+    Ok(files)
 }
 
 /// The suite, the simulator configuration and every controller's parameters.
@@ -165,8 +238,13 @@ pub struct Args {
     pub config: ConfigArgs,
     /// `zero`, `straight`, `dwa[:FILE.toml]`, `mppi[:FILE.toml]`, a policy file or a run directory; `LABEL=SPEC`
     /// names the row. Give it once per method.
-    #[arg(long = "policy", required = true)]
+    #[arg(long = "policy", required_unless_present = "snapshots")]
     pub policies: Vec<String>,
+    /// A training run directory: evaluate every policy snapshot it kept (`RUN_DIR/snapshots/`,
+    /// see `keep_policy_snapshots`) beside the `--policy` rows, and write the run's test-suite
+    /// curve (`snapshots.md`, `.csv`, `.png`: SR and ACR against env steps).
+    #[arg(long, value_name = "RUN_DIR")]
+    pub snapshots: Option<PathBuf>,
     #[arg(long, value_enum, default_value = "table")]
     pub suite: SuiteArg,
     /// Episodes per cell (per scenario for the table, per scenario and v_max for the dashboard).
@@ -205,6 +283,7 @@ pub fn run(args: Args) -> Result<()> {
         first_waypoint,
         scenario_file,
         batch,
+        snapshots,
         out,
     } = args;
     let suite = match suite {
@@ -223,6 +302,7 @@ pub fn run(args: Args) -> Result<()> {
         first_waypoint,
         scenario_files: scenario_file,
         batch,
+        snapshots,
         out,
     })?;
     for f in &result.files {

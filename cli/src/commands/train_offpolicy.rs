@@ -174,7 +174,7 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
             next_log = p.env_steps + preset.run.log_every_env_steps;
         }
         if p.env_steps >= next_checkpoint || done {
-            save(&trainer, &run_dir, profile)?;
+            save(&trainer, &run_dir, profile, preset.run.keep_policy_snapshots)?;
             next_checkpoint = p.env_steps + preset.run.checkpoint_every_env_steps;
         }
     }
@@ -183,12 +183,20 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
     Ok(())
 }
 
-fn save(trainer: &OffPolicyTrainer, run_dir: &Path, profile: Option<&str>) -> Result<()> {
+fn save(
+    trainer: &OffPolicyTrainer,
+    run_dir: &Path,
+    profile: Option<&str>,
+    keep_snapshot: bool,
+) -> Result<()> {
     let run = RunDir::new(run_dir);
     trainer.save(&run.checkpoint(), profile)?;
     let bytes =
         trainer.learner.policy_bytes(trainer.learner.updates(), profile).map_err(anyhow::Error::msg)?;
     legnav_policy::durable::write_atomically(&run.policy(), &bytes)?;
+    if keep_snapshot {
+        run.keep_snapshot(trainer.learner.updates(), trainer.progress().env_steps as u64, &bytes)?;
+    }
     info!(updates = trainer.learner.updates(), "checkpoint written");
     Ok(())
 }

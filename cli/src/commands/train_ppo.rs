@@ -195,7 +195,7 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
             next_log = next_multiple(ppo.env_steps, preset.run.log_every_env_steps);
         }
         if ppo.env_steps >= next_checkpoint || done {
-            save(&ppo, &run_dir, profile)?;
+            save(&ppo, &run_dir, profile, preset.run.keep_policy_snapshots)?;
             next_checkpoint = next_multiple(ppo.env_steps, preset.run.checkpoint_every_env_steps);
         }
     }
@@ -204,11 +204,14 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
     Ok(())
 }
 
-fn save(ppo: &Ppo, run_dir: &Path, profile: Option<&str>) -> Result<()> {
+fn save(ppo: &Ppo, run_dir: &Path, profile: Option<&str>, keep_snapshot: bool) -> Result<()> {
     let run = RunDir::new(run_dir);
     ppo.save_trainer(&run.checkpoint(), profile)?;
     let bytes = ppo.policy_bytes(ppo.updates(), profile).map_err(anyhow::Error::msg)?;
     legnav_policy::durable::write_atomically(&run.policy(), &bytes)?;
+    if keep_snapshot {
+        run.keep_snapshot(ppo.updates(), ppo.env_steps as u64, &bytes)?;
+    }
     info!(updates = ppo.updates(), "checkpoint written");
     Ok(())
 }

@@ -109,7 +109,7 @@ pub fn write_learning_curves(series: &Series, title: &str, path: &Path) -> Resul
 }
 
 /// 1 500 → "1.5k", 2 000 000 → "2M".
-fn format_steps(x: f64) -> String {
+pub(crate) fn format_steps(x: f64) -> String {
     match x {
         x if x >= 1e6 => format!("{}M", trim(x / 1e6)),
         x if x >= 1e3 => format!("{}k", trim(x / 1e3)),
