@@ -172,11 +172,12 @@ fn a_policy_drives_the_simulated_robot_exactly_as_in_process() {
     std::fs::write(&policy, learner.policy_bytes(0, Some("paper")).expect("bytes")).expect("write");
     lockstep_matches_in_process(&learned, "paper", policy.to_str().expect("utf-8"), "random", 7);
     // The shipped CALF-SAC policy drives the robot to its goal over ROS 2, with the commands of
-    // the same episode in process. Random at v_max 0.9: of seeds 1–7 it completed 3, 4 and 5
-    // here (it collides in the others); two of those three must reach the goal, so that a
-    // machine whose floating point turns one marginal episode the other way does not fail it.
+    // the same episode in process. Random at v_max 0.9, humans reacting: of seeds 1–16 it
+    // reached the goal in 5, 8, 10, 11, 12 and 16 here (in the others a pedestrian walks into
+    // it, or it into one); two of the three longest must reach the goal, so that a machine
+    // whose floating point turns one marginal episode the other way does not fail it.
     let file = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/calf-sac.safetensors");
-    let reached = [3, 4, 5]
+    let reached = [8, 10, 11]
         .into_iter()
         .filter(|&seed| {
             let shipped = dir.path().join(format!("shipped-{seed}"));
