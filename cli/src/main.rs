@@ -197,6 +197,22 @@ mod tests {
         assert_eq!(super::learner_threads(2), 3);
     }
 
+    /// `legnav train --help` names every built-in preset (its list had fallen behind).
+    #[test]
+    fn the_train_help_names_every_built_in_preset() {
+        use clap::CommandFactory;
+        let cli = super::Cli::command();
+        let train = cli.find_subcommand("train").unwrap();
+        let preset = train.get_arguments().find(|a| a.get_id() == "preset").unwrap();
+        let help = preset.get_help().unwrap().to_string();
+        let names = legnav_service::preset::TrainPreset::builtin_names()
+            .into_iter()
+            .chain(legnav_service::preset::PpoPreset::builtin_names());
+        for name in names {
+            assert!(help.split([' ', ',']).any(|w| w == name), "{name} is not in {help:?}");
+        }
+    }
+
     /// Option 15 is the purge delay: its default, 1000 ms, is no other option's, and setting it
     /// reads back.
     #[test]

@@ -976,3 +976,32 @@ fn a_service_run_keeps_a_policy_snapshot_at_each_checkpoint() {
         std::fs::read(run.join("checkpoint/policy.safetensors")).unwrap()
     );
 }
+
+/// `legnav train --resume DIR --steps N` extends the run's budget: the override reaches the
+/// learner through the run's config.toml (it stopped at once with "budget spent" before).
+#[test]
+fn a_resume_with_more_steps_trains_on_to_them() {
+    let mut preset = legnav_service::preset::TrainPreset::builtin("smoke").unwrap();
+    preset.run.keep_policy_snapshots = true;
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let config = dir.path().join("budget.toml");
+    std::fs::write(&config, preset.to_toml()).unwrap();
+    let train = |args: &[&str]| {
+        let status =
+            legnav().args(["train"]).args(args).env("LEGNAV_TOKEN", SUPERVISED_TOKEN).status().unwrap();
+        assert!(status.success(), "legnav train {args:?}: {status}");
+    };
+    let last_env_steps = || {
+        let kept = legnav_policy::run_dir::RunDir::new(&run).list_snapshots().unwrap();
+        kept.iter().map(|k| k.env_steps).max().unwrap_or(0)
+    };
+    train(&["--config", config.to_str().unwrap(), "--run-dir", run.to_str().unwrap(), "--steps", "1200"]);
+    let first = last_env_steps();
+    assert!((1200..2400).contains(&first), "the first budget ended at {first} env steps");
+    train(&["--resume", run.to_str().unwrap(), "--steps", "2400"]);
+    let second = last_env_steps();
+    assert!(second >= 2400, "the resumed run stopped at {second} env steps, before its new budget");
+    let saved = legnav_service::preset::TrainPreset::of_run(&run).unwrap();
+    assert_eq!(saved.service.total_env_steps, 2400, "config.toml does not hold the resume's budget");
+}

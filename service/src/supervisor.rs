@@ -182,9 +182,15 @@ pub fn run_train(mut o: TrainServiceOptions) -> Result<()> {
             o.run_dir.display()
         )));
     }
-    if !o.resume {
-        write_file(&RunDir::new(&o.run_dir).config(), o.preset.to_toml().as_bytes())?;
+    // The learner reads its settings from the run's config.toml, so the file must hold what
+    // this run uses: a resume's overrides (`--steps`, `--seed`, `--device`, ...) go into it,
+    // as the single-process trainer's do (they were lost on the way to the learner before).
+    let config = RunDir::new(&o.run_dir).config();
+    let resolved = o.preset.to_toml();
+    if o.resume && std::fs::read_to_string(&config).is_ok_and(|saved| saved != resolved) {
+        tracing::info!(config = %config.display(), "the resume's overrides go into the run's config");
     }
+    write_file(&config, resolved.as_bytes())?;
     // A run is authenticated by default: without a token given, it makes its own.
     if o.token.is_none() {
         o.token = Some(run_token(&RunDir::new(&o.run_dir))?);

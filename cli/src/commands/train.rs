@@ -14,7 +14,8 @@ pub struct Args {
     /// Run everything in this process (the reference the service is checked against).
     #[arg(long)]
     pub single_process: bool,
-    /// A built-in preset: smoke, sac-quick, tqc-quick.
+    /// A built-in preset: smoke, sac-quick, tqc-quick, tagd-sac-quick, sac-2core, sac, tqc
+    /// (service and single process), ppo-quick (single process).
     #[arg(long, conflicts_with = "config")]
     pub preset: Option<String>,
     /// A preset file (TOML; see `service/presets/`).
@@ -23,7 +24,8 @@ pub struct Args {
     /// Where checkpoints, logs and the resolved config go (default runs/<preset>-<time>).
     #[arg(long, value_name = "DIR")]
     pub run_dir: Option<PathBuf>,
-    /// Continue the run in DIR from its checkpoint.
+    /// Continue the run in DIR from its checkpoint; the overrides given with it (`--steps`,
+    /// `--seed`, `--device`, `--actors`, ...) go into the run's `config.toml`.
     #[arg(long, value_name = "DIR", conflicts_with_all = ["preset", "config", "run_dir"])]
     pub resume: Option<PathBuf>,
     /// Override the preset's total env steps.
