@@ -484,7 +484,7 @@ fn train_single_process_writes_a_run_and_resumes_it() {
         .replace("envs = 16", "envs = 4")
         .replace("total_env_steps = 200_000", "total_env_steps = 480")
         .replace("checkpoint_every_env_steps = 20_000", "checkpoint_every_env_steps = 240")
-        .replace("log_every_env_steps = 2_000", "log_every_env_steps = 160\nkeep_policy_snapshots = true")
+        .replace("log_every_env_steps = 2_000", "log_every_env_steps = 160")
         .replace("batch_size = 128", "batch_size = 8")
         .replace("learning_starts = 2_000", "learning_starts = 80")
         .replace("updates_per_transition = 0.0625", "updates_per_transition = 0.25");
@@ -506,7 +506,16 @@ fn train_single_process_writes_a_run_and_resumes_it() {
     }
     let resolved = std::fs::read_to_string(run.join("config.toml")).unwrap();
     assert!(resolved.contains("batch_size = 8"), "{resolved}");
-    let out = legnav(&["train", "--single-process", "--resume", run_s, "--steps", "640"]);
+    assert!(!run.join("snapshots").exists(), "a preset without keep_policy_snapshots kept some");
+    let out = legnav(&[
+        "train",
+        "--single-process",
+        "--resume",
+        run_s,
+        "--steps",
+        "640",
+        "--keep-policy-snapshots",
+    ]);
     assert!(out.status.success(), "{}", stderr(&out));
     let progress = lines(&run.join("progress.jsonl"));
     let last = progress.last().unwrap();
@@ -527,11 +536,14 @@ fn train_single_process_writes_a_run_and_resumes_it() {
         let alpha = series["train/alpha"][3][1].as_f64().unwrap();
         assert!(alpha > 0.0 && alpha < 1.0, "α {alpha}");
     }
-    // Every checkpoint kept its policy (240 and 480 env steps, then 640 after the resume),
-    // named by its counts, each the policy of those updates.
+    // From the resume with --keep-policy-snapshots on, each checkpoint keeps its policy (the
+    // last at 640 env steps), named by its counts; the run's config.toml says so now.
     let kept = legnav_policy::run_dir::RunDir::new(&run).list_snapshots().unwrap();
     let counts: Vec<(u64, u64)> = kept.iter().map(|k| (k.updates, k.env_steps)).collect();
-    assert_eq!(counts, [(40, 240), (100, 480), (140, 640)]);
+    assert_eq!(counts, [(140, 640)]);
+    assert!(
+        std::fs::read_to_string(run.join("config.toml")).unwrap().contains("keep_policy_snapshots = true")
+    );
     for k in &kept {
         let header =
             legnav_policy::policy_file::read_policy_header(&std::fs::read(&k.path).unwrap(), "snapshot")
@@ -544,12 +556,12 @@ fn train_single_process_writes_a_run_and_resumes_it() {
     assert!(out.status.success(), "{}", stderr(&out));
     let csv = std::fs::read_to_string(curve_dir.join("snapshots.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().skip(1).collect();
-    assert_eq!(rows.len(), 3, "{csv}");
+    assert_eq!(rows.len(), 1, "{csv}");
     for (row, (updates, steps)) in rows.iter().zip(counts) {
         assert!(row.starts_with(&format!("{updates},{steps},2,")), "{csv}");
     }
     let table = std::fs::read_to_string(curve_dir.join("table.md")).unwrap();
-    assert!(table.contains("| run@100 |"), "{table}");
+    assert!(table.contains("| run@140 |"), "{table}");
     assert_eq!(&std::fs::read(curve_dir.join("snapshots.png")).unwrap()[1..4], b"PNG");
     // A run that kept none says how to keep them.
     let out =

@@ -979,14 +979,11 @@ fn a_service_run_keeps_a_policy_snapshot_at_each_checkpoint() {
 
 /// `legnav train --resume DIR --steps N` extends the run's budget: the override reaches the
 /// learner through the run's config.toml (it stopped at once with "budget spent" before).
+/// `--keep-policy-snapshots` on a fresh service run keeps them.
 #[test]
 fn a_resume_with_more_steps_trains_on_to_them() {
-    let mut preset = legnav_service::preset::TrainPreset::builtin("smoke").unwrap();
-    preset.run.keep_policy_snapshots = true;
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let config = dir.path().join("budget.toml");
-    std::fs::write(&config, preset.to_toml()).unwrap();
     let train = |args: &[&str]| {
         let status =
             legnav().args(["train"]).args(args).env("LEGNAV_TOKEN", SUPERVISED_TOKEN).status().unwrap();
@@ -996,7 +993,16 @@ fn a_resume_with_more_steps_trains_on_to_them() {
         let kept = legnav_policy::run_dir::RunDir::new(&run).list_snapshots().unwrap();
         kept.iter().map(|k| k.env_steps).max().unwrap_or(0)
     };
-    train(&["--config", config.to_str().unwrap(), "--run-dir", run.to_str().unwrap(), "--steps", "1200"]);
+    // The snapshots' names tell where each budget ended.
+    train(&[
+        "--preset",
+        "smoke",
+        "--run-dir",
+        run.to_str().unwrap(),
+        "--steps",
+        "1200",
+        "--keep-policy-snapshots",
+    ]);
     let first = last_env_steps();
     assert!((1200..2400).contains(&first), "the first budget ended at {first} env steps");
     train(&["--resume", run.to_str().unwrap(), "--steps", "2400"]);
@@ -1004,4 +1010,5 @@ fn a_resume_with_more_steps_trains_on_to_them() {
     assert!(second >= 2400, "the resumed run stopped at {second} env steps, before its new budget");
     let saved = legnav_service::preset::TrainPreset::of_run(&run).unwrap();
     assert_eq!(saved.service.total_env_steps, 2400, "config.toml does not hold the resume's budget");
+    assert!(saved.run.keep_policy_snapshots);
 }

@@ -16,6 +16,8 @@ pub struct TrainOptions {
     pub run_dir: Option<PathBuf>,
     pub resume: Option<PathBuf>,
     pub steps: Option<usize>,
+    /// Turns `run.keep_policy_snapshots` on (never off).
+    pub keep_policy_snapshots: bool,
     pub seed: Option<u64>,
     pub envs: Option<usize>,
     /// Overrides the preset's `run.device`.

@@ -31,6 +31,10 @@ pub struct Args {
     /// Override the preset's total env steps.
     #[arg(long)]
     pub steps: Option<usize>,
+    /// Keep every checkpoint's policy in RUN_DIR/snapshots/ (the preset's
+    /// `run.keep_policy_snapshots`; with `--resume`, from this point of the run on).
+    #[arg(long)]
+    pub keep_policy_snapshots: bool,
     #[arg(long)]
     pub seed: Option<u64>,
     /// Single-process: override the number of environments.
@@ -68,6 +72,7 @@ pub fn run(args: Args) -> Result<()> {
         run_dir,
         resume,
         steps,
+        keep_policy_snapshots,
         seed,
         envs,
         device,
@@ -78,7 +83,17 @@ pub fn run(args: Args) -> Result<()> {
         metrics_addr,
     } = args;
     if single_process {
-        return in_this_process(&TrainOptions { preset, config, run_dir, resume, steps, seed, envs, device });
+        return in_this_process(&TrainOptions {
+            preset,
+            config,
+            run_dir,
+            resume,
+            steps,
+            keep_policy_snapshots,
+            seed,
+            envs,
+            device,
+        });
     }
     let (mut p, run_dir, resume) = match &resume {
         Some(dir) => (legnav_service::preset::TrainPreset::of_run(dir)?, dir.clone(), true),
@@ -97,6 +112,7 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(s) = steps {
         p.service.total_env_steps = s as u64;
     }
+    p.run.keep_policy_snapshots |= keep_policy_snapshots;
     if let Some(s) = seed {
         p.seed = s;
     }

@@ -45,6 +45,7 @@ fn load_preset(opts: &TrainOptions) -> Result<TrainPreset> {
     if let Some(steps) = opts.steps {
         preset.run.total_env_steps = steps;
     }
+    preset.run.keep_policy_snapshots |= opts.keep_policy_snapshots;
     if let Some(seed) = opts.seed {
         preset.seed = seed;
     }
@@ -65,6 +66,7 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
             if let Some(steps) = opts.steps {
                 preset.run.total_env_steps = steps;
             }
+            preset.run.keep_policy_snapshots |= opts.keep_policy_snapshots;
             if let Some(device) = opts.device {
                 preset.run.device = device;
             }

@@ -56,6 +56,7 @@ pub fn ppo_preset(opts: &TrainOptions) -> Result<Option<PpoPreset>> {
     if let Some(steps) = opts.steps {
         preset.run.total_env_steps = steps;
     }
+    preset.run.keep_policy_snapshots |= opts.keep_policy_snapshots;
     if let Some(seed) = opts.seed {
         preset.seed = seed;
     }
@@ -89,6 +90,7 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
             if let Some(steps) = opts.steps {
                 preset.run.total_env_steps = steps;
             }
+            preset.run.keep_policy_snapshots |= opts.keep_policy_snapshots;
             let ppo = Ppo::load_trainer(&RunDir::new(dir).checkpoint())
                 .with_context(|| format!("resuming from {}", dir.display()))?;
             if ppo.config() != &preset.ppo {
