@@ -11,6 +11,7 @@ use legnav_control::{ControllerKind, ControllerSpec};
 use legnav_eval::report::snapshots::{self, Reference, SnapshotPoint};
 use legnav_eval::report::{self, dashboard};
 use legnav_eval::runner::{self, ControllerRun, Suite, SuiteKind};
+use legnav_policy::policy_file::read_policy_header;
 use legnav_policy::run_dir::RunDir;
 use legnav_sim::SimConfig;
 use serde_json::json;
@@ -44,9 +45,9 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalOutput> {
         );
     }
     let mut specs = opts.policies.iter().map(|p| ControllerSpec::parse(p)).collect::<Result<Vec<_>, _>>()?;
-    let points = match &opts.snapshots {
-        Some(dir) => snapshot_specs(dir, &mut specs)?,
-        None => Vec::new(),
+    let kept = match &opts.snapshots {
+        Some(dir) => Some(snapshot_specs(dir, &mut specs)?),
+        None => None,
     };
     let mut labels = std::collections::HashSet::new();
     if let Some(dup) = specs.iter().find(|s| !labels.insert(s.label.clone())) {
@@ -83,32 +84,42 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalOutput> {
     }
     bar.finish_and_clear();
     let mut files = write_outputs(&opts.out, &suite, &runs)?;
-    if let Some(dir) = &opts.snapshots {
-        files.extend(write_curve(&opts.out, &suite, dir, &points, &runs)?);
+    if let (Some(dir), Some(kept)) = (&opts.snapshots, &kept) {
+        files.extend(write_curve(&opts.out, &suite, dir, kept, &runs)?);
     }
     Ok(EvalOutput { runs, files })
 }
 
+/// A run's snapshots as evaluated controllers, and the paper's row for their kind of policy.
+struct KeptSnapshots {
+    points: Vec<SnapshotPoint>,
+    reference: Option<Reference>,
+}
+
 /// Adds a controller per snapshot the run at `dir` kept, labelled `RUN@UPDATES`.
-fn snapshot_specs(dir: &Path, specs: &mut Vec<ControllerSpec>) -> Result<Vec<SnapshotPoint>> {
+fn snapshot_specs(dir: &Path, specs: &mut Vec<ControllerSpec>) -> Result<KeptSnapshots> {
     let run = RunDir::new(dir);
     let kept = run.list_snapshots().with_context(|| format!("listing {}", run.snapshots().display()))?;
-    if kept.is_empty() {
+    let Some(newest) = kept.last() else {
         bail!(
             "{} holds no policy snapshots: a run keeps them when its preset sets `keep_policy_snapshots = true` \
-             under [run]",
+             under [run], or `legnav train` is given --keep-policy-snapshots",
             run.snapshots().display()
         );
-    }
+    };
+    let bytes = std::fs::read(&newest.path).with_context(|| format!("reading {}", newest.path.display()))?;
+    let header = read_policy_header(&bytes, &newest.path.display().to_string())?;
+    let reference = snapshots::paper_row(header.model.name(), &header.algo);
     let id = run.run_id();
-    Ok(kept
+    let points = kept
         .into_iter()
         .map(|s| {
             let label = format!("{id}@{}", s.updates);
             specs.push(ControllerSpec { label: label.clone(), kind: ControllerKind::Learned(s.path) });
             SnapshotPoint { label, updates: s.updates, env_steps: s.env_steps }
         })
-        .collect())
+        .collect();
+    Ok(KeptSnapshots { points, reference })
 }
 
 /// `snapshots.md`, `.csv` and `.png`: the snapshots' scores against env steps.
@@ -116,11 +127,11 @@ fn write_curve(
     out: &Path,
     suite: &Suite,
     run_dir: &Path,
-    points: &[SnapshotPoint],
+    kept: &KeptSnapshots,
     runs: &[ControllerRun],
 ) -> Result<Vec<PathBuf>> {
     let records: Vec<_> = runs.iter().flat_map(|r| r.records.iter().cloned()).collect();
-    let rows = snapshots::curve_rows(points, &records);
+    let rows = snapshots::curve_rows(&kept.points, &records);
     let protocol = if suite.first_waypoint_only { "first waypoint only" } else { "full waypoint chains" };
     let caption = format!(
         "Policy snapshots of {}: {} episodes per cell, seed {}, {protocol}.",
@@ -128,12 +139,8 @@ fn write_curve(
         suite.episodes_per_cell,
         suite.seed
     );
-    // The paper's CALF-SAC row (Table 3) is the bar for the table suite.
-    let reference = (suite.kind == SuiteKind::Table).then(|| Reference {
-        name: "paper CALF-SAC".into(),
-        sr: 88.3,
-        acr: 10.1,
-    });
+    // The paper's row (Table 3) for the run's kind of policy is the bar for the table suite.
+    let reference = if suite.kind == SuiteKind::Table { kept.reference.as_ref() } else { None };
     let mut files = Vec::new();
     for (name, text) in [
         ("snapshots.md", snapshots::curve_markdown(&rows, &caption)),
@@ -144,7 +151,7 @@ fn write_curve(
         files.push(path);
     }
     let path = out.join("snapshots.png");
-    snapshots::write_curve_png(&rows, reference.as_ref(), &caption, &path)?;
+    snapshots::write_curve_png(&rows, reference, &caption, &path)?;
     files.push(path);
     Ok(files)
 }

@@ -45,6 +45,21 @@ pub struct Reference {
     pub acr: f64,
 }
 
+/// The paper's Table 3 row (SR, ACR) for a policy of this encoder (`calf`, `tagd`, `mlp`: the
+/// policy header's model name) trained with this algorithm; `None` where the table has none.
+/// The paper trained TAGD with DDPG; its row is the bar for TAGD with any algorithm.
+pub fn paper_row(model: &str, algo: &str) -> Option<Reference> {
+    let (name, sr, acr) = match (model, algo) {
+        ("calf", "sac") => ("paper CALF-SAC", 88.3, 10.1),
+        ("calf", "tqc") => ("paper CALF-TQC", 82.8, 14.6),
+        ("calf", "ppo") => ("paper CALF-PPO", 95.1, 3.3),
+        ("tagd", _) => ("paper TAGD", 88.2, 7.3),
+        ("mlp", _) => ("paper VanillaE2E", 64.5, 32.5),
+        _ => return None,
+    };
+    Some(Reference { name: name.into(), sr, acr })
+}
+
 /// The rows of `points` in env-step order; a point none of `records` belongs to is left out.
 pub fn curve_rows(points: &[SnapshotPoint], records: &[EpisodeRecord]) -> Vec<CurveRow> {
     let mut rows: Vec<CurveRow> = points
@@ -359,6 +374,17 @@ mod tests {
         assert!(md.starts_with("caption\n\n| Updates | Env steps |"), "{md}");
         assert!(md.contains("| 2000 | 32000 | 75.0 ("), "{md}");
         assert!(md.contains(" 100.0 | 50.0 |\n"), "{md}");
+    }
+
+    #[test]
+    fn each_learned_policy_is_held_against_its_row_of_the_papers_table() {
+        let row = |m, a| paper_row(m, a).map(|r| (r.name, r.sr, r.acr));
+        assert_eq!(row("calf", "sac"), Some(("paper CALF-SAC".into(), 88.3, 10.1)));
+        assert_eq!(row("calf", "tqc"), Some(("paper CALF-TQC".into(), 82.8, 14.6)));
+        assert_eq!(row("calf", "ppo"), Some(("paper CALF-PPO".into(), 95.1, 3.3)));
+        assert_eq!(row("tagd", "sac"), Some(("paper TAGD".into(), 88.2, 7.3)));
+        assert_eq!(row("mlp", "sac"), Some(("paper VanillaE2E".into(), 64.5, 32.5)));
+        assert_eq!(row("calf", "ddpg"), None);
     }
 
     #[test]
