@@ -1012,3 +1012,30 @@ fn a_resume_with_more_steps_trains_on_to_them() {
     assert_eq!(saved.service.total_env_steps, 2400, "config.toml does not hold the resume's budget");
     assert!(saved.run.keep_policy_snapshots);
 }
+
+/// A policy snapshot that cannot be kept (here `snapshots` is a file, as a full disk would
+/// refuse it) is logged and counted; the checkpoints are written and the run ends cleanly.
+#[test]
+fn a_snapshot_that_cannot_be_kept_does_not_fail_the_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    std::fs::create_dir_all(&run).unwrap();
+    std::fs::write(run.join("snapshots"), "in the way").unwrap();
+    let log = dir.path().join("train.err");
+    let status = legnav()
+        .args(["train", "--preset", "smoke", "--run-dir", run.to_str().unwrap()])
+        .args(["--steps", "600", "--keep-policy-snapshots"])
+        .env("LEGNAV_TOKEN", SUPERVISED_TOKEN)
+        .env("NO_COLOR", "1")
+        .stderr(std::fs::File::create(&log).unwrap())
+        .status()
+        .unwrap();
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "exit {status}:\n{text}");
+    assert!(text.contains("could not keep the policy snapshot"), "{text}");
+    // The final checkpoint is still written after its snapshot failed, and the learner ends cleanly.
+    let failed = text.rfind("could not keep the policy snapshot").unwrap();
+    assert!(text[failed..].contains("checkpoint written"), "{text}");
+    assert!(text.contains("the learner finished"), "{text}");
+    assert!(run.join("checkpoint/state.postcard").exists());
+}

@@ -287,16 +287,25 @@ impl LearnerCore {
             )?;
         }
         if self.settings.keep_policy_snapshots {
-            // The checkpoint's own policy file: the networks just saved, not the last weights
-            // published (which may be a few updates older).
-            let policy = dir.join(legnav_policy::run_dir::RunDir::POLICY_FILE);
-            let bytes = std::fs::read(&policy)
-                .map_err(|source| CheckpointError::Io { path: policy.clone(), source })?;
-            let run = legnav_policy::run_dir::RunDir::new(&self.settings.run_dir);
-            run.keep_snapshot(self.learner.updates(), self.state.limiter.inserted, &bytes)?;
+            // A snapshot is a copy for later study: failing to keep one (a full disk) is logged,
+            // and the checkpoint, written and in place, still counts as written.
+            if let Err(e) = self.keep_snapshot(&dir) {
+                metrics::counter!("legnav_snapshot_failures_total").increment(1);
+                tracing::error!(error = %e, "could not keep the policy snapshot; the checkpoint is written");
+            }
         }
         tracing::info!(updates = self.learner.updates(), dir = %dir.display(), "checkpoint written");
         Ok(())
+    }
+
+    /// Keeps the policy file of the checkpoint in `dir` (the networks just saved, not the last
+    /// weights published, which may be a few updates older) in the run's `snapshots/`.
+    fn keep_snapshot(&self, dir: &std::path::Path) -> Result<PathBuf, CheckpointError> {
+        let policy = dir.join(legnav_policy::run_dir::RunDir::POLICY_FILE);
+        let bytes =
+            std::fs::read(&policy).map_err(|source| CheckpointError::Io { path: policy.clone(), source })?;
+        let run = legnav_policy::run_dir::RunDir::new(&self.settings.run_dir);
+        run.keep_snapshot(self.learner.updates(), self.state.limiter.inserted, &bytes)
     }
 
     fn update(&mut self) {
@@ -439,6 +448,10 @@ pub fn describe_metrics() {
     metrics::describe_counter!(
         "legnav_nonfinite_networks_total",
         "publications and checkpoints refused because a network held a non-finite parameter"
+    );
+    metrics::describe_counter!(
+        "legnav_snapshot_failures_total",
+        "checkpoints whose policy snapshot could not be kept (the checkpoint itself was written)"
     );
     for step in ["critic", "actor"] {
         metrics::counter!("legnav_skipped_updates_total", "step" => step).absolute(0);

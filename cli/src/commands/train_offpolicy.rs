@@ -196,8 +196,12 @@ fn save(
     let bytes =
         trainer.learner.policy_bytes(trainer.learner.updates(), profile).map_err(anyhow::Error::msg)?;
     legnav_policy::durable::write_atomically(&run.policy(), &bytes)?;
-    if keep_snapshot {
-        run.keep_snapshot(trainer.learner.updates(), trainer.progress().env_steps as u64, &bytes)?;
+    // A snapshot is a copy for later study: failing to keep one is logged, not fatal.
+    if keep_snapshot
+        && let Err(e) =
+            run.keep_snapshot(trainer.learner.updates(), trainer.progress().env_steps as u64, &bytes)
+    {
+        tracing::error!(error = %e, "could not keep the policy snapshot; the checkpoint is written");
     }
     info!(updates = trainer.learner.updates(), "checkpoint written");
     Ok(())

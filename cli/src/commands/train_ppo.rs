@@ -211,8 +211,9 @@ fn save(ppo: &Ppo, run_dir: &Path, profile: Option<&str>, keep_snapshot: bool) -
     ppo.save_trainer(&run.checkpoint(), profile)?;
     let bytes = ppo.policy_bytes(ppo.updates(), profile).map_err(anyhow::Error::msg)?;
     legnav_policy::durable::write_atomically(&run.policy(), &bytes)?;
-    if keep_snapshot {
-        run.keep_snapshot(ppo.updates(), ppo.env_steps as u64, &bytes)?;
+    // A snapshot is a copy for later study: failing to keep one is logged, not fatal.
+    if keep_snapshot && let Err(e) = run.keep_snapshot(ppo.updates(), ppo.env_steps as u64, &bytes) {
+        tracing::error!(error = %e, "could not keep the policy snapshot; the checkpoint is written");
     }
     info!(updates = ppo.updates(), "checkpoint written");
     Ok(())
