@@ -14,7 +14,7 @@ use std::path::Path;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use super::dashboard::{Chart, colour, draw_legend, plot_err, register_font};
+use super::dashboard::{Chart, colour, draw_legend_at, plot_err, register_font};
 use crate::EvalError;
 use crate::metrics::{EpisodeMetrics, Estimate, Summary, summarise};
 use crate::runner::EpisodeRecord;
@@ -175,8 +175,8 @@ pub fn curve_csv(rows: &[CurveRow]) -> String {
     out
 }
 
-/// A panel's title, the rate it draws and the reference's value of it.
-type RatePanel = (&'static str, fn(&Summary) -> Estimate, Option<f64>);
+/// A panel's title, the rate it draws, the reference's value of it and where its legend goes.
+type RatePanel = (&'static str, fn(&Summary) -> Estimate, Option<f64>, SeriesLabelPosition);
 
 /// Three panels against env steps: SR and ACR with their 95 % bands (and the reference's
 /// values as grey lines), and SR per scenario.
@@ -202,11 +202,18 @@ pub fn write_curve_png(
         .draw_text(title, &("sans-serif", 16).into_text_style(&header), (8, 6))
         .map_err(|e| err(e.to_string()))?;
     let panels = body.split_evenly((1, 3));
+    // Success rises from the lower left and collisions fall to the bottom: the legends go
+    // where the lines of a training run seldom are.
     let rate_panels: [RatePanel; 2] = [
-        ("Success rate (%)", |s| s.sr, reference.map(|r| r.sr)),
-        ("Active + obstacle collision rate (%)", |s| s.acr, reference.map(|r| r.acr)),
+        ("Success rate (%)", |s| s.sr, reference.map(|r| r.sr), SeriesLabelPosition::UpperLeft),
+        (
+            "Active + obstacle collision rate (%)",
+            |s| s.acr,
+            reference.map(|r| r.acr),
+            SeriesLabelPosition::UpperRight,
+        ),
     ];
-    for (area, (name, get, reference_value)) in panels.iter().zip(rate_panels) {
+    for (area, (name, get, reference_value, legend)) in panels.iter().zip(rate_panels) {
         let mut chart = percent_chart(area, name, x_max).map_err(&err)?;
         let col = colour(0);
         let band: Vec<(f64, f64)> = rows
@@ -241,7 +248,7 @@ pub fn write_curve_png(
                 .label(format!("{} {v:.1}", r.name))
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], grey.stroke_width(1)));
         }
-        draw_legend(&mut chart).map_err(&err)?;
+        draw_legend_at(&mut chart, legend).map_err(&err)?;
     }
     let mut chart = percent_chart(&panels[2], "Success rate per scenario (%)", x_max).map_err(&err)?;
     for (k, name) in scenarios(rows).iter().enumerate() {
@@ -258,7 +265,7 @@ pub fn write_curve_png(
             .label(name.as_str())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], col.stroke_width(2)));
     }
-    draw_legend(&mut chart).map_err(&err)?;
+    draw_legend_at(&mut chart, SeriesLabelPosition::UpperLeft).map_err(&err)?;
     root.present().map_err(|e| err(e.to_string()))
 }
 
