@@ -173,11 +173,12 @@ fn a_policy_drives_the_simulated_robot_exactly_as_in_process() {
     lockstep_matches_in_process(&learned, "paper", policy.to_str().expect("utf-8"), "random", 7);
     // The shipped CALF-SAC policy drives the robot to its goal over ROS 2, with the commands of
     // the same episode in process. Random at v_max 0.9, humans reacting: of seeds 1–16 it
-    // reached the goal in 5, 8, 10, 11, 12 and 16 here (in the others a pedestrian walks into
-    // it, or it into one); two of the three longest must reach the goal, so that a machine
-    // whose floating point turns one marginal episode the other way does not fail it.
+    // reached the goal in 1, 5, 8, 10, 11, 12, 14, 15 and 16 here (in the others a pedestrian
+    // walks into it, or it into one or a wall); two of the three longest (59, 116 and 203
+    // steps) must reach the goal, so that a machine whose floating point turns one marginal
+    // episode the other way does not fail it.
     let file = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/calf-sac.safetensors");
-    let reached = [8, 10, 11]
+    let reached = [1, 14, 15]
         .into_iter()
         .filter(|&seed| {
             let shipped = dir.path().join(format!("shipped-{seed}"));
