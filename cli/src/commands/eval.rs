@@ -130,8 +130,7 @@ fn write_curve(
     kept: &KeptSnapshots,
     runs: &[ControllerRun],
 ) -> Result<Vec<PathBuf>> {
-    let records: Vec<_> = runs.iter().flat_map(|r| r.records.iter().cloned()).collect();
-    let rows = snapshots::curve_rows(&kept.points, &records);
+    let rows = snapshots::curve_rows(&kept.points, runs);
     let protocol = if suite.first_waypoint_only { "first waypoint only" } else { "full waypoint chains" };
     let caption = format!(
         "Policy snapshots of {}: {} episodes per cell, seed {}, {protocol}.",

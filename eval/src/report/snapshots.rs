@@ -17,7 +17,7 @@ use plotters::prelude::*;
 use super::dashboard::{Chart, colour, draw_legend_at, plot_err, register_font};
 use crate::EvalError;
 use crate::metrics::{EpisodeMetrics, Estimate, Summary, summarise};
-use crate::runner::EpisodeRecord;
+use crate::runner::ControllerRun;
 
 /// Which evaluated controller is which snapshot.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -60,25 +60,21 @@ pub fn paper_row(model: &str, algo: &str) -> Option<Reference> {
     Some(Reference { name: name.into(), sr, acr })
 }
 
-/// The rows of `points` in env-step order; a point none of `records` belongs to is left out.
-pub fn curve_rows(points: &[SnapshotPoint], records: &[EpisodeRecord]) -> Vec<CurveRow> {
+/// The rows of `points` in env-step order, each from the evaluated run labelled as the point;
+/// a point no run is labelled as is left out.
+pub fn curve_rows(points: &[SnapshotPoint], runs: &[ControllerRun]) -> Vec<CurveRow> {
     let mut rows: Vec<CurveRow> = points
         .iter()
         .filter_map(|p| {
-            let mine: Vec<&EpisodeRecord> = records.iter().filter(|r| r.controller == p.label).collect();
-            if mine.is_empty() {
-                return None;
-            }
-            let all: Vec<&EpisodeMetrics> = mine.iter().map(|r| &r.metrics).collect();
-            let mut by_scenario: BTreeMap<String, Vec<&EpisodeMetrics>> = BTreeMap::new();
-            for r in &mine {
-                by_scenario.entry(r.scenario.clone()).or_default().push(&r.metrics);
-            }
+            let run = runs.iter().find(|r| r.label == p.label && !r.records.is_empty())?;
+            let all: Vec<&EpisodeMetrics> = run.records.iter().map(|r| &r.metrics).collect();
+            let per_scenario =
+                super::grouped(&run.records, |r| r.scenario.clone()).remove(&run.label).unwrap_or_default();
             Some(CurveRow {
                 updates: p.updates,
                 env_steps: p.env_steps,
                 summary: summarise(&all),
-                per_scenario: by_scenario.into_iter().map(|(s, eps)| (s, summarise(&eps))).collect(),
+                per_scenario,
             })
         })
         .collect();
@@ -297,6 +293,7 @@ fn percent_chart<'a, 'b>(
 mod tests {
     use super::*;
     use crate::metrics::OutcomeClass;
+    use crate::runner::EpisodeRecord;
 
     /// Records of `label`: `successes` of `n` episodes succeed, the rest collide with an
     /// obstacle, spread over two scenarios in turn.
@@ -341,6 +338,17 @@ mod tests {
             .collect()
     }
 
+    /// `records` as the evaluated run of `label`.
+    fn run(label: &str, successes: usize, n: usize) -> ControllerRun {
+        ControllerRun {
+            label: label.into(),
+            family: "E2E RL",
+            records: records(label, successes, n),
+            seconds: 1.0,
+            env_steps: 100 * n as u64,
+        }
+    }
+
     fn points() -> Vec<SnapshotPoint> {
         vec![
             SnapshotPoint { label: "run@2000".into(), updates: 2000, env_steps: 32_000 },
@@ -351,9 +359,7 @@ mod tests {
 
     #[test]
     fn rows_follow_env_steps_and_count_each_snapshot_and_scenario() {
-        let mut all = records("run@1000", 1, 4);
-        all.extend(records("run@2000", 3, 4));
-        all.extend(records("MPPI", 4, 4));
+        let all = [run("run@1000", 1, 4), run("run@2000", 3, 4), run("MPPI", 4, 4)];
         let rows = curve_rows(&points(), &all);
         // run@3000 has no records and is left out; MPPI is no snapshot.
         assert_eq!(rows.iter().map(|r| r.updates).collect::<Vec<_>>(), vec![1000, 2000]);
@@ -397,8 +403,7 @@ mod tests {
     #[test]
     fn the_curve_is_a_png_and_an_empty_one_is_refused() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let mut all = records("run@1000", 1, 4);
-        all.extend(records("run@2000", 3, 4));
+        let all = [run("run@1000", 1, 4), run("run@2000", 3, 4)];
         let rows = curve_rows(&points(), &all);
         let path = dir.path().join("snapshots.png");
         let reference = Reference { name: "paper".into(), sr: 88.3, acr: 10.1 };
