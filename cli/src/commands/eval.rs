@@ -45,10 +45,7 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalOutput> {
         );
     }
     let mut specs = opts.policies.iter().map(|p| ControllerSpec::parse(p)).collect::<Result<Vec<_>, _>>()?;
-    let kept = match &opts.snapshots {
-        Some(dir) => Some(snapshot_specs(dir, &mut specs)?),
-        None => None,
-    };
+    let kept = opts.snapshots.as_deref().map(|dir| snapshot_specs(dir, &mut specs)).transpose()?;
     let mut labels = std::collections::HashSet::new();
     if let Some(dup) = specs.iter().find(|s| !labels.insert(s.label.clone())) {
         bail!("two policies are labelled {:?}; name them with LABEL=SPEC", dup.label);
@@ -84,14 +81,15 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalOutput> {
     }
     bar.finish_and_clear();
     let mut files = write_outputs(&opts.out, &suite, &runs)?;
-    if let (Some(dir), Some(kept)) = (&opts.snapshots, &kept) {
-        files.extend(write_curve(&opts.out, &suite, dir, kept, &runs)?);
+    if let Some(kept) = &kept {
+        files.extend(write_curve(&opts.out, &suite, kept, &runs)?);
     }
     Ok(EvalOutput { runs, files })
 }
 
 /// A run's snapshots as evaluated controllers, and the paper's row for their kind of policy.
 struct KeptSnapshots {
+    run_dir: PathBuf,
     points: Vec<SnapshotPoint>,
     reference: Option<Reference>,
 }
@@ -119,14 +117,13 @@ fn snapshot_specs(dir: &Path, specs: &mut Vec<ControllerSpec>) -> Result<KeptSna
             SnapshotPoint { label, updates: s.updates, env_steps: s.env_steps }
         })
         .collect();
-    Ok(KeptSnapshots { points, reference })
+    Ok(KeptSnapshots { run_dir: dir.to_path_buf(), points, reference })
 }
 
 /// `snapshots.md`, `.csv` and `.png`: the snapshots' scores against env steps.
 fn write_curve(
     out: &Path,
     suite: &Suite,
-    run_dir: &Path,
     kept: &KeptSnapshots,
     runs: &[ControllerRun],
 ) -> Result<Vec<PathBuf>> {
@@ -134,7 +131,7 @@ fn write_curve(
     let protocol = if suite.first_waypoint_only { "first waypoint only" } else { "full waypoint chains" };
     let caption = format!(
         "Policy snapshots of {}: {} episodes per cell, seed {}, {protocol}.",
-        run_dir.display(),
+        kept.run_dir.display(),
         suite.episodes_per_cell,
         suite.seed
     );
