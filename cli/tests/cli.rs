@@ -448,8 +448,10 @@ fn train_single_process_ppo_writes_a_run_and_resumes_it() {
     let policy = std::fs::read(run.join("policy.safetensors")).unwrap();
     let header = legnav_policy::policy_file::read_policy_header(&policy, "policy").unwrap();
     assert_eq!((header.algo.as_str(), header.updates), ("ppo", 3));
-    let out = legnav(&["train", "--single-process", "--resume", run_s, "--steps", "160"]);
+    let out = legnav(&["train", "--single-process", "--resume", run_s, "--steps", "160", "--seed", "5"]);
     assert!(out.status.success(), "{}", stderr(&out));
+    let resolved = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(resolved.contains("\nseed = 5\n"), "the resume's --seed is not in config.toml:\n{resolved}");
     let progress = lines(&run.join("progress.jsonl"));
     let last = progress.last().unwrap();
     assert_eq!(
@@ -515,12 +517,19 @@ fn train_single_process_writes_a_run_and_resumes_it() {
         "--steps",
         "640",
         "--keep-policy-snapshots",
+        "--seed",
+        "9",
+        "--envs",
+        "2",
     ]);
     assert!(out.status.success(), "{}", stderr(&out));
     let progress = lines(&run.join("progress.jsonl"));
     let last = progress.last().unwrap();
     assert_eq!(last["env_steps"], 640);
     assert_eq!(last["updates"], 140);
+    // The resume's overrides are the run's config from now on (they were once dropped).
+    let resolved = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(resolved.contains("\nseed = 9\n") && resolved.contains("\nenvs = 2\n"), "{resolved}");
     // TensorBoard's own reader sees the scalars of both sessions, at their env steps.
     if let Some(series) = common::read_tensorboard(&run.join("tensorboard")) {
         let steps = |tag: &str| -> Vec<u64> {

@@ -24,6 +24,31 @@ pub struct TrainOptions {
     pub device: Option<ComputeDevice>,
 }
 
+impl TrainOptions {
+    /// Applies `--steps`, `--keep-policy-snapshots`, `--seed` and `--envs` to a preset's
+    /// fields. A fresh run and a resumed one take them alike: on a resume they change the
+    /// run's `config.toml` (written again at every start), as the service's overrides do, and a
+    /// resumed run starts fresh episodes anyway, so a new seed or env count is safe there.
+    pub fn override_fields(
+        &self,
+        total_env_steps: &mut usize,
+        keep_snapshots: &mut bool,
+        seed: &mut u64,
+        envs: &mut usize,
+    ) {
+        if let Some(steps) = self.steps {
+            *total_env_steps = steps;
+        }
+        *keep_snapshots |= self.keep_policy_snapshots;
+        if let Some(s) = self.seed {
+            *seed = s;
+        }
+        if let Some(n) = self.envs {
+            *envs = n;
+        }
+    }
+}
+
 /// Outcome counts of the episodes that ended since the last log line.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct OutcomeCounts {

@@ -35,9 +35,10 @@ pub struct Args {
     /// `run.keep_policy_snapshots`; with `--resume`, from this point of the run on).
     #[arg(long)]
     pub keep_policy_snapshots: bool,
+    /// Override the preset's seed (with `--resume`: the streams of the episodes from now on).
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Single-process: override the number of environments.
+    /// Single-process: override the number of environments (also on a resume).
     #[arg(long)]
     pub envs: Option<usize>,
     /// Where the learner's networks run: `flex` (pure-Rust CPU), or with the `tch` / `cuda`

@@ -42,34 +42,29 @@ fn load_preset(opts: &TrainOptions) -> Result<TrainPreset> {
         (None, None) => TrainPreset::builtin("sac-quick")?,
         (config, preset) => legnav_service::preset::TrainPreset::load(preset.as_deref(), config.as_deref())?,
     };
-    if let Some(steps) = opts.steps {
-        preset.run.total_env_steps = steps;
-    }
-    preset.run.keep_policy_snapshots |= opts.keep_policy_snapshots;
-    if let Some(seed) = opts.seed {
-        preset.seed = seed;
-    }
-    if let Some(envs) = opts.envs {
-        preset.sim.envs = envs;
-    }
+    apply_overrides(&mut preset, opts)?;
+    Ok(preset)
+}
+
+/// The command line's overrides on a fresh run's preset or a resumed run's config.
+fn apply_overrides(preset: &mut TrainPreset, opts: &TrainOptions) -> Result<()> {
+    opts.override_fields(
+        &mut preset.run.total_env_steps,
+        &mut preset.run.keep_policy_snapshots,
+        &mut preset.seed,
+        &mut preset.sim.envs,
+    );
     if let Some(device) = opts.device {
         preset.run.device = device;
     }
-    preset.validate().map_err(anyhow::Error::msg)?;
-    Ok(preset)
+    preset.validate().map_err(anyhow::Error::msg)
 }
 
 pub fn run(opts: &TrainOptions) -> Result<()> {
     let (preset, run_dir, mut trainer) = match &opts.resume {
         Some(dir) => {
             let mut preset = legnav_service::preset::TrainPreset::of_run(dir)?;
-            if let Some(steps) = opts.steps {
-                preset.run.total_env_steps = steps;
-            }
-            preset.run.keep_policy_snapshots |= opts.keep_policy_snapshots;
-            if let Some(device) = opts.device {
-                preset.run.device = device;
-            }
+            apply_overrides(&mut preset, opts)?;
             let trainer =
                 OffPolicyTrainer::resume_on(&RunDir::new(dir).checkpoint(), preset.run.device.device()?)
                     .with_context(|| format!("resuming from {}", dir.display()))?;

@@ -53,18 +53,19 @@ pub fn ppo_preset(opts: &TrainOptions) -> Result<Option<PpoPreset>> {
         },
         (None, None) => return Ok(None),
     };
-    if let Some(steps) = opts.steps {
-        preset.run.total_env_steps = steps;
-    }
-    preset.run.keep_policy_snapshots |= opts.keep_policy_snapshots;
-    if let Some(seed) = opts.seed {
-        preset.seed = seed;
-    }
-    if let Some(envs) = opts.envs {
-        preset.sim.envs = envs;
-    }
-    preset.validate().map_err(anyhow::Error::msg)?;
+    apply_overrides(&mut preset, opts)?;
     Ok(Some(preset))
+}
+
+/// The command line's overrides on a fresh run's preset or a resumed run's config.
+fn apply_overrides(preset: &mut PpoPreset, opts: &TrainOptions) -> Result<()> {
+    opts.override_fields(
+        &mut preset.run.total_env_steps,
+        &mut preset.run.keep_policy_snapshots,
+        &mut preset.seed,
+        &mut preset.sim.envs,
+    );
+    preset.validate().map_err(anyhow::Error::msg)
 }
 
 /// Whether the run in `dir` trains PPO.
@@ -87,10 +88,7 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
             let text =
                 std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
             let mut preset = PpoPreset::from_toml(&text, &path.display().to_string())?;
-            if let Some(steps) = opts.steps {
-                preset.run.total_env_steps = steps;
-            }
-            preset.run.keep_policy_snapshots |= opts.keep_policy_snapshots;
+            apply_overrides(&mut preset, opts)?;
             let ppo = Ppo::load_trainer(&RunDir::new(dir).checkpoint())
                 .with_context(|| format!("resuming from {}", dir.display()))?;
             if ppo.config() != &preset.ppo {
