@@ -65,6 +65,14 @@ fn dashboard_suite_with_a_learned_policy_and_planners() {
     for r in records.iter().filter(|r| r.controller == "CALF") {
         assert_eq!(r.vmax_range[0], r.v_max, "the dashboard fixes v_max per cell");
     }
+    // The u-turn chain (27 m) cannot be driven in 500 steps of 0.15 s at 0.2 m/s (15 m); the
+    // converging-crowds chain (10 m) can, and no episode succeeds that the bound rules out.
+    for r in &records {
+        let slowest = r.v_max == 0.2;
+        let expected = !(slowest && r.scenario == "u-turn-corridor");
+        assert_eq!(r.metrics.reachable_in_time, expected, "{} at {} m/s", r.scenario, r.v_max);
+        assert!(!r.metrics.success || r.metrics.reachable_in_time, "{r:?}");
+    }
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
     for method in ["| CALF | E2E RL |", "| MPPI | Model-Based |", "| zero | Reference |"] {
         assert!(table.contains(method), "{method} missing from\n{table}");

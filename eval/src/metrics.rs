@@ -16,7 +16,13 @@
 //! - **SC**: the share of steps whose robot–shoe gap exceeds 0.5 m;
 //! - **YS**: of the steps with a pedestrian in the frontal yield zone, the share with v ≤ v_stop
 //!   (undefined for episodes without such steps, which the mean skips);
-//! - extra: the public code's linear + angular jerk of the commands and its social score F_SC.
+//! - extra: the public code's linear + angular jerk of the commands and its social score F_SC;
+//! - **reachable in time**: whether the chain can be driven within the episode limit at all:
+//!   the shortest path through the goal discs (ℓ − r_goal·(2n − 1) for n waypoints: each disc
+//!   can be entered r_goal early and, but for the last, left r_goal late) is at most
+//!   v_max·Δt·limit. No controller can succeed in an episode that fails it, so the share of
+//!   reachable episodes bounds every SR of a suite (at v_max 0.2 m/s, 500 steps of 0.15 s
+//!   cover 15 m, less than the long, s- and u-turn corridors' chains).
 
 use legnav_sim::geometry::Vec2;
 use legnav_sim::{Events, Outcome, SimConfig};
@@ -35,6 +41,10 @@ pub struct MetricParams {
     pub compliance_distance: f32,
     /// The social score's discomfort distance d_u (0.45 m).
     pub discomfort_distance: f32,
+    /// A waypoint is reached within this distance of it.
+    pub goal_radius: f32,
+    /// The episode limit in steps.
+    pub max_steps: u32,
 }
 
 impl MetricParams {
@@ -44,6 +54,8 @@ impl MetricParams {
             v_stop: cfg.reward.yield_term.v_stop,
             compliance_distance: 0.5,
             discomfort_distance: 0.45,
+            goal_radius: cfg.goal_radius,
+            max_steps: cfg.max_episode_steps,
         }
     }
 }
@@ -65,14 +77,19 @@ pub struct StepSample {
 pub struct EpisodeTrace {
     start: Vec2,
     reference_length: f32,
+    waypoints: usize,
+    v_max: f32,
     initial_gap: f32,
     steps: Vec<StepSample>,
 }
 
 impl EpisodeTrace {
-    /// Starts a trace at the reset state: robot at `start`, goal chain `waypoints`.
-    pub fn begin(&mut self, start: Vec2, waypoints: &[Vec2], initial_gap: f32) {
+    /// Starts a trace at the reset state: robot at `start` with top speed `v_max`, goal chain
+    /// `waypoints`.
+    pub fn begin(&mut self, start: Vec2, waypoints: &[Vec2], v_max: f32, initial_gap: f32) {
         self.start = start;
+        self.waypoints = waypoints.len();
+        self.v_max = v_max;
         self.initial_gap = initial_gap;
         self.steps.clear();
         let mut from = start;
@@ -92,6 +109,13 @@ impl EpisodeTrace {
     }
     pub fn is_empty(&self) -> bool {
         self.steps.is_empty()
+    }
+
+    /// Whether the chain can be driven within the episode limit at top speed (module docs).
+    pub fn reachable_in_time(&self, p: &MetricParams) -> bool {
+        let cut = p.goal_radius * (2 * self.waypoints).saturating_sub(1) as f32;
+        let shortest = (self.reference_length - cut).max(0.0);
+        shortest <= self.v_max * p.dt * p.max_steps as f32
     }
 
     /// The episode's metrics given how it ended (`events` of its last step).
@@ -155,6 +179,7 @@ impl EpisodeTrace {
             mean_speed: mean(self.steps.iter().map(|s| s.applied[0])),
             speed_hist_commanded: hist_cmd,
             speed_hist_applied: hist_applied,
+            reachable_in_time: self.reachable_in_time(p),
         }
     }
 }
@@ -255,6 +280,14 @@ pub struct EpisodeMetrics {
     pub mean_speed: Option<f32>,
     pub speed_hist_commanded: [u32; SPEED_BINS],
     pub speed_hist_applied: [u32; SPEED_BINS],
+    /// Whether any controller could reach the goal before the limit (module docs); records
+    /// written before this field was kept read as reachable.
+    #[serde(default = "reachable_unless_known")]
+    pub reachable_in_time: bool,
+}
+
+fn reachable_unless_known() -> bool {
+    true
 }
 
 /// A value with its 95 % confidence interval and the number of samples behind it.
@@ -323,6 +356,8 @@ pub struct Summary {
     pub sc: Estimate,
     pub ys: Estimate,
     pub command_jerk: Estimate,
+    /// Percent of the episodes reachable in time: no SR over the same episodes can exceed it.
+    pub reachable: Estimate,
     /// The public code's F_SC (0–100), one number for the set.
     pub social_score: Option<f64>,
 }
@@ -349,6 +384,7 @@ pub fn summarise(eps: &[&EpisodeMetrics]) -> Summary {
         sc: mean_estimate(eps.iter().filter_map(|e| e.space_compliance)).scaled(100.0),
         ys: mean_estimate(eps.iter().filter_map(|e| e.yield_score)).scaled(100.0),
         command_jerk: mean_estimate(eps.iter().filter_map(|e| e.command_jerk)),
+        reachable: rate(&|e| e.reachable_in_time),
         social_score: social_score(eps, 0.45),
     }
 }
@@ -388,7 +424,14 @@ mod tests {
     use super::*;
 
     fn params() -> MetricParams {
-        MetricParams { dt: 0.5, v_stop: 0.1, compliance_distance: 0.5, discomfort_distance: 0.45 }
+        MetricParams {
+            dt: 0.5,
+            v_stop: 0.1,
+            compliance_distance: 0.5,
+            discomfort_distance: 0.45,
+            goal_radius: 0.3,
+            max_steps: 10,
+        }
     }
 
     fn sample(x: f32, y: f32, v: f32, w: f32, gap: f32, occupied: bool) -> StepSample {
@@ -415,7 +458,7 @@ mod tests {
     /// metric has a value worked out by hand.
     fn detour() -> EpisodeTrace {
         let mut t = EpisodeTrace::default();
-        t.begin(Vec2::ZERO, &[Vec2::new(3.0, 0.0)], 2.0);
+        t.begin(Vec2::ZERO, &[Vec2::new(3.0, 0.0)], 1.0, 2.0);
         t.push(sample(0.0, 1.0, 0.05, 1.0, 0.3, true));
         t.push(sample(2.0, 1.0, 1.0, 0.0, 0.6, true));
         t.push(sample(3.0, 1.0, 1.0, -1.0, 0.7, false));
@@ -478,10 +521,35 @@ mod tests {
         assert_eq!(with(&|e| e.timeout = true).outcome, OutcomeClass::Timeout);
     }
 
+    /// Chain (0,0) → (3,0) → (3,4): ℓ = 7 m, two waypoints, r_goal 0.3 m, so the shortest path
+    /// through the discs is 7 − 0.3·3 = 6.1 m; 10 steps of 0.5 s cover 6.0 m at 1.2 m/s (too
+    /// short) and 6.5 m at 1.3 m/s. One waypoint 3 m away: 2.7 m, so 0.54 m/s reaches it and
+    /// 0.53 m/s does not.
+    #[test]
+    fn reachable_in_time_by_hand() {
+        let p = params();
+        let reachable = |waypoints: &[Vec2], v_max: f32| {
+            let mut t = EpisodeTrace::default();
+            t.begin(Vec2::ZERO, waypoints, v_max, f32::INFINITY);
+            let by_trace = t.reachable_in_time(&p);
+            assert_eq!(
+                t.finish(&Events { timeout: true, ..Events::default() }, &p).reachable_in_time,
+                by_trace
+            );
+            by_trace
+        };
+        let chain = [Vec2::new(3.0, 0.0), Vec2::new(3.0, 4.0)];
+        assert!(!reachable(&chain, 1.2));
+        assert!(reachable(&chain, 1.3));
+        assert!(reachable(&chain[..1], 0.54));
+        assert!(!reachable(&chain[..1], 0.53));
+        assert!(reachable(&[], 0.2), "no chain, nothing to drive");
+    }
+
     #[test]
     fn yield_score_undefined_without_occupied_steps() {
         let mut t = EpisodeTrace::default();
-        t.begin(Vec2::ZERO, &[Vec2::new(1.0, 0.0)], f32::INFINITY);
+        t.begin(Vec2::ZERO, &[Vec2::new(1.0, 0.0)], 1.0, f32::INFINITY);
         t.push(sample(0.5, 0.0, 1.0, 0.0, f32::INFINITY, false));
         let m = t.finish(&Events { timeout: true, ..Events::default() }, &params());
         assert_eq!((m.yield_score, m.min_human_gap), (None, None));

@@ -67,11 +67,12 @@ const PAPER_COLUMNS: [Column; 10] = [
     ("YS (%) ↑", |s| s.ys, 1),
 ];
 
-const EXTRA_COLUMNS: [Column; 4] = [
+const EXTRA_COLUMNS: [Column; 5] = [
     ("Act. human col. (%)", |s| s.acr_human, 1),
     ("Obst. col. (%)", |s| s.acr_obstacle, 1),
     ("SPL, all episodes", |s| s.spl_all, 2),
     ("Lin.+ang. jerk (code)", |s| s.command_jerk, 1),
+    ("Reachable in time (%)", |s| s.reachable, 1),
 ];
 
 fn value(e: &Estimate, decimals: usize) -> String {
@@ -109,7 +110,10 @@ pub fn markdown(
         md,
         "SPL and TTG average successful episodes; MHD episodes with pedestrians; YS episodes whose"
     );
-    let _ = writeln!(md, "yield zone was ever occupied.\n");
+    let _ =
+        writeln!(md, "yield zone was ever occupied. Reachable in time: episodes whose chain can be driven");
+    let _ = writeln!(md, "within the step limit at v_max along the shortest path through the goal discs; no");
+    let _ = writeln!(md, "SR on the same episodes can exceed it.\n");
     let head: Vec<&str> = EXTRA_COLUMNS.iter().map(|c| c.0).collect();
     let _ = writeln!(md, "| Method | {} | Social score F_SC | Episodes |", head.join(" | "));
     let _ = writeln!(md, "|---|{}---:|---:|", "---:|".repeat(head.len()));
@@ -211,5 +215,6 @@ mod tests {
         assert_eq!(csv_key("Act. human col. (%)"), "act_human_col");
         assert_eq!(csv_key("SPL, all episodes"), "spl_all_episodes");
         assert_eq!(csv_key("Lin.+ang. jerk (code)"), "lin_ang_jerk");
+        assert_eq!(csv_key("Reachable in time (%)"), "reachable_in_time");
     }
 }

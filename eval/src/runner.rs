@@ -305,7 +305,7 @@ pub fn run_batch(
     for ((env, row), slot) in envs.iter_mut().zip(obs.chunks_mut(len)).zip(&mut slots) {
         env.reset(settings, row)?;
         let r = env.robot();
-        slot.trace.begin(Vec2::new(r.x, r.y), env.remaining_waypoints(), env.info().min_shoe_gap);
+        slot.trace.begin(Vec2::new(r.x, r.y), env.remaining_waypoints(), r.v_max, env.info().min_shoe_gap);
     }
     if let Some((row, f)) = watch.as_mut()
         && let Some(env) = envs.get(*row)

@@ -332,6 +332,7 @@ mod tests {
                         mean_speed: Some(0.7),
                         speed_hist_commanded: [0; crate::metrics::SPEED_BINS],
                         speed_hist_applied: [0; crate::metrics::SPEED_BINS],
+                        reachable_in_time: true,
                     },
                 }
             })
