@@ -581,6 +581,12 @@ fn train_single_process_writes_a_run_and_resumes_it() {
     assert!(out.status.success(), "{}", stderr(&out));
     let png = std::fs::read(run.join("learning-curves.png")).unwrap();
     assert!(&png[1..4] == b"PNG" && png.len() > 10_000, "{} bytes", png.len());
+    // Its milestones: the first and the last logged point with their env and gradient steps
+    // (a single-process run has no curriculum).
+    let milestones = std::fs::read_to_string(run.join("learning-curves.md")).unwrap();
+    assert!(milestones.contains("| first logged | 160 | 20 | 0 s | 0 s |"), "{milestones}");
+    assert!(milestones.contains("| last logged | 640 | 140 |"), "{milestones}");
+    assert!(String::from_utf8_lossy(&out.stdout).starts_with(&milestones));
     let out = legnav(&["report", dir.path().to_str().unwrap()]);
     assert!(!out.status.success() && stderr(&out).contains("no tensorboard/ directory"), "{}", stderr(&out));
     // Starting over in the same directory is refused instead of overwriting the run.

@@ -208,6 +208,17 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
         assert!(start.elapsed() < Duration::from_secs(30), "missing some of {tags:?} in {series}");
         std::thread::sleep(Duration::from_millis(500));
     }
+    // `legnav report` on the running service: the curves, and its milestones from the first
+    // logged point, each with the gradient steps logged beside it.
+    let out =
+        legnav().args(["report", run_s]).stdout(Stdio::piped()).stderr(Stdio::piped()).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let first =
+        stdout.lines().find(|l| l.starts_with("| first logged |")).unwrap_or_else(|| panic!("{stdout}"));
+    let cells: Vec<&str> = first.split('|').map(str::trim).collect();
+    assert!(cells[2].parse::<u64>().is_ok() && cells[3].parse::<u64>().is_ok(), "{first}");
+    assert!(stdout.starts_with(&std::fs::read_to_string(run.join("learning-curves.md")).unwrap()));
 
     // A real Prometheus scraping the learner, queried through its HTTP API.
     let Ok(prometheus) = which("prometheus") else {

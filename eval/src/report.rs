@@ -10,6 +10,7 @@ use crate::runner::{ControllerRun, EpisodeRecord};
 
 pub mod curves;
 pub mod dashboard;
+pub mod milestones;
 pub mod snapshots;
 
 /// One row of the table.

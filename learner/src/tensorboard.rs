@@ -132,6 +132,18 @@ impl EventWriter {
 /// Scalar series by tag: (step, value) in file order.
 pub type Series = std::collections::BTreeMap<String, Vec<(u64, f64)>>;
 
+/// A scalar as it was logged: its step, the wall time of its event (seconds since the Unix
+/// epoch) and its value.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Logged {
+    pub step: u64,
+    pub wall_time: f64,
+    pub value: f64,
+}
+
+/// Scalar series by tag with their wall times, in file order.
+pub type TimedSeries = std::collections::BTreeMap<String, Vec<Logged>>;
+
 /// Why an event file could not be read.
 #[derive(Debug, thiserror::Error)]
 pub enum ReadError {
@@ -191,7 +203,7 @@ fn fields(mut b: &[u8]) -> Result<Vec<Field<'_>>, String> {
 
 /// Adds the scalars of one event file to `series`. A record cut short at the end of the file
 /// (a run killed mid-write) ends the file; a record whose checksum fails is an error.
-pub fn read_file(path: &Path, series: &mut Series) -> Result<(), ReadError> {
+pub fn read_file(path: &Path, series: &mut TimedSeries) -> Result<(), ReadError> {
     let what = path.display().to_string();
     let bytes = std::fs::read(path).map_err(|e| ReadError::Io(what.clone(), e))?;
     let mut at = 0;
@@ -210,13 +222,15 @@ pub fn read_file(path: &Path, series: &mut Series) -> Result<(), ReadError> {
         }
         let event = fields(data).map_err(|e| corrupt(&e))?;
         let step = event.iter().find(|f| f.0 == 2 && f.1 == 0).map_or(0, |f| f.3);
+        let wall_time = event.iter().find(|f| f.0 == 1 && f.1 == 1).map_or(0.0, |f| f64::from_bits(f.3));
         for summary in event.iter().filter(|f| f.0 == 5 && f.1 == 2) {
             for value in fields(summary.2).map_err(|e| corrupt(&e))?.iter().filter(|f| f.0 == 1 && f.1 == 2) {
                 let v = fields(value.2).map_err(|e| corrupt(&e))?;
                 let tag = v.iter().find(|f| f.0 == 1 && f.1 == 2).map(|f| String::from_utf8_lossy(f.2));
                 let simple = v.iter().find(|f| f.0 == 2 && f.1 == 5).map(|f| f32::from_bits(f.3 as u32));
                 if let (Some(tag), Some(x)) = (tag, simple) {
-                    series.entry(tag.into_owned()).or_default().push((step, f64::from(x)));
+                    let logged = Logged { step, wall_time, value: f64::from(x) };
+                    series.entry(tag.into_owned()).or_default().push(logged);
                 }
             }
         }
@@ -227,6 +241,15 @@ pub fn read_file(path: &Path, series: &mut Series) -> Result<(), ReadError> {
 
 /// Every event file of `dir` (oldest name first, as a resumed run appends new files).
 pub fn read_dir(dir: &Path) -> Result<Series, ReadError> {
+    let timed = read_dir_timed(dir)?;
+    Ok(timed
+        .into_iter()
+        .map(|(tag, points)| (tag, points.iter().map(|p| (p.step, p.value)).collect()))
+        .collect())
+}
+
+/// [`read_dir`] with each scalar's wall time.
+pub fn read_dir_timed(dir: &Path) -> Result<TimedSeries, ReadError> {
     let what = dir.display().to_string();
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| ReadError::Io(what.clone(), e))?
@@ -236,7 +259,7 @@ pub fn read_dir(dir: &Path) -> Result<Series, ReadError> {
         })
         .collect();
     files.sort();
-    let mut series = Series::new();
+    let mut series = TimedSeries::new();
     for f in &files {
         read_file(f, &mut series)?;
     }
@@ -288,6 +311,9 @@ mod tests {
         assert_eq!(records, 2, "the file version and one finite scalar");
         let series = read_dir(dir.path()).unwrap();
         assert_eq!(series["loss"], vec![(7, 0.5)]);
+        let timed = read_dir_timed(dir.path()).unwrap();
+        let written = timed["loss"][0].wall_time;
+        assert!((now() - written).abs() < 60.0, "the event's wall time, {written}");
         // A record cut short ends the file; a flipped byte is a named error.
         let mut cut = bytes.clone();
         cut.truncate(bytes.len() - 3);

@@ -120,6 +120,8 @@ pub(crate) async fn run_ticks(t: Ticks) -> &'static str {
             ("train/entropy", f64::from(losses.entropy)),
             ("throughput/env_steps_per_s", rate),
             ("throughput/grad_steps_per_s", l.grad_steps_per_s),
+            // Exact in the f32 of a TensorBoard scalar up to 2^24 updates.
+            ("train/gradient_steps", l.updates as f64),
         ];
         if let Some(tb) = tb.as_mut() {
             crate::http::write_scalars(tb, l.inserted, &scalars);

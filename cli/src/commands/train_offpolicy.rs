@@ -164,6 +164,7 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
                 ("train/entropy", f64::from(line.entropy)),
                 ("throughput/env_steps_per_s", line.env_steps_per_s),
                 ("throughput/grad_steps_per_s", line.grad_steps_per_s),
+                ("train/gradient_steps", p.updates as f64),
             ]);
             legnav_service::http::write_scalars(&mut tb, p.env_steps as u64, &scalars);
             window = OutcomeCounts::default();

@@ -188,6 +188,7 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
                 ("train/learning_rate", stats.learning_rate),
                 ("throughput/env_steps_per_s", line.env_steps_per_s),
                 ("throughput/grad_steps_per_s", line.grad_steps_per_s),
+                ("train/gradient_steps", line.grad_steps as f64),
             ]);
             legnav_service::http::write_scalars(&mut tb, ppo.env_steps as u64, &scalars);
             window = OutcomeCounts::default();
