@@ -241,11 +241,15 @@ pub fn read_file(path: &Path, series: &mut TimedSeries) -> Result<(), ReadError>
 
 /// Every event file of `dir` (oldest name first, as a resumed run appends new files).
 pub fn read_dir(dir: &Path) -> Result<Series, ReadError> {
-    let timed = read_dir_timed(dir)?;
-    Ok(timed
-        .into_iter()
-        .map(|(tag, points)| (tag, points.iter().map(|p| (p.step, p.value)).collect()))
-        .collect())
+    read_dir_timed(dir).map(|timed| untimed(&timed))
+}
+
+/// The (step, value) series of `timed`.
+pub fn untimed(timed: &TimedSeries) -> Series {
+    timed
+        .iter()
+        .map(|(tag, points)| (tag.clone(), points.iter().map(|p| (p.step, p.value)).collect()))
+        .collect()
 }
 
 /// [`read_dir`] with each scalar's wall time.

@@ -32,17 +32,14 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     let timed = legnav_learner::tensorboard::read_dir_timed(&dir)?;
-    let series = timed
-        .iter()
-        .map(|(tag, points)| (tag.clone(), points.iter().map(|p| (p.step, p.value)).collect()))
-        .collect();
+    let series = legnav_learner::tensorboard::untimed(&timed);
     let out = out.unwrap_or_else(|| run.learning_curves());
     let name =
         legnav_service::preset::TrainPreset::of_run(&run_dir).map_or_else(|_| "run".to_string(), |p| p.name);
     let title = format!("{} ({name})", run_dir.display());
     legnav_eval::report::curves::write_learning_curves(&series, &title, &out)?;
     let table = milestones::markdown(
-        &milestones::milestones(&run_points(&timed)),
+        &milestones::milestones(&run_points(&timed), &legnav_orchestrator::curriculum::TRAINING_SCENARIOS),
         &format!("Milestones of {title}, from its TensorBoard scalars."),
     );
     let md = out.with_extension("md");

@@ -43,9 +43,10 @@ pub struct Milestones {
     pub stop_gap_s: f64,
 }
 
-/// The first logged point, each curriculum level on the point it was first logged, and the
-/// last point. `points` may come in any order; they are taken in wall-time order.
-pub fn milestones(points: &[RunPoint]) -> Milestones {
+/// The first logged point, each curriculum level on the point it was first logged (named by
+/// the scenario it unlocks, `unlocks[level]`, where given), and the last point. `points` may
+/// come in any order; they are taken in wall-time order.
+pub fn milestones(points: &[RunPoint], unlocks: &[&str]) -> Milestones {
     let mut points = points.to_vec();
     points.sort_by(|a, b| a.wall_time.total_cmp(&b.wall_time));
     let mut gaps: Vec<f64> = points.windows(2).map(|w| w[1].wall_time - w[0].wall_time).collect();
@@ -75,7 +76,11 @@ pub fn milestones(points: &[RunPoint]) -> Milestones {
         // Levels are whole numbers; one log window may pass more than one.
         while level >= reached + 1.0 {
             reached += 1.0;
-            rows.push(row(format!("curriculum level {reached}"), &w[1], active_s));
+            let event = match unlocks.get(reached as usize) {
+                Some(name) => format!("curriculum level {reached} ({name} unlocked)"),
+                None => format!("curriculum level {reached}"),
+            };
+            rows.push(row(event, &w[1], active_s));
         }
     }
     if let Some(last) = points.last().filter(|_| points.len() > 1) {
@@ -146,7 +151,7 @@ mod tests {
         ];
         let mut shuffled = points;
         shuffled.swap(0, 5);
-        let m = milestones(&shuffled);
+        let m = milestones(&shuffled, &["room", "lanes", "crossing"]);
         assert_eq!((m.stops, m.stopped_s, m.stop_gap_s), (1, 1000.0, 50.0));
         let got: Vec<(&str, u64, f64, f64)> =
             m.rows.iter().map(|r| (r.event.as_str(), r.env_steps, r.active_s, r.elapsed_s)).collect();
@@ -154,15 +159,15 @@ mod tests {
             got,
             [
                 ("first logged", 0, 0.0, 0.0),
-                ("curriculum level 1", 30, 15.0, 15.0),
-                ("curriculum level 2", 50, 20.0, 1020.0),
+                ("curriculum level 1 (lanes unlocked)", 30, 15.0, 15.0),
+                ("curriculum level 2 (crossing unlocked)", 50, 20.0, 1020.0),
                 ("curriculum level 3", 50, 20.0, 1020.0),
                 ("last logged", 60, 25.0, 1025.0),
             ]
         );
         assert_eq!(m.rows[1].updates, Some(3));
         let md = markdown(&m, "run");
-        assert!(md.contains("| curriculum level 2 | 50 | 5 | 20 s | 17 min 00 s |"), "{md}");
+        assert!(md.contains("| curriculum level 3 | 50 | 5 | 20 s | 17 min 00 s |"), "{md}");
         assert!(
             md.contains("leaves out 1 gap longer than 50 s") && md.contains("16 min 40 s in all"),
             "{md}"
@@ -172,10 +177,10 @@ mod tests {
     #[test]
     fn a_run_without_a_curriculum_or_points() {
         let plain = [RunPoint { env_steps: 5, wall_time: 0.0, level: None, updates: None }];
-        let m = milestones(&plain);
+        let m = milestones(&plain, &[]);
         assert_eq!(m.rows.len(), 1);
         assert!(markdown(&m, "run").contains("| first logged | 5 | – | 0 s | 0 s |"));
-        assert!(milestones(&[]).rows.is_empty());
+        assert!(milestones(&[], &[]).rows.is_empty());
     }
 
     #[test]
