@@ -1005,12 +1005,33 @@ fn a_resume_with_more_steps_trains_on_to_them() {
     ]);
     let first = last_env_steps();
     assert!((1200..2400).contains(&first), "the first budget ended at {first} env steps");
-    train(&["--resume", run.to_str().unwrap(), "--steps", "2400"]);
+    // A curriculum setting changed in the run's config.toml applies from the resume on (the
+    // checkpoint's copy of the settings used to win).
+    let config = run.join("config.toml");
+    let text = std::fs::read_to_string(&config).unwrap();
+    assert!(text.contains("ignore_passive_collisions = false"), "{text}");
+    std::fs::write(
+        &config,
+        text.replace("ignore_passive_collisions = false", "ignore_passive_collisions = true"),
+    )
+    .unwrap();
+    let log = dir.path().join("resume.err");
+    let status = legnav()
+        .args(["train", "--resume", run.to_str().unwrap(), "--steps", "2400"])
+        .env("LEGNAV_TOKEN", SUPERVISED_TOKEN)
+        .env("NO_COLOR", "1")
+        .stderr(std::fs::File::create(&log).unwrap())
+        .status()
+        .unwrap();
+    let resumed = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "{resumed}");
+    assert!(resumed.contains("the curriculum's settings changed since the checkpoint"), "{resumed}");
     let second = last_env_steps();
     assert!(second >= 2400, "the resumed run stopped at {second} env steps, before its new budget");
     let saved = legnav_service::preset::TrainPreset::of_run(&run).unwrap();
     assert_eq!(saved.service.total_env_steps, 2400, "config.toml does not hold the resume's budget");
     assert!(saved.run.keep_policy_snapshots);
+    assert!(saved.curriculum.ignore_passive_collisions);
 }
 
 /// A policy snapshot that cannot be kept (here `snapshots` is a file, as a full disk would

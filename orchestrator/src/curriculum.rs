@@ -75,6 +75,13 @@ pub struct CurriculumSettings {
     /// keeps `sim.ghost_probability` (ghost mode throughout, as the paper trains).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub ghost_follows_curriculum: Option<bool>,
+    /// Leave the episodes that ended in a passive collision (a pedestrian walked into the
+    /// robot, which had no chance to yield) out of the success rate that paces the curriculum.
+    /// Off by default (the paper and the public code count them as failures). In ghost mode
+    /// throughout they are 35–48 % of the training episodes of the `sac-2core` run, so the
+    /// success rate stays under the anchors of the last two unlocks (60 %, 70 %), which the
+    /// public code set for humans that avoid the robot until 50 % (its ghost curriculum).
+    pub ignore_passive_collisions: bool,
 }
 
 impl Default for CurriculumSettings {
@@ -84,6 +91,7 @@ impl Default for CurriculumSettings {
             window_episodes: DEFAULT_WINDOW_EPISODES,
             max_distance_step: DEFAULT_MAX_DISTANCE_STEP,
             ghost_follows_curriculum: None,
+            ignore_passive_collisions: false,
         }
     }
 }
@@ -101,6 +109,10 @@ pub struct CurriculumConfig {
     /// Ghost probability follows the anchors (legnav-sim profile); otherwise it stays at
     /// `fixed_ghost_probability` (the paper trains in ghost mode throughout).
     pub ghost_follows_curriculum: bool,
+    /// See [`CurriculumSettings::ignore_passive_collisions`]; absent from the checkpoints of
+    /// runs that predate it, which counted them.
+    #[serde(default)]
+    pub ignore_passive_collisions: bool,
     pub fixed_ghost_probability: f64,
     /// Starting goal distance and scenarios when disabled.
     pub fixed_goal_distance: f64,
@@ -122,6 +134,7 @@ impl CurriculumConfig {
             window_episodes: settings.window_episodes,
             max_distance_step: settings.max_distance_step,
             ghost_follows_curriculum,
+            ignore_passive_collisions: settings.ignore_passive_collisions,
             fixed_ghost_probability,
             fixed_goal_distance,
             fixed_scenarios,
@@ -188,6 +201,15 @@ impl Curriculum {
         } else {
             self.cfg.fixed_scenarios.clone()
         }
+    }
+
+    /// Counts one finished episode by how it ended (a passive collision is left out where the
+    /// settings say so); returns true when the state changed (new version).
+    pub fn record_episode(&mut self, goal: bool, passive_collision: bool) -> bool {
+        if passive_collision && self.cfg.ignore_passive_collisions {
+            return false;
+        }
+        self.record(goal)
     }
 
     /// Counts one finished episode; returns true when the state changed (new version).
@@ -269,6 +291,19 @@ impl Curriculum {
         Ok(c)
     }
 
+    /// A saved curriculum's state under the run's settings as they are now: a resumed run's
+    /// `config.toml` is what it uses, so a changed window or unlocking rule there applies from
+    /// the resume on (the state kept them before, and the change was silently lost). The
+    /// episodes counted into the open window stay; a smaller window closes at its next episode.
+    pub fn resumed_under(json: &str, cfg: CurriculumConfig) -> Result<Self, String> {
+        let mut c = Self::restore(json)?;
+        if c.cfg != cfg {
+            tracing::info!(saved = ?c.cfg, now = ?cfg, "the curriculum's settings changed since the checkpoint: the run's config.toml applies");
+        }
+        c.cfg = cfg;
+        Ok(c)
+    }
+
     pub fn to_proto(&self) -> legnav_proto::v1::CurriculumState {
         legnav_proto::v1::CurriculumState {
             version: self.version,
@@ -295,6 +330,51 @@ mod tests {
         assert_eq!(interp(-1.0, &SUCCESS_ANCHORS, &GHOST), 0.0);
         assert_eq!(interp(100.0, &SUCCESS_ANCHORS, &GHOST), 1.0);
         assert!((interp(65.0, &SUCCESS_ANCHORS, &GHOST) - 0.1).abs() < 1e-12);
+    }
+
+    /// Windows of two episodes. Counting passive collisions, a goal and a passive collision
+    /// are a batch of 0.5 (r = 0.05); left out, the passive collisions do not fill the window
+    /// and the goal and the timeout that close it are a batch of 0.5 too, two goals 1.0.
+    #[test]
+    fn passive_collisions_are_left_out_of_the_pace_where_the_settings_say() {
+        let counting = CurriculumConfig { window_episodes: 2, ..Default::default() };
+        let mut c = Curriculum::new(counting.clone());
+        assert!(!c.record_episode(true, false));
+        c.record_episode(false, true);
+        assert!((c.rolling - 0.05).abs() < 1e-12 && c.updates == 1, "{c:?}");
+        let mut c = Curriculum::new(CurriculumConfig { ignore_passive_collisions: true, ..counting });
+        for _ in 0..3 {
+            assert!(!c.record_episode(false, true));
+        }
+        assert_eq!((c.updates, c.window_episodes), (0, 0), "passive collisions filled the window");
+        c.record_episode(true, false);
+        c.record_episode(false, false);
+        assert!((c.rolling - 0.05).abs() < 1e-12 && c.updates == 1, "{c:?}");
+        c.record_episode(true, false);
+        c.record_episode(true, false);
+        assert!((c.rolling - (0.9 * 0.05 + 0.1)).abs() < 1e-12, "{c:?}");
+    }
+
+    /// A resumed run keeps its curriculum's state (levels, rolling success, the open window)
+    /// and takes its settings from the run's config as it is now.
+    #[test]
+    fn a_resumed_curriculum_keeps_its_state_under_the_settings_of_now() {
+        let mut c = Curriculum::new(CurriculumConfig { window_episodes: 2, ..Default::default() });
+        for _ in 0..40 {
+            c.record(true);
+        }
+        c.record(false);
+        let saved = serde_json::to_string(&c).unwrap();
+        let now =
+            CurriculumConfig { window_episodes: 500, ignore_passive_collisions: true, ..Default::default() };
+        let resumed = Curriculum::resumed_under(&saved, now.clone()).unwrap();
+        assert_eq!(resumed.cfg, now);
+        assert_eq!(Curriculum { cfg: c.cfg.clone(), ..resumed.clone() }, c, "the state changed");
+        assert!(resumed.max_scenario > 0 && resumed.window_episodes == 1);
+        // A checkpoint written before the setting existed counted passive collisions.
+        let mut old: serde_json::Value = serde_json::from_str(&saved).unwrap();
+        old["cfg"].as_object_mut().unwrap().remove("ignore_passive_collisions");
+        assert!(!Curriculum::restore(&old.to_string()).unwrap().cfg.ignore_passive_collisions);
     }
 
     #[test]

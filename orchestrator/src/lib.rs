@@ -332,7 +332,8 @@ impl Orchestrator {
                 "scenario" => e.scenario.clone()
             )
             .increment(1);
-            if self.curriculum.record(outcome == pb::Outcome::Goal) {
+            let passive = outcome == pb::Outcome::PassiveCollision;
+            if self.curriculum.record_episode(outcome == pb::Outcome::Goal, passive) {
                 let c = &self.curriculum;
                 tracing::info!(
                     version = c.version,

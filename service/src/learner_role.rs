@@ -308,7 +308,8 @@ fn learner_core(
         if let Some(o) = embedded
             && !saved.is_empty()
         {
-            let c = Curriculum::restore(&saved).map_err(|e| {
+            let cfg = lock(o).curriculum.cfg.clone();
+            let c = Curriculum::resumed_under(&saved, cfg).map_err(|e| {
                 ServiceError::Run(format!(
                     "the curriculum saved in {}: {e}",
                     legnav_learner::checkpoint_dir(&opts.run_dir).display()

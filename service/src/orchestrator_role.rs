@@ -65,7 +65,7 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
         }
     };
     if let Some(text) = saved_state {
-        let c = Curriculum::restore(&text).map_err(|e| {
+        let c = Curriculum::resumed_under(&text, orchestrator.curriculum.cfg.clone()).map_err(|e| {
             ServiceError::Run(format!(
                 "{} is not a usable orchestrator state file: {e}",
                 state_file.display()
