@@ -78,7 +78,7 @@ pub struct CurriculumSettings {
     /// Leave the episodes that ended in a passive collision (a pedestrian walked into the
     /// robot, which had no chance to yield) out of the success rate that paces the curriculum.
     /// Off by default (the paper and the public code count them as failures). In ghost mode
-    /// throughout they are 35–48 % of the training episodes of the `sac-2core` run, so the
+    /// throughout they are 36–48 % of the training episodes of the `sac-2core` run, so the
     /// success rate stays under the anchors of the last two unlocks (60 %, 70 %), which the
     /// public code set for humans that avoid the robot until 50 % (its ghost curriculum).
     pub ignore_passive_collisions: bool,
