@@ -1015,15 +1015,8 @@ fn a_resume_with_more_steps_trains_on_to_them() {
         text.replace("ignore_passive_collisions = false", "ignore_passive_collisions = true"),
     )
     .unwrap();
-    let log = dir.path().join("resume.err");
-    let status = legnav()
-        .args(["train", "--resume", run.to_str().unwrap(), "--steps", "2400"])
-        .env("LEGNAV_TOKEN", SUPERVISED_TOKEN)
-        .env("NO_COLOR", "1")
-        .stderr(std::fs::File::create(&log).unwrap())
-        .status()
-        .unwrap();
-    let resumed = std::fs::read_to_string(&log).unwrap();
+    let (status, resumed) =
+        train_logged(&["--resume", run.to_str().unwrap(), "--steps", "2400"], &dir.path().join("resume.err"));
     assert!(status.success(), "{resumed}");
     assert!(resumed.contains("the curriculum's settings changed since the checkpoint"), "{resumed}");
     let second = last_env_steps();
@@ -1034,6 +1027,20 @@ fn a_resume_with_more_steps_trains_on_to_them() {
     assert!(saved.curriculum.ignore_passive_collisions);
 }
 
+/// `legnav train ARGS` under the supervised token, its uncoloured log in `log`: how it exited,
+/// and the log.
+fn train_logged(args: &[&str], log: &Path) -> (std::process::ExitStatus, String) {
+    let status = legnav()
+        .arg("train")
+        .args(args)
+        .env("LEGNAV_TOKEN", SUPERVISED_TOKEN)
+        .env("NO_COLOR", "1")
+        .stderr(std::fs::File::create(log).unwrap())
+        .status()
+        .unwrap();
+    (status, std::fs::read_to_string(log).unwrap())
+}
+
 /// A policy snapshot that cannot be kept (here `snapshots` is a file, as a full disk would
 /// refuse it) is logged and counted; the checkpoints are written and the run ends cleanly.
 #[test]
@@ -1042,16 +1049,18 @@ fn a_snapshot_that_cannot_be_kept_does_not_fail_the_checkpoint() {
     let run = dir.path().join("run");
     std::fs::create_dir_all(&run).unwrap();
     std::fs::write(run.join("snapshots"), "in the way").unwrap();
-    let log = dir.path().join("train.err");
-    let status = legnav()
-        .args(["train", "--preset", "smoke", "--run-dir", run.to_str().unwrap()])
-        .args(["--steps", "600", "--keep-policy-snapshots"])
-        .env("LEGNAV_TOKEN", SUPERVISED_TOKEN)
-        .env("NO_COLOR", "1")
-        .stderr(std::fs::File::create(&log).unwrap())
-        .status()
-        .unwrap();
-    let text = std::fs::read_to_string(&log).unwrap();
+    let (status, text) = train_logged(
+        &[
+            "--preset",
+            "smoke",
+            "--run-dir",
+            run.to_str().unwrap(),
+            "--steps",
+            "600",
+            "--keep-policy-snapshots",
+        ],
+        &dir.path().join("train.err"),
+    );
     assert!(status.success(), "exit {status}:\n{text}");
     assert!(text.contains("could not keep the policy snapshot"), "{text}");
     // The final checkpoint is still written after its snapshot failed, and the learner ends cleanly.
