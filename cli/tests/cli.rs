@@ -734,3 +734,65 @@ fn bench_transport_times_both_data_planes() {
         }
     }
 }
+
+/// `legnav model average` of a run's last two snapshots (two shipped files of one network,
+/// placed as snapshots): the average names its inputs' updates, evaluates, and the command
+/// refuses what would lose a file or cannot be averaged, naming the problem.
+#[test]
+fn model_average_of_a_runs_last_snapshots() {
+    let models = concat!(env!("CARGO_MANIFEST_DIR"), "/../models");
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    std::fs::create_dir_all(run.join("snapshots")).unwrap();
+    for (file, updates) in
+        [("calf-sac-run2-82k", 82_650u64), ("calf-sac-run2-150k", 150_620), ("calf-sac", 200_000)]
+    {
+        let bytes = std::fs::read(format!("{models}/{file}.safetensors")).unwrap();
+        let header = legnav_policy::policy_file::read_policy_header(&bytes, file).unwrap();
+        assert_eq!(header.updates, updates, "{file}");
+        let name = legnav_policy::run_dir::Snapshot::file_name(updates, updates * 16);
+        std::fs::write(run.join("snapshots").join(name), bytes).unwrap();
+    }
+    let (run_s, avg) = (run.to_str().unwrap(), dir.path().join("avg.safetensors"));
+    let avg_s = avg.to_str().unwrap();
+    let out = legnav(&["model", "average", "--run", run_s, "--last", "2", "--out", avg_s]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(
+        String::from_utf8_lossy(&out.stdout).trim(),
+        format!("averaged 2 policy files (updates 150620..=200000) into {avg_s}")
+    );
+    let header =
+        legnav_policy::policy_file::read_policy_header(&std::fs::read(&avg).unwrap(), "avg").unwrap();
+    assert_eq!((header.updates, header.averaged_from.clone()), (200_000, Some(vec![150_620, 200_000])));
+    let eval_dir = dir.path().join("eval");
+    let policy = format!("calf-sac={avg_s}");
+    let e = tiny_eval(&["--policy", &policy], &eval_dir);
+    assert!(e.status.success(), "{}", stderr(&e));
+
+    let before = std::fs::read(&avg).unwrap();
+    let refused = |args: &[&str], why: &str| {
+        let out = legnav(args);
+        assert!(!out.status.success() && stderr(&out).contains(why), "{args:?}: {}", stderr(&out));
+    };
+    refused(&["model", "average", "--run", run_s, "--last", "2", "--out", avg_s], "exists; pass --force");
+    refused(
+        &["model", "average", "--run", run_s, "--last", "4", "--out", avg_s],
+        "has 3 policy snapshots, fewer than --last 4",
+    );
+    refused(&["model", "average", avg_s, "--out", avg_s, "--force"], "at least two policy files");
+    let snapshot = legnav_policy::run_dir::RunDir::new(&run).list_snapshots().unwrap()[0].path.clone();
+    let snapshot_s = snapshot.to_str().unwrap();
+    refused(&["model", "average", snapshot_s, avg_s, "--out", avg_s, "--force"], "is one of the inputs");
+    let junk = write(dir.path(), "junk.safetensors", "not a policy");
+    refused(
+        &["model", "average", snapshot_s, &junk, "--out", avg_s, "--force"],
+        "junk.safetensors: not a safetensors file",
+    );
+    assert_eq!(std::fs::read(&avg).unwrap(), before, "a refused average changed the file there");
+    // With --force, an average replaces it: the three snapshots now.
+    let out = legnav(&["model", "average", "--run", run_s, "--last", "3", "--out", avg_s, "--force"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let header =
+        legnav_policy::policy_file::read_policy_header(&std::fs::read(&avg).unwrap(), "avg").unwrap();
+    assert_eq!(header.averaged_from, Some(vec![82_650, 150_620, 200_000]));
+}

@@ -11,12 +11,14 @@
 //! - [`quantile`]: TQC's quantile Huber loss, as tensors and as a fused CPU pass.
 //! - [`device`]: which burn backend a learner runs on (`flex`, or LibTorch / CUDA behind features).
 //! - [`checkpoint`]: policy files (safetensors + header) and exact-resume trainer checkpoints.
+//! - [`average`]: the weight average of several policy files of one network.
 //! - [`grads`]: global-norm gradient clipping.
 //! - [`ppo`]: PPO (GAE, clipped surrogate, global gradient-norm clipping) on any encoder.
 //! - [`train`]: the single-process off-policy loop over any [`legnav_sim::batch::BatchEnv`].
 
 pub mod acting;
 pub mod attention;
+pub mod average;
 pub mod calf;
 pub mod checkpoint;
 mod conv_geometry;

@@ -82,6 +82,10 @@ pub struct PolicyHeader {
     /// Gradient steps behind these weights.
     pub updates: u64,
     pub weights_version: u64,
+    /// For a weight average of several policy files (`legnav model average`, [`crate::average`]):
+    /// the gradient steps of each averaged file, ascending; absent for a trained policy.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub averaged_from: Option<Vec<u64>>,
 }
 
 /// The most parameters a policy file may describe (the paper's CALF has about 236 k; the
@@ -325,6 +329,7 @@ impl OffPolicy {
             actor_activation: Activation::Relu,
             updates: self.updates,
             weights_version,
+            averaged_from: None,
         }
     }
 

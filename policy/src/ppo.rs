@@ -331,6 +331,7 @@ impl Ppo {
             actor_activation: self.cfg.activation,
             updates: self.updates,
             weights_version,
+            averaged_from: None,
         };
         let m = self.model.valid();
         policy_file_bytes(&header, &m.encoder, &m.actor)

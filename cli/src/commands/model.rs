@@ -1,6 +1,10 @@
-//! `legnav model`: what a model is made of (parameter counts per part).
+//! `legnav model`: what a model is made of (parameter counts per part), and the weight
+//! average of several policy files.
 
-use anyhow::Result;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use legnav_policy::run_dir::RunDir;
 
 use crate::profile::ConfigArgs;
 
@@ -22,6 +26,25 @@ pub enum ModelCommand {
         config: ConfigArgs,
         #[arg(long)]
         json: bool,
+    },
+    /// The weight average of policy files of one network (stochastic weight averaging): the
+    /// files named, or the last N snapshots of a run. One run's late snapshots average to a
+    /// policy about as good as the best of them, without picking one on a test seed.
+    Average {
+        /// Policy files to average.
+        files: Vec<PathBuf>,
+        /// Average the last `--last` snapshots of this run directory (its `snapshots/`).
+        #[arg(long, requires = "last", conflicts_with = "files")]
+        run: Option<PathBuf>,
+        /// How many of the run's latest snapshots.
+        #[arg(long, requires = "run")]
+        last: Option<usize>,
+        /// Where to write the average (refused if it exists, unless --force).
+        #[arg(long)]
+        out: PathBuf,
+        /// Replace an existing `--out` (never one of the inputs).
+        #[arg(long)]
+        force: bool,
     },
 }
 
@@ -45,5 +68,66 @@ pub fn run(args: Args) -> Result<()> {
             }
             Ok(())
         }
+        ModelCommand::Average { files, run, last, out, force } => average(files, run, last, out, force),
     }
+}
+
+fn average(
+    mut files: Vec<PathBuf>,
+    run: Option<PathBuf>,
+    last: Option<usize>,
+    out: PathBuf,
+    force: bool,
+) -> Result<()> {
+    if let (Some(run), Some(last)) = (run, last) {
+        let snapshots = RunDir::new(&run)
+            .list_snapshots()
+            .with_context(|| format!("reading the snapshots of {}", run.display()))?;
+        if snapshots.len() < last {
+            bail!("{} has {} policy snapshots, fewer than --last {last}", run.display(), snapshots.len());
+        }
+        files = snapshots[snapshots.len() - last..].iter().map(|s| s.path.clone()).collect();
+    }
+    if files.len() < 2 {
+        bail!("name at least two policy files, or a run with --run DIR --last N (N ≥ 2)");
+    }
+    if files.len() > legnav_policy::average::MAX_AVERAGED {
+        bail!(
+            "at most {} files can be averaged, {} given",
+            legnav_policy::average::MAX_AVERAGED,
+            files.len()
+        );
+    }
+    let same_file = |f: &PathBuf| match (std::fs::canonicalize(f), std::fs::canonicalize(&out)) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    };
+    if let Some(input) = files.iter().find(|f| same_file(f)) {
+        bail!(
+            "--out {} is one of the inputs ({}); write the average elsewhere",
+            out.display(),
+            input.display()
+        );
+    }
+    if out.exists() && !force {
+        bail!("{} exists; pass --force to replace it", out.display());
+    }
+    let bytes = files
+        .iter()
+        .map(|f| std::fs::read(f).with_context(|| format!("reading {}", f.display())))
+        .collect::<Result<Vec<_>>>()?;
+    let names: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
+    let inputs: Vec<(&str, &[u8])> =
+        names.iter().map(String::as_str).zip(bytes.iter().map(Vec::as_slice)).collect();
+    let (header, averaged) = legnav_policy::average::average_policies(&inputs)?;
+    legnav_policy::durable::write_atomically(&out, &averaged)?;
+    let from = header.averaged_from.as_deref().unwrap_or_default();
+    println!(
+        "averaged {} policy files (updates {}..={}) into {}",
+        files.len(),
+        from.first().copied().unwrap_or_default(),
+        from.last().copied().unwrap_or_default(),
+        out.display()
+    );
+    Ok(())
 }
