@@ -1007,24 +1007,42 @@ fn a_resume_with_more_steps_trains_on_to_them() {
     assert!((1200..2400).contains(&first), "the first budget ended at {first} env steps");
     // A curriculum setting changed in the run's config.toml applies from the resume on (the
     // checkpoint's copy of the settings used to win).
+    // So does a learner setting read at every update (the learning rate), while one that
+    // shapes the networks is refused with the run left as it was.
     let config = run.join("config.toml");
     let text = std::fs::read_to_string(&config).unwrap();
     assert!(text.contains("ignore_passive_collisions = false"), "{text}");
-    std::fs::write(
-        &config,
-        text.replace("ignore_passive_collisions = false", "ignore_passive_collisions = true"),
-    )
-    .unwrap();
+    assert!(
+        text.contains("\nlearning_rate = 0.0003\n") && text.contains("\ncritic_hidden = [256, 128]\n"),
+        "{text}"
+    );
+    let checkpoint = run.join("checkpoint").join("state.postcard");
+    let saved_state = std::fs::read(&checkpoint).unwrap();
+    std::fs::write(&config, text.replace("\ncritic_hidden = [256, 128]\n", "\ncritic_hidden = [64]\n"))
+        .unwrap();
+    let (status, refused) = train_logged(
+        &["--resume", run.to_str().unwrap(), "--steps", "2400"],
+        &dir.path().join("refused.err"),
+    );
+    assert!(!status.success(), "{refused}");
+    assert!(refused.contains("learner.critic_hidden: [256,128] → [64]: this setting is fixed"), "{refused}");
+    assert_eq!(std::fs::read(&checkpoint).unwrap(), saved_state, "a refused resume touched the checkpoint");
+    let text = text
+        .replace("ignore_passive_collisions = false", "ignore_passive_collisions = true")
+        .replace("\nlearning_rate = 0.0003\n", "\nlearning_rate = 0.0001\n");
+    std::fs::write(&config, text).unwrap();
     let (status, resumed) =
         train_logged(&["--resume", run.to_str().unwrap(), "--steps", "2400"], &dir.path().join("resume.err"));
     assert!(status.success(), "{resumed}");
     assert!(resumed.contains("the curriculum's settings changed since the checkpoint"), "{resumed}");
+    assert!(resumed.contains("change=learning_rate: 0.0003 → 0.0001"), "{resumed}");
     let second = last_env_steps();
     assert!(second >= 2400, "the resumed run stopped at {second} env steps, before its new budget");
     let saved = legnav_service::preset::TrainPreset::of_run(&run).unwrap();
     assert_eq!(saved.service.total_env_steps, 2400, "config.toml does not hold the resume's budget");
     assert!(saved.run.keep_policy_snapshots);
     assert!(saved.curriculum.ignore_passive_collisions);
+    assert_eq!(saved.learner.learning_rate, 1e-4);
 }
 
 /// `legnav train ARGS` under the supervised token, its uncoloured log in `log`: how it exited,

@@ -184,18 +184,26 @@ impl LearnerCore {
         Self { learner, state, settings, shared, run_state, batch: Batch::default(), panic_at_update }
     }
 
-    /// Continues from `run_dir/checkpoint`; returns the orchestrator state it saved.
+    /// Continues from `run_dir/checkpoint` under the run's learner settings of now (`config`,
+    /// from its `config.toml`: [`OffPolicy::retune`]); returns the orchestrator state it saved.
     /// The networks go to `device` (a run may resume on another backend than it started on).
     pub fn resume(
         settings: LearnerSettings,
+        config: &legnav_policy::offpolicy::OffPolicyConfig,
         device: legnav_policy::device::Device,
         shared: Arc<Mutex<Shared>>,
         run_state: Arc<dyn Fn() -> String + Send + Sync>,
     ) -> Result<(Self, String), CheckpointError> {
-        let (learner, mut state): (OffPolicy, LearnerState) =
-            OffPolicy::load_trainer_on(&checkpoint_dir(&settings.run_dir), device)?;
-        // The limiter's slack is a setting, not state.
+        let dir = checkpoint_dir(&settings.run_dir);
+        let (mut learner, mut state): (OffPolicy, LearnerState) = OffPolicy::load_trainer_on(&dir, device)?;
+        for change in learner.retune(config).map_err(|e| {
+            CheckpointError::Mismatch(settings.run_dir.join("config.toml").display().to_string(), e)
+        })? {
+            tracing::info!(%change, "learner setting from config.toml");
+        }
+        // The limiter's slack and replay ratio are settings, not state.
         state.limiter.tolerance = settings.tolerance_updates;
+        state.limiter.updates_per_transition = config.updates_per_transition;
         let saved = std::mem::take(&mut state.run_state);
         let mut core = Self::assemble(learner, state, settings, shared, run_state);
         core.publish();

@@ -242,6 +242,22 @@ impl OffPolicyConfig {
         ReplayBuffer::with_layout(capacity, self.replay_layout(obs_len), action_len, self.replay_precision)
     }
 
+    /// The settings a resumed run may change ([`OffPolicy::retune`]): each is read at every
+    /// update, none shapes a network, an optimiser's state or the replay buffer.
+    pub const TUNABLE_ON_RESUME: [&'static str; 11] = [
+        "learning_rate",
+        "alpha_learning_rate",
+        "gamma",
+        "tau",
+        "batch_size",
+        "target_entropy",
+        "final_target_entropy",
+        "max_grad_norm",
+        "encoder_gradients",
+        "next_action_features",
+        "updates_per_transition",
+    ];
+
     pub fn validate(&self, obs_len: usize) -> Result<(), String> {
         self.encoder.validate(obs_len)?;
         if let CriticKind::Quantile { critics, quantiles, drop_per_critic } = self.critic
@@ -510,6 +526,45 @@ impl OffPolicy {
 
     pub fn config(&self) -> &OffPolicyConfig {
         &self.cfg
+    }
+
+    /// Takes the training settings of `new` (a resumed run's `config.toml`) over the ones the
+    /// checkpoint was saved with, so that a resumed run does what its config says: the
+    /// [`OffPolicyConfig::TUNABLE_ON_RESUME`] fields (learning rates, γ, τ, batch size, entropy
+    /// targets, clipping, encoder gradients, replay ratio) may change between sessions; every
+    /// other field fixes the networks, their optimisers or the replay buffer when the run
+    /// starts, and a change in one is refused, naming it. Returns each change as
+    /// `field: old → new`.
+    pub fn retune(&mut self, new: &OffPolicyConfig) -> Result<Vec<String>, String> {
+        new.validate(self.obs_len)?;
+        let (old_json, new_json) = (serde_json::to_value(&self.cfg), serde_json::to_value(new));
+        let (Ok(serde_json::Value::Object(old_json)), Ok(serde_json::Value::Object(new_json))) =
+            (old_json, new_json)
+        else {
+            return Err("the learner settings do not serialise as a table".into());
+        };
+        let mut fields: Vec<&String> = old_json.keys().chain(new_json.keys()).collect();
+        fields.sort();
+        fields.dedup();
+        let shown = |v: Option<&serde_json::Value>| v.map_or_else(|| "unset".to_string(), |v| v.to_string());
+        let mut changes = Vec::new();
+        for field in fields {
+            let (before, after) = (old_json.get(field), new_json.get(field));
+            if before == after {
+                continue;
+            }
+            let change = format!("{field}: {} → {}", shown(before), shown(after));
+            if !OffPolicyConfig::TUNABLE_ON_RESUME.contains(&field.as_str()) {
+                return Err(format!(
+                    "learner.{change}: this setting is fixed when a run starts (it shapes the networks,                      their optimisers or the replay buffer); set it back to resume, or start a new run"
+                ));
+            }
+            changes.push(change);
+        }
+        self.cfg = new.clone();
+        let start = self.cfg.target_entropy.unwrap_or(-(self.action_len as f32));
+        self.target_entropy = [start, self.cfg.final_target_entropy.unwrap_or(start)];
+        Ok(changes)
     }
     pub fn updates(&self) -> u64 {
         self.updates
@@ -812,6 +867,49 @@ mod tests {
             ..OffPolicyConfig::calf_sac(calf)
         };
         OffPolicy::new(cfg, 77, 2, 4).unwrap()
+    }
+
+    /// A resume's settings reach the updates: a learner built with lr 3e-4 and retuned to 1e-4
+    /// takes the same update as one built with 1e-4; the changes come back as `field: old → new`,
+    /// and the moved entropy target applies at once.
+    #[test]
+    fn a_retuned_learner_updates_with_the_new_settings() {
+        let gradients = EncoderGradients { from_critic: true, actor_scale: 0.0 };
+        let mut retuned = learner(gradients);
+        let new = OffPolicyConfig {
+            learning_rate: 1e-4,
+            final_target_entropy: Some(-3.0),
+            ..retuned.config().clone()
+        };
+        let mut built = OffPolicy::new(new.clone(), 77, 2, 4).unwrap();
+        let changes = retuned.retune(&new).unwrap();
+        assert_eq!(changes, ["final_target_entropy: unset → -3.0", "learning_rate: 0.0003 → 0.0001"]);
+        assert_eq!(retuned.config(), &new);
+        retuned.set_exploration(0.0);
+        assert_eq!(retuned.target_entropy(), -3.0);
+        retuned.set_exploration(1.0);
+        assert_eq!(all_weights(&retuned), all_weights(&built));
+        retuned.update(&batch());
+        built.update(&batch());
+        assert_eq!(all_weights(&retuned), all_weights(&built), "the retuned learner took another step");
+        // Retuning to the settings it has changes nothing.
+        assert!(retuned.retune(&new).unwrap().is_empty());
+    }
+
+    /// A setting that shapes the networks, the optimisers or the replay buffer cannot change on
+    /// resume: refused, naming it, the learner's settings untouched; invalid settings are refused.
+    #[test]
+    fn a_resume_cannot_change_what_the_networks_are() {
+        let mut l = learner(EncoderGradients { from_critic: true, actor_scale: 0.0 });
+        let before = l.config().clone();
+        let wider = OffPolicyConfig { critic_hidden: vec![32], ..before.clone() };
+        let e = l.retune(&wider).unwrap_err();
+        assert!(e.starts_with("learner.critic_hidden: [16] → [32]: this setting is fixed"), "{e}");
+        let eps = OffPolicyConfig { adam_epsilon: 1e-8, ..before.clone() };
+        assert!(l.retune(&eps).unwrap_err().starts_with("learner.adam_epsilon: "));
+        let bad = OffPolicyConfig { tau: 2.0, ..before.clone() };
+        assert!(l.retune(&bad).unwrap_err().contains("tau 2 and gamma"));
+        assert_eq!(l.config(), &before);
     }
 
     fn batch() -> Batch {

@@ -303,7 +303,7 @@ fn learner_core(
     let device = preset.run.device.device()?;
     info!(device = %preset.run.device, "learner networks on this device");
     Ok(if opts.resume {
-        let (core, saved) = LearnerCore::resume(settings, device, shared, run_state)
+        let (core, saved) = LearnerCore::resume(settings, &preset.learner, device, shared, run_state)
             .doing(|| format!("resuming the learner from {}", opts.run_dir.display()))?;
         if let Some(o) = embedded
             && !saved.is_empty()

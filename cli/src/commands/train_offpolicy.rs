@@ -65,9 +65,16 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
         Some(dir) => {
             let mut preset = legnav_service::preset::TrainPreset::of_run(dir)?;
             apply_overrides(&mut preset, opts)?;
-            let trainer =
+            let mut trainer =
                 OffPolicyTrainer::resume_on(&RunDir::new(dir).checkpoint(), preset.run.device.device()?)
                     .with_context(|| format!("resuming from {}", dir.display()))?;
+            for change in trainer
+                .learner
+                .retune(&preset.learner)
+                .map_err(|e| anyhow::anyhow!("resuming from {}: its config.toml: {e}", dir.display()))?
+            {
+                info!(%change, "learner setting from config.toml");
+            }
             info!(dir = %dir.display(), env_steps = trainer.progress().env_steps, updates = trainer.progress().updates, "resumed");
             (preset, dir.clone(), trainer)
         }
