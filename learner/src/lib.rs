@@ -201,9 +201,8 @@ impl LearnerCore {
         })? {
             tracing::info!(%change, "learner setting from config.toml");
         }
-        // The limiter's slack and replay ratio are settings, not state.
+        // The limiter's slack is a setting, not state.
         state.limiter.tolerance = settings.tolerance_updates;
-        state.limiter.updates_per_transition = config.updates_per_transition;
         let saved = std::mem::take(&mut state.run_state);
         let mut core = Self::assemble(learner, state, settings, shared, run_state);
         core.publish();

@@ -168,9 +168,15 @@ mod tests {
         rewrite(&bytes, |_, v| *v = value)
     }
 
-    /// `bytes` with every tensor value passed through `f(name, value)`.
-    fn rewrite(bytes: &[u8], f: impl Fn(&str, &mut f32)) -> Vec<u8> {
-        let (file, header) = parse(bytes, "test").unwrap();
+    /// `bytes` rebuilt: each tensor renamed by `rename` and each value passed through
+    /// `f(name, value)`, under `header` (JSON) or the file's own.
+    fn rebuilt(
+        bytes: &[u8],
+        rename: impl Fn(String) -> String,
+        f: impl Fn(&str, &mut f32),
+        header: Option<String>,
+    ) -> Vec<u8> {
+        let (file, own) = parse(bytes, "test").unwrap();
         let tensors: Vec<NamedTensor> = file
             .tensors()
             .into_iter()
@@ -181,10 +187,14 @@ mod tests {
                     .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
                     .collect();
                 values.iter_mut().for_each(|v| f(&name, v));
-                NamedTensor { name, id: 0, shape: view.shape().to_vec(), values }
+                NamedTensor { name: rename(name), id: 0, shape: view.shape().to_vec(), values }
             })
             .collect();
-        serialise(&tensors, HashMap::from([(HEADER_KEY.to_string(), header)])).unwrap()
+        serialise(&tensors, HashMap::from([(HEADER_KEY.to_string(), header.unwrap_or(own))])).unwrap()
+    }
+
+    fn rewrite(bytes: &[u8], f: impl Fn(&str, &mut f32)) -> Vec<u8> {
+        rebuilt(bytes, |name| name, f, None)
     }
 
     fn values(bytes: &[u8]) -> Vec<(String, Vec<f32>)> {
@@ -224,6 +234,11 @@ mod tests {
             assert!(v.iter().all(|&x| x == 3.0), "{name}: {v:?}");
         }
         load_policy(&bytes, "avg").unwrap();
+        // A header claiming an average of one policy is refused on reading.
+        let one = PolicyHeader { averaged_from: Some(vec![300]), ..header };
+        let forged = rebuilt(&bytes, |name| name, |_, _| {}, Some(serde_json::to_string(&one).unwrap()));
+        let e = read_policy_header(&forged, "forged").unwrap_err().to_string();
+        assert_eq!(e, "forged: bad header: averaged_from lists 1 policies, not 2..=1000");
     }
 
     /// Two trained-like files (different seeds): each value of the average is the mean of the
@@ -263,18 +278,12 @@ mod tests {
         let e = err(&[("a", &a), ("junk.safetensors", b"not a policy")]);
         assert!(e.starts_with("junk.safetensors: not a safetensors file"), "{e}");
         // One tensor renamed: the file has all the counts but not the network's names.
-        let (file, header) = parse(&a, "a").unwrap();
-        let renamed: Vec<NamedTensor> = file
-            .tensors()
-            .into_iter()
-            .map(|(name, view)| NamedTensor {
-                name: if name == "actor.mean.bias" { "actor.other.bias".into() } else { name },
-                id: 0,
-                shape: view.shape().to_vec(),
-                values: vec![1.0; view.shape().iter().product()],
-            })
-            .collect();
-        let renamed = serialise(&renamed, HashMap::from([(HEADER_KEY.to_string(), header)])).unwrap();
+        let renamed = rebuilt(
+            &a,
+            |name| if name == "actor.mean.bias" { "actor.other.bias".into() } else { name },
+            |_, _| {},
+            None,
+        );
         let e = err(&[("a", &a), ("renamed.safetensors", &renamed)]);
         assert_eq!(e, "renamed.safetensors: tensor `actor.mean.bias` is missing");
     }

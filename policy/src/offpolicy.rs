@@ -243,8 +243,10 @@ impl OffPolicyConfig {
     }
 
     /// The settings a resumed run may change ([`OffPolicy::retune`]): each is read at every
-    /// update, none shapes a network, an optimiser's state or the replay buffer.
-    pub const TUNABLE_ON_RESUME: [&'static str; 11] = [
+    /// update, none shapes a network, an optimiser's state or the replay buffer. Not the replay
+    /// ratio: the service's limiter owes `ratio × inserts − updates` over the whole run, so a new
+    /// ratio would owe (or forgive) hundreds of thousands of updates at once.
+    pub const TUNABLE_ON_RESUME: [&'static str; 10] = [
         "learning_rate",
         "alpha_learning_rate",
         "gamma",
@@ -255,7 +257,6 @@ impl OffPolicyConfig {
         "max_grad_norm",
         "encoder_gradients",
         "next_action_features",
-        "updates_per_transition",
     ];
 
     pub fn validate(&self, obs_len: usize) -> Result<(), String> {
@@ -531,7 +532,7 @@ impl OffPolicy {
     /// Takes the training settings of `new` (a resumed run's `config.toml`) over the ones the
     /// checkpoint was saved with, so that a resumed run does what its config says: the
     /// [`OffPolicyConfig::TUNABLE_ON_RESUME`] fields (learning rates, γ, τ, batch size, entropy
-    /// targets, clipping, encoder gradients, replay ratio) may change between sessions; every
+    /// targets, clipping, encoder gradients) may change between sessions; every
     /// other field fixes the networks, their optimisers or the replay buffer when the run
     /// starts, and a change in one is refused, naming it. Returns each change as
     /// `field: old → new`.
@@ -907,6 +908,8 @@ mod tests {
         assert!(e.starts_with("learner.critic_hidden: [16] → [32]: this setting is fixed"), "{e}");
         let eps = OffPolicyConfig { adam_epsilon: 1e-8, ..before.clone() };
         assert!(l.retune(&eps).unwrap_err().starts_with("learner.adam_epsilon: "));
+        let ratio = OffPolicyConfig { updates_per_transition: 0.125, ..before.clone() };
+        assert!(l.retune(&ratio).unwrap_err().starts_with("learner.updates_per_transition: "));
         let bad = OffPolicyConfig { tau: 2.0, ..before.clone() };
         assert!(l.retune(&bad).unwrap_err().contains("tau 2 and gamma"));
         assert_eq!(l.config(), &before);

@@ -111,6 +111,15 @@ impl PolicyHeader {
         if self.action_len == 0 || self.action_len > MAX_ACTIONS {
             return refuse(format!("action_len {} is not in 1..={MAX_ACTIONS}", self.action_len));
         }
+        if let Some(from) = &self.averaged_from
+            && !(2..=crate::average::MAX_AVERAGED).contains(&from.len())
+        {
+            return refuse(format!(
+                "averaged_from lists {} policies, not 2..={}",
+                from.len(),
+                crate::average::MAX_AVERAGED
+            ));
+        }
         let layers = match &self.model {
             EncoderSpec::Flat => 0,
             EncoderSpec::Calf(c) => c.filters.len().max(c.kernels.len()).max(c.mlp.len()),
