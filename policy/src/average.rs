@@ -16,9 +16,7 @@ use crate::policy_file::{
 use safetensors::Dtype;
 use std::collections::HashMap;
 
-/// The most files one average takes (a run keeps a snapshot per checkpoint; hundreds are
-/// plenty, and each is read into memory).
-pub const MAX_AVERAGED: usize = 1000;
+pub use crate::policy_file::MAX_AVERAGED;
 
 #[derive(Debug, thiserror::Error)]
 pub enum AverageError {

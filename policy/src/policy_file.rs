@@ -92,6 +92,10 @@ pub struct PolicyHeader {
 /// largest heads here a few million): a header asking for more is refused before anything is
 /// allocated.
 pub const MAX_POLICY_PARAMETERS: u128 = 1 << 25;
+/// The most policy files one average takes ([`crate::average`]; a run keeps a snapshot per
+/// checkpoint, hundreds are plenty, and each is read into memory), and so the longest
+/// `averaged_from` a header may hold.
+pub const MAX_AVERAGED: usize = 1000;
 /// Bounds on the header's plain sizes, checked before the parameter estimate.
 const MAX_OBSERVATION_LEN: usize = 1 << 16;
 const MAX_ACTIONS: usize = 16;
@@ -112,13 +116,9 @@ impl PolicyHeader {
             return refuse(format!("action_len {} is not in 1..={MAX_ACTIONS}", self.action_len));
         }
         if let Some(from) = &self.averaged_from
-            && !(2..=crate::average::MAX_AVERAGED).contains(&from.len())
+            && !(2..=MAX_AVERAGED).contains(&from.len())
         {
-            return refuse(format!(
-                "averaged_from lists {} policies, not 2..={}",
-                from.len(),
-                crate::average::MAX_AVERAGED
-            ));
+            return refuse(format!("averaged_from lists {} policies, not 2..={}", from.len(), MAX_AVERAGED));
         }
         let layers = match &self.model {
             EncoderSpec::Flat => 0,
