@@ -4,8 +4,9 @@
 //! Why: the test score of an off-policy run moves by several points from one snapshot to the
 //! next (models/README.md), so a file picked as the best snapshot on one evaluation seed is
 //! partly picked for its luck. The weight average of a run's late snapshots (stochastic weight
-//! averaging, Izmailov et al. 2018, used for RL by Nikishin et al. 2018) scores about as well as
-//! the best of them without a pick. Only files of one network can be averaged: the same header
+//! averaging, Izmailov et al. 2018, used for RL by Nikishin et al. 2018) scores at least about
+//! the mean of those snapshots, at times a few points more, without the luck of a pick
+//! (models/README.md has the measurements). Only files of one network can be averaged: the same header
 //! in everything but the counters, the same tensor names and shapes. The mean is taken in f64
 //! and every value must be finite; the result is checked to load as a policy before it is
 //! returned, so a file this module writes is always usable.

@@ -28,8 +28,8 @@ pub enum ModelCommand {
         json: bool,
     },
     /// The weight average of policy files of one network (stochastic weight averaging): the
-    /// files named, or the last N snapshots of a run. One run's late snapshots average to a
-    /// policy about as good as the best of them, without picking one on a test seed.
+    /// files named, or the last N snapshots of a run. A run's late snapshots average to a
+    /// policy about as good as their mean or better, without picking one on a test seed.
     Average {
         /// Policy files to average.
         files: Vec<PathBuf>,
