@@ -185,7 +185,8 @@ impl LearnerCore {
     }
 
     /// Continues from `run_dir/checkpoint` under the run's learner settings of now (`config`,
-    /// from its `config.toml`: [`OffPolicy::retune`]); returns the orchestrator state it saved.
+    /// from its `config.toml`: [`OffPolicy::load_trainer_under`]); returns the orchestrator
+    /// state it saved.
     /// The networks go to `device` (a run may resume on another backend than it started on).
     pub fn resume(
         settings: LearnerSettings,
@@ -194,13 +195,8 @@ impl LearnerCore {
         shared: Arc<Mutex<Shared>>,
         run_state: Arc<dyn Fn() -> String + Send + Sync>,
     ) -> Result<(Self, String), CheckpointError> {
-        let dir = checkpoint_dir(&settings.run_dir);
-        let (mut learner, mut state): (OffPolicy, LearnerState) = OffPolicy::load_trainer_on(&dir, device)?;
-        for change in learner.retune(config).map_err(|e| {
-            CheckpointError::Mismatch(settings.run_dir.join("config.toml").display().to_string(), e)
-        })? {
-            tracing::info!(%change, "learner setting from config.toml");
-        }
+        let (learner, mut state): (OffPolicy, LearnerState) =
+            OffPolicy::load_trainer_under(&checkpoint_dir(&settings.run_dir), device, config)?;
         // The limiter's slack is a setting, not state.
         state.limiter.tolerance = settings.tolerance_updates;
         let saved = std::mem::take(&mut state.run_state);

@@ -12,7 +12,8 @@
 //! returned, so a file this module writes is always usable.
 
 use crate::policy_file::{
-    CheckpointError, HEADER_KEY, NamedTensor, PolicyHeader, load_policy, parse, read_policy_header, serialise,
+    CheckpointError, HEADER_KEY, NamedTensor, PolicyHeader, f32_values, load_policy, parse,
+    read_policy_header, serialise,
 };
 use safetensors::Dtype;
 use std::collections::HashMap;
@@ -84,8 +85,7 @@ pub fn average_policies(inputs: &[(&str, &[u8])]) -> Result<(PolicyHeader, Vec<u
                 }
                 .into());
             }
-            for (s, b) in sum.iter_mut().zip(view.data().chunks_exact(4)) {
-                let v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+            for (s, v) in sum.iter_mut().zip(f32_values(&view)) {
                 if !v.is_finite() {
                     return Err(CheckpointError::NonFinite { what: what.into(), name: name.clone() }.into());
                 }
@@ -180,11 +180,7 @@ mod tests {
             .tensors()
             .into_iter()
             .map(|(name, view)| {
-                let mut values: Vec<f32> = view
-                    .data()
-                    .chunks_exact(4)
-                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                    .collect();
+                let mut values: Vec<f32> = f32_values(&view).collect();
                 values.iter_mut().for_each(|v| f(&name, v));
                 NamedTensor { name: rename(name), id: 0, shape: view.shape().to_vec(), values }
             })
@@ -202,13 +198,8 @@ mod tests {
             .tensors()
             .into_iter()
             .map(|(name, view)| {
-                (
-                    name,
-                    view.data()
-                        .chunks_exact(4)
-                        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                        .collect(),
-                )
+                let values = f32_values(&view).collect();
+                (name, values)
             })
             .collect();
         out.sort_by(|a, b| a.0.cmp(&b.0));

@@ -237,6 +237,25 @@ impl OffPolicy {
         Self::load_trainer_on(dir, crate::cpu_device())
     }
 
+    /// [`OffPolicy::load_trainer_on`] under the run's learner settings of now (`config`, from
+    /// its `config.toml`): the settings read at every update come from it
+    /// ([`OffPolicy::retune`], each change logged); a change to any other is refused. How both
+    /// the service's learner and the single-process trainer resume.
+    pub fn load_trainer_under<S: serde::de::DeserializeOwned>(
+        dir: &Path,
+        device: burn::prelude::Device,
+        config: &OffPolicyConfig,
+    ) -> Result<(Self, S), CheckpointError> {
+        let (mut learner, state) = Self::load_trainer_on(dir, device)?;
+        let changes = learner.retune(config).map_err(|e| {
+            CheckpointError::Mismatch(dir.display().to_string(), format!("the run's config.toml: {e}"))
+        })?;
+        for change in changes {
+            tracing::info!(%change, "learner setting from config.toml");
+        }
+        Ok((learner, state))
+    }
+
     /// The same onto `device`: the checkpoint holds plain little-endian tensors, so a run may
     /// resume on another backend than the one that wrote it.
     pub fn load_trainer_on<S: serde::de::DeserializeOwned>(

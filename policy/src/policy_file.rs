@@ -243,8 +243,7 @@ impl Load<'_> {
                 dtype: format!("{:?}", view.dtype()),
             });
         }
-        let values: Vec<f32> =
-            view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let values: Vec<f32> = f32_values(&view).collect();
         if values.iter().any(|v| !v.is_finite()) {
             return Err(CheckpointError::NonFinite { what: self.what.into(), name: name.into() });
         }
@@ -277,6 +276,11 @@ impl ModuleMapper for Load<'_> {
             }
         }
     }
+}
+
+/// The values of an f32 tensor, little-endian as safetensors stores them.
+pub(crate) fn f32_values<'a>(view: &'a TensorView<'_>) -> impl Iterator<Item = f32> + 'a {
+    view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
 }
 
 pub(crate) fn load<M: Module>(

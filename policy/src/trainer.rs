@@ -10,7 +10,7 @@ use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 
 use crate::acting::{ActMode, TokenCache};
-use crate::offpolicy::{Losses, OffPolicy};
+use crate::offpolicy::{Losses, OffPolicy, OffPolicyConfig};
 use crate::policy_file::CheckpointError;
 use crate::replay::{Batch, ReplayBuffer};
 
@@ -196,14 +196,20 @@ impl OffPolicyTrainer {
         self.learner.save_trainer(dir, &self.state, self.learner.updates(), profile)
     }
 
-    /// Continues from a trainer checkpoint; call [`OffPolicyTrainer::begin`] next.
-    pub fn resume(dir: &Path) -> Result<Self, CheckpointError> {
-        Self::resume_on(dir, crate::cpu_device())
+    /// Continues from a trainer checkpoint under the run's learner settings of now
+    /// ([`OffPolicy::load_trainer_under`]); call [`OffPolicyTrainer::begin`] next.
+    pub fn resume(dir: &Path, config: &OffPolicyConfig) -> Result<Self, CheckpointError> {
+        Self::resume_on(dir, crate::cpu_device(), config)
     }
 
     /// The same with the learner on `device`.
-    pub fn resume_on(dir: &Path, device: crate::device::Device) -> Result<Self, CheckpointError> {
-        let (learner, mut state): (OffPolicy, LoopState) = OffPolicy::load_trainer_on(dir, device)?;
+    pub fn resume_on(
+        dir: &Path,
+        device: crate::device::Device,
+        config: &OffPolicyConfig,
+    ) -> Result<Self, CheckpointError> {
+        let (learner, mut state): (OffPolicy, LoopState) =
+            OffPolicy::load_trainer_under(dir, device, config)?;
         if state.buffer.layout().observation_len() != learner.observation_len() {
             return Err(CheckpointError::Mismatch(
                 dir.display().to_string(),
@@ -344,7 +350,7 @@ mod resume_tests {
             }
             (losses, t.learner.policy_bytes(0, None).unwrap(), t.progress().updates)
         };
-        let mut resumed = OffPolicyTrainer::resume(&ckpt).unwrap();
+        let mut resumed = OffPolicyTrainer::resume(&ckpt, &small()).unwrap();
         assert_eq!(resumed.progress().env_steps, 120);
         let a = continue_run(&mut trainer);
         let b = continue_run(&mut resumed);

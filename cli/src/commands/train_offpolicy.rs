@@ -65,16 +65,10 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
         Some(dir) => {
             let mut preset = legnav_service::preset::TrainPreset::of_run(dir)?;
             apply_overrides(&mut preset, opts)?;
-            let mut trainer =
-                OffPolicyTrainer::resume_on(&RunDir::new(dir).checkpoint(), preset.run.device.device()?)
+            let checkpoint = RunDir::new(dir).checkpoint();
+            let trainer =
+                OffPolicyTrainer::resume_on(&checkpoint, preset.run.device.device()?, &preset.learner)
                     .with_context(|| format!("resuming from {}", dir.display()))?;
-            for change in trainer
-                .learner
-                .retune(&preset.learner)
-                .map_err(|e| anyhow::anyhow!("resuming from {}: its config.toml: {e}", dir.display()))?
-            {
-                info!(%change, "learner setting from config.toml");
-            }
             info!(dir = %dir.display(), env_steps = trainer.progress().env_steps, updates = trainer.progress().updates, "resumed");
             (preset, dir.clone(), trainer)
         }
