@@ -1027,15 +1027,24 @@ fn a_resume_with_more_steps_trains_on_to_them() {
     assert!(!status.success(), "{refused}");
     assert!(refused.contains("learner.critic_hidden: [256,128] → [64]: this setting is fixed"), "{refused}");
     assert_eq!(std::fs::read(&checkpoint).unwrap(), saved_state, "a refused resume touched the checkpoint");
+    // A ghost probability edited in `[sim]` (ghost mode throughout, not following the
+    // curriculum) reaches the actors; the saved curriculum's value used to win.
+    assert!(text.contains("\nghost_probability = 1.0\n"), "{text}");
     let text = text
         .replace("ignore_passive_collisions = false", "ignore_passive_collisions = true")
-        .replace("\nlearning_rate = 0.0003\n", "\nlearning_rate = 0.0001\n");
+        .replace("\nlearning_rate = 0.0003\n", "\nlearning_rate = 0.0001\n")
+        .replace("\nghost_probability = 1.0\n", "\nghost_probability = 0.5\n");
     std::fs::write(&config, text).unwrap();
     let (status, resumed) =
         train_logged(&["--resume", run.to_str().unwrap(), "--steps", "2400"], &dir.path().join("resume.err"));
     assert!(status.success(), "{resumed}");
     assert!(resumed.contains("the curriculum's settings changed since the checkpoint"), "{resumed}");
     assert!(resumed.contains("change=learning_rate: 0.0003 → 0.0001"), "{resumed}");
+    assert!(
+        resumed.contains("ghost_probability=0.5 was=1.0")
+            && resumed.contains("the curriculum's fixed values taken from the run's config.toml"),
+        "{resumed}"
+    );
     let second = last_env_steps();
     assert!(second >= 2400, "the resumed run stopped at {second} env steps, before its new budget");
     let saved = legnav_service::preset::TrainPreset::of_run(&run).unwrap();
@@ -1043,6 +1052,7 @@ fn a_resume_with_more_steps_trains_on_to_them() {
     assert!(saved.run.keep_policy_snapshots);
     assert!(saved.curriculum.ignore_passive_collisions);
     assert_eq!(saved.learner.learning_rate, 1e-4);
+    assert_eq!(saved.sim.ghost_probability, 0.5);
 }
 
 /// `legnav train ARGS` under the supervised token, its uncoloured log in `log`: how it exited,

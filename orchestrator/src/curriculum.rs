@@ -295,10 +295,38 @@ impl Curriculum {
     /// `config.toml` is what it uses, so a changed window or unlocking rule there applies from
     /// the resume on (the state kept them before, and the change was silently lost). The
     /// episodes counted into the open window stay; a smaller window closes at its next episode.
+    ///
+    /// What the settings fix rather than the curriculum reaches is taken from them too: the
+    /// ghost probability where it does not follow the curriculum (`sim.ghost_probability`),
+    /// and a disabled curriculum's goal distance. A run switched to a following ghost
+    /// probability starts from the anchors' value at its highest success, not from the fixed
+    /// value it had (the monotone rule would otherwise keep that forever). A change counts as
+    /// a new curriculum version, so the actors apply it at their next resets.
     pub fn resumed_under(json: &str, cfg: CurriculumConfig) -> Result<Self, String> {
         let mut c = Self::restore(json)?;
         if c.cfg != cfg {
             tracing::info!(saved = ?c.cfg, now = ?cfg, "the curriculum's settings changed since the checkpoint: the run's config.toml applies");
+        }
+        let was_following = c.cfg.enabled && c.cfg.ghost_follows_curriculum;
+        let ghost = if !(cfg.enabled && cfg.ghost_follows_curriculum) {
+            cfg.fixed_ghost_probability
+        } else if was_following {
+            c.ghost_probability
+        } else {
+            interp(100.0 * c.highest, &SUCCESS_ANCHORS, &GHOST)
+        };
+        let goal_distance = if cfg.enabled { c.goal_distance } else { cfg.fixed_goal_distance };
+        if ghost != c.ghost_probability || goal_distance != c.goal_distance {
+            tracing::info!(
+                ghost_probability = ghost,
+                was = c.ghost_probability,
+                goal_distance,
+                was_goal_distance = c.goal_distance,
+                "the curriculum's fixed values taken from the run's config.toml"
+            );
+            c.ghost_probability = ghost;
+            c.goal_distance = goal_distance;
+            c.version += 1;
         }
         c.cfg = cfg;
         Ok(c)
@@ -375,6 +403,42 @@ mod tests {
         let mut old: serde_json::Value = serde_json::from_str(&saved).unwrap();
         old["cfg"].as_object_mut().unwrap().remove("ignore_passive_collisions");
         assert!(!Curriculum::restore(&old.to_string()).unwrap().cfg.ignore_passive_collisions);
+    }
+
+    /// The fixed values of a resumed run's settings apply: a ghost probability edited in
+    /// `[sim]` (ghost mode throughout, the paper's), a switch to the curriculum's ghost rule
+    /// (the anchors at the highest success: 0.7 + 0.3·(95 − 90)/10 = 0.85 at 95 %), and a
+    /// disabled curriculum's goal distance; each is a new version, and an unchanged config
+    /// keeps the saved state as it was.
+    #[test]
+    fn a_resume_takes_the_fixed_values_of_its_settings() {
+        let fixed = CurriculumConfig { fixed_ghost_probability: 1.0, ..Default::default() };
+        let mut c = Curriculum::new(fixed.clone());
+        c.rolling = 0.95;
+        c.highest = 0.95;
+        let saved = serde_json::to_string(&c).unwrap();
+        let same = Curriculum::resumed_under(&saved, fixed.clone()).unwrap();
+        assert_eq!(same, c);
+
+        let half = CurriculumConfig { fixed_ghost_probability: 0.5, ..fixed.clone() };
+        let resumed = Curriculum::resumed_under(&saved, half).unwrap();
+        assert_eq!((resumed.ghost_probability, resumed.version), (0.5, c.version + 1));
+        assert_eq!(resumed.goal_distance, c.goal_distance);
+        assert_eq!(resumed.to_proto().ghost_probability, 0.5);
+
+        let follows = CurriculumConfig { ghost_follows_curriculum: true, ..fixed.clone() };
+        let resumed = Curriculum::resumed_under(&saved, follows.clone()).unwrap();
+        assert!((resumed.ghost_probability - 0.85).abs() < 1e-12, "{}", resumed.ghost_probability);
+        // Once following, the state's own (monotone) value is kept.
+        let mut later = resumed.clone();
+        later.ghost_probability = 0.9;
+        let again = Curriculum::resumed_under(&serde_json::to_string(&later).unwrap(), follows).unwrap();
+        assert_eq!(again, later);
+
+        let disabled = CurriculumConfig { enabled: false, fixed_goal_distance: 3.0, ..fixed };
+        let resumed = Curriculum::resumed_under(&saved, disabled).unwrap();
+        assert_eq!((resumed.goal_distance, resumed.ghost_probability), (3.0, 1.0));
+        assert_eq!(resumed.version, c.version + 1);
     }
 
     #[test]
