@@ -448,15 +448,29 @@ fn train_single_process_ppo_writes_a_run_and_resumes_it() {
     let policy = std::fs::read(run.join("policy.safetensors")).unwrap();
     let header = legnav_policy::policy_file::read_policy_header(&policy, "policy").unwrap();
     assert_eq!((header.algo.as_str(), header.updates), ("ppo", 3));
+    // The run's config.toml is what a resume uses: a setting read at every iteration (the
+    // epochs) may change, one that fixes the rollout is refused by name, nothing touched.
+    let config_toml = run.join("config.toml");
+    let written = std::fs::read_to_string(&config_toml).unwrap();
+    assert!(written.contains("\nepochs = 2\n") && written.contains("\nrollout_steps = 8\n"), "{written}");
+    let state = std::fs::read(run.join("checkpoint/state.postcard")).unwrap();
+    std::fs::write(&config_toml, written.replace("\nrollout_steps = 8\n", "\nrollout_steps = 16\n")).unwrap();
+    let out = legnav(&["train", "--single-process", "--resume", run_s, "--steps", "160"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("ppo.rollout_steps: 8 → 16: this setting is fixed"), "{}", stderr(&out));
+    assert_eq!(std::fs::read(run.join("checkpoint/state.postcard")).unwrap(), state);
+    std::fs::write(&config_toml, written.replace("\nepochs = 2\n", "\nepochs = 1\n")).unwrap();
     let out = legnav(&["train", "--single-process", "--resume", run_s, "--steps", "160", "--seed", "5"]);
     assert!(out.status.success(), "{}", stderr(&out));
+    assert!(stderr(&out).contains("epochs: 2 → 1"), "{}", stderr(&out));
     let resolved = std::fs::read_to_string(run.join("config.toml")).unwrap();
     assert!(resolved.contains("\nseed = 5\n"), "the resume's --seed is not in config.toml:\n{resolved}");
     let progress = lines(&run.join("progress.jsonl"));
     let last = progress.last().unwrap();
+    // Two more rollouts at one epoch of two minibatches each.
     assert_eq!(
         (last["env_steps"].as_u64(), last["updates"].as_u64(), last["grad_steps"].as_u64()),
-        (Some(160), Some(5), Some(20))
+        (Some(160), Some(5), Some(16))
     );
     assert_eq!(progress.len(), 5);
     if let Some(series) = common::read_tensorboard(&run.join("tensorboard")) {
@@ -795,4 +809,20 @@ fn model_average_of_a_runs_last_snapshots() {
     let header =
         legnav_policy::policy_file::read_policy_header(&std::fs::read(&avg).unwrap(), "avg").unwrap();
     assert_eq!(header.averaged_from, Some(vec![82_650, 150_620, 200_000]));
+    // --every keeps the periodic snapshots: 150 620 is no multiple of 50 (a stop's count).
+    let every =
+        ["model", "average", "--run", run_s, "--every", "50", "--last", "2", "--out", avg_s, "--force"];
+    let out = legnav(&every);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let header =
+        legnav_policy::policy_file::read_policy_header(&std::fs::read(&avg).unwrap(), "avg").unwrap();
+    assert_eq!(header.averaged_from, Some(vec![82_650, 200_000]));
+    refused(
+        &["model", "average", "--run", run_s, "--every", "50000", "--last", "2", "--out", avg_s, "--force"],
+        "has 1 policy snapshots at multiples of 50000 updates, fewer than --last 2",
+    );
+    refused(
+        &["model", "average", "--run", run_s, "--every", "0", "--last", "2", "--out", avg_s],
+        "--every 0",
+    );
 }

@@ -13,6 +13,7 @@
 //! - [`checkpoint`]: policy files (safetensors + header) and exact-resume trainer checkpoints.
 //! - [`average`]: the weight average of several policy files of one network.
 //! - [`grads`]: global-norm gradient clipping.
+//! - [`retune`]: which saved learner settings a resumed run's config may change.
 //! - [`ppo`]: PPO (GAE, clipped surrogate, global gradient-norm clipping) on any encoder.
 //! - [`train`]: the single-process off-policy loop over any [`legnav_sim::batch::BatchEnv`].
 
@@ -35,6 +36,7 @@ pub mod policy_file;
 pub mod ppo;
 pub mod quantile;
 pub mod replay;
+pub mod retune;
 pub mod run_dir;
 mod stack_kernels;
 pub mod tagd;

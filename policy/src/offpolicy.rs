@@ -538,30 +538,13 @@ impl OffPolicy {
     /// `field: old → new`.
     pub fn retune(&mut self, new: &OffPolicyConfig) -> Result<Vec<String>, String> {
         new.validate(self.obs_len)?;
-        let (old_json, new_json) = (serde_json::to_value(&self.cfg), serde_json::to_value(new));
-        let (Ok(serde_json::Value::Object(old_json)), Ok(serde_json::Value::Object(new_json))) =
-            (old_json, new_json)
-        else {
-            return Err("the learner settings do not serialise as a table".into());
-        };
-        let mut fields: Vec<&String> = old_json.keys().chain(new_json.keys()).collect();
-        fields.sort();
-        fields.dedup();
-        let shown = |v: Option<&serde_json::Value>| v.map_or_else(|| "unset".to_string(), |v| v.to_string());
-        let mut changes = Vec::new();
-        for field in fields {
-            let (before, after) = (old_json.get(field), new_json.get(field));
-            if before == after {
-                continue;
-            }
-            let change = format!("{field}: {} → {}", shown(before), shown(after));
-            if !OffPolicyConfig::TUNABLE_ON_RESUME.contains(&field.as_str()) {
-                return Err(format!(
-                    "learner.{change}: this setting is fixed when a run starts (it shapes the networks,                      their optimisers or the replay buffer); set it back to resume, or start a new run"
-                ));
-            }
-            changes.push(change);
-        }
+        let changes = crate::retune::tunable_changes(
+            &self.cfg,
+            new,
+            &OffPolicyConfig::TUNABLE_ON_RESUME,
+            "learner",
+            "it shapes the networks, their optimisers or the replay buffer",
+        )?;
         self.cfg = new.clone();
         let start = self.cfg.target_entropy.unwrap_or(-(self.action_len as f32));
         self.target_entropy = [start, self.cfg.final_target_entropy.unwrap_or(start)];

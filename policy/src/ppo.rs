@@ -129,6 +129,26 @@ impl PpoConfig {
         }
     }
 
+    /// The settings a resumed run may change ([`Ppo::retune`]): each is read afresh at every
+    /// iteration. Not the networks, their initialisation or Adam's ε, and not `rollout_steps`,
+    /// which sets the rollout a budget is rounded to and the learning-rate schedule's steps.
+    pub const TUNABLE_ON_RESUME: [&'static str; 14] = [
+        "learning_rate",
+        "anneal_learning_rate",
+        "epochs",
+        "minibatch_size",
+        "gamma",
+        "gae_lambda",
+        "clip_range",
+        "value_clip_range",
+        "entropy_coef",
+        "final_entropy_coef",
+        "value_coef",
+        "max_grad_norm",
+        "normalize_advantage",
+        "bootstrap_truncation",
+    ];
+
     pub fn validate(&self, obs_len: usize) -> Result<(), String> {
         self.encoder.validate(obs_len)?;
         if self.rollout_steps == 0 || self.epochs == 0 || self.minibatch_size < 2 {
@@ -289,6 +309,23 @@ impl Ppo {
 
     pub fn config(&self) -> &PpoConfig {
         &self.cfg
+    }
+
+    /// Takes the training settings of `new` (a resumed run's `config.toml`) over the ones the
+    /// checkpoint was saved with: the [`PpoConfig::TUNABLE_ON_RESUME`] fields may change
+    /// between sessions, a change in any other is refused, naming it, and nothing changes.
+    /// Returns each change as `field: old → new`.
+    pub fn retune(&mut self, new: &PpoConfig) -> Result<Vec<String>, String> {
+        new.validate(self.obs_len)?;
+        let changes = crate::retune::tunable_changes(
+            &self.cfg,
+            new,
+            &PpoConfig::TUNABLE_ON_RESUME,
+            "ppo",
+            "it shapes the networks, their initialisation, the optimiser or the rollout",
+        )?;
+        self.cfg = new.clone();
+        Ok(changes)
     }
     pub fn updates(&self) -> u64 {
         self.updates
@@ -799,6 +836,57 @@ mod tests {
         let mut fixed = Ppo::new(PpoConfig::pendulum(), 3, 1, 0).unwrap();
         fixed.set_exploration(0.0);
         assert_eq!(fixed.entropy_coef(), 0.0);
+    }
+
+    /// A PPO learner retuned to new iteration settings (learning rate, epochs, clip range,
+    /// entropy bonus) then iterates bit for bit as one built with them; a change to the
+    /// rollout or a network is refused by name and leaves the settings as they were.
+    #[test]
+    fn a_retuned_ppo_iterates_with_the_new_settings() {
+        let sim = legnav_sim::SimConfig::profile("paper").unwrap();
+        let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(216, 3, 14) };
+        let before = PpoConfig { rollout_steps: 4, minibatch_size: 8, epochs: 2, ..PpoConfig::calf(calf) };
+        let after = PpoConfig {
+            learning_rate: 1e-4,
+            epochs: 3,
+            clip_range: 0.1,
+            entropy_coef: 0.01,
+            ..before.clone()
+        };
+        let model = legnav_sim::SimModel::new(sim.clone()).unwrap();
+        let settings = model.settings_for(&["random"], 3.0).unwrap();
+        let env = || legnav_sim::VecEnv::with_model(model.clone(), 4, 5, settings.clone()).unwrap();
+        let mut retuned = Ppo::new(before.clone(), sim.observation_len(), 2, 3).unwrap();
+        let changes = retuned.retune(&after).unwrap();
+        assert_eq!(
+            changes,
+            [
+                "clip_range: 0.2 → 0.1",
+                "entropy_coef: 0.02 → 0.01",
+                "epochs: 2 → 3",
+                "learning_rate: 0.00025 → 0.0001"
+            ]
+        );
+        let mut built = Ppo::new(after.clone(), sim.observation_len(), 2, 3).unwrap();
+        let (mut a, mut b) = (env(), env());
+        retuned.begin(&mut a).unwrap();
+        built.begin(&mut b).unwrap();
+        assert_eq!(retuned.iterate(&mut a, 100).unwrap(), built.iterate(&mut b, 100).unwrap());
+        assert_eq!(retuned.policy_bytes(1, None).unwrap(), built.policy_bytes(1, None).unwrap());
+        assert_eq!(retuned.grad_steps(), 3 * (4 * 4 / 8));
+
+        for (fixed, field) in [
+            (PpoConfig { rollout_steps: 8, ..after.clone() }, "ppo.rollout_steps: 4 → 8"),
+            (PpoConfig { value_hidden: vec![32], ..after.clone() }, "ppo.value_hidden: [64] → [32]"),
+            (PpoConfig { adam_epsilon: 1e-8, ..after.clone() }, "ppo.adam_epsilon"),
+        ] {
+            let e = retuned.retune(&fixed).unwrap_err();
+            assert!(e.starts_with(field) && e.contains("fixed when a run starts"), "{e}");
+            assert_eq!(retuned.config(), &after);
+        }
+        let invalid = PpoConfig { clip_range: -1.0, ..after.clone() };
+        assert!(retuned.retune(&invalid).unwrap_err().contains("clip_range"));
+        assert_eq!(retuned.config(), &after);
     }
 
     /// A trainer saved after two updates and loaded again takes the third exactly as the one

@@ -39,6 +39,10 @@ pub enum ModelCommand {
         /// How many of the run's latest snapshots.
         #[arg(long, requires = "run")]
         last: Option<usize>,
+        /// Only the run's snapshots at multiples of this many updates: the periodic ones
+        /// (`[service] checkpoint_every_updates`), not those a stop leaves at its own count.
+        #[arg(long, requires = "run")]
+        every: Option<u64>,
         /// Where to write the average (refused if it exists, unless --force).
         #[arg(long)]
         out: PathBuf,
@@ -68,7 +72,9 @@ pub fn run(args: Args) -> Result<()> {
             }
             Ok(())
         }
-        ModelCommand::Average { files, run, last, out, force } => average(files, run, last, out, force),
+        ModelCommand::Average { files, run, last, every, out, force } => {
+            average(files, run, last, every, out, force)
+        }
     }
 }
 
@@ -76,15 +82,28 @@ fn average(
     mut files: Vec<PathBuf>,
     run: Option<PathBuf>,
     last: Option<usize>,
+    every: Option<u64>,
     out: PathBuf,
     force: bool,
 ) -> Result<()> {
     if let (Some(run), Some(last)) = (run, last) {
-        let snapshots = RunDir::new(&run)
+        let mut snapshots = RunDir::new(&run)
             .list_snapshots()
             .with_context(|| format!("reading the snapshots of {}", run.display()))?;
+        let mut which = String::new();
+        if let Some(every) = every {
+            if every == 0 {
+                bail!("--every 0: give the updates between the snapshots to keep (≥ 1)");
+            }
+            snapshots.retain(|s| s.updates % every == 0);
+            which = format!(" at multiples of {every} updates");
+        }
         if snapshots.len() < last {
-            bail!("{} has {} policy snapshots, fewer than --last {last}", run.display(), snapshots.len());
+            bail!(
+                "{} has {} policy snapshots{which}, fewer than --last {last}",
+                run.display(),
+                snapshots.len()
+            );
         }
         files = snapshots[snapshots.len() - last..].iter().map(|s| s.path.clone()).collect();
     }

@@ -89,10 +89,13 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
                 std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
             let mut preset = PpoPreset::from_toml(&text, &path.display().to_string())?;
             apply_overrides(&mut preset, opts)?;
-            let ppo = Ppo::load_trainer(&RunDir::new(dir).checkpoint())
+            let mut ppo = Ppo::load_trainer(&RunDir::new(dir).checkpoint())
                 .with_context(|| format!("resuming from {}", dir.display()))?;
-            if ppo.config() != &preset.ppo {
-                bail!("{}: the checkpoint's PPO configuration differs from its config.toml", dir.display());
+            // The run's config.toml is what it uses: settings read at every iteration may
+            // have been edited since the checkpoint; the others are refused, by name.
+            let changes = ppo.retune(&preset.ppo).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            for change in changes {
+                info!(%change, "ppo setting from config.toml");
             }
             info!(dir = %dir.display(), env_steps = ppo.env_steps, updates = ppo.updates(), "resumed");
             (preset, dir.clone(), ppo)
