@@ -395,6 +395,8 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
                 actor = id,
                 version = state.version,
                 goal_distance = state.max_goal_distance,
+                ghost_probability = state.ghost_probability,
+                scenarios = state.unlocked_scenarios.len(),
                 "curriculum applied at the next resets"
             );
             curriculum = state;
