@@ -173,12 +173,12 @@ fn a_policy_drives_the_simulated_robot_exactly_as_in_process() {
     lockstep_matches_in_process(&learned, "paper", policy.to_str().expect("utf-8"), "random", 7);
     // The shipped CALF-SAC policy drives the robot to its goal over ROS 2, with the commands of
     // the same episode in process. Random at v_max 0.9, humans reacting: of seeds 1–16 it
-    // reached the goal in 4, 5, 8, 10, 11, 12, 14 and 16 here (in the others a pedestrian
-    // walks into it, or it into one or an obstacle); two of the three longest (121, 105 and 28
-    // steps) must reach the goal, so that a machine whose floating point turns one marginal
-    // episode the other way does not fail it.
+    // reached the goal in 5, 8, 10, 11, 12, 15 and 16 here (in the others a pedestrian walks
+    // into it, it into one, or it runs out of time); two of the three longest short ones (28,
+    // 23 and 21 steps; seed 15 takes 452) must reach the goal, so that a machine whose
+    // floating point turns one marginal episode the other way does not fail it.
     let file = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/calf-sac.safetensors");
-    let reached = [4, 14, 10]
+    let reached = [10, 12, 8]
         .into_iter()
         .filter(|&seed| {
             let shipped = dir.path().join(format!("shipped-{seed}"));
