@@ -759,7 +759,7 @@ fn model_average_of_a_runs_last_snapshots() {
     let run = dir.path().join("run");
     std::fs::create_dir_all(run.join("snapshots")).unwrap();
     for (file, updates) in
-        [("calf-sac-run2-82k", 82_650u64), ("calf-sac-run2-150k", 150_620), ("calf-sac", 200_000)]
+        [("calf-sac-run2-82k", 82_650u64), ("calf-sac-run2-150k", 150_620), ("calf-sac-run2-200k", 200_000)]
     {
         let bytes = std::fs::read(format!("{models}/{file}.safetensors")).unwrap();
         let header = legnav_policy::policy_file::read_policy_header(&bytes, file).unwrap();
