@@ -82,6 +82,30 @@ pub struct CurriculumSettings {
     /// success rate stays under the anchors of the last two unlocks (60 %, 70 %), which the
     /// public code set for humans that avoid the robot until 50 % (its ghost curriculum).
     pub ignore_passive_collisions: bool,
+    /// Start as if this rolling success (in %) had been reached: the goal distance, unlocked
+    /// scenarios, ghost probability (where it follows) and exploration level of that success
+    /// from the first episode. For a run warm-started from a trained policy (`run.init_policy`),
+    /// which would otherwise spend millions of env steps climbing back from 1.5 m goals at
+    /// 0.2 m per window. Unset: from the bottom, as the paper trains.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub start_success: Option<f64>,
+}
+
+impl CurriculumSettings {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.window_episodes == 0 {
+            return Err("curriculum.window_episodes must be at least 1".into());
+        }
+        if !(self.max_distance_step > 0.0 && self.max_distance_step.is_finite()) {
+            return Err(format!("curriculum.max_distance_step {} must be positive", self.max_distance_step));
+        }
+        if let Some(p) = self.start_success
+            && !(0.0..=100.0).contains(&p)
+        {
+            return Err(format!("curriculum.start_success {p} is not a success rate in [0, 100] %"));
+        }
+        Ok(())
+    }
 }
 
 impl Default for CurriculumSettings {
@@ -92,6 +116,7 @@ impl Default for CurriculumSettings {
             max_distance_step: DEFAULT_MAX_DISTANCE_STEP,
             ghost_follows_curriculum: None,
             ignore_passive_collisions: false,
+            start_success: None,
         }
     }
 }
@@ -114,6 +139,10 @@ pub struct CurriculumConfig {
     #[serde(default)]
     pub ignore_passive_collisions: bool,
     pub fixed_ghost_probability: f64,
+    /// See [`CurriculumSettings::start_success`] (a fraction here, as `rolling`); absent from
+    /// the checkpoints of runs that predate it, which started from the bottom.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_success: Option<f64>,
     /// Starting goal distance and scenarios when disabled.
     pub fixed_goal_distance: f64,
     pub fixed_scenarios: Vec<String>,
@@ -136,6 +165,7 @@ impl CurriculumConfig {
             ghost_follows_curriculum,
             ignore_passive_collisions: settings.ignore_passive_collisions,
             fixed_ghost_probability,
+            start_success: settings.start_success.map(|pct| pct / 100.0),
             fixed_goal_distance,
             fixed_scenarios,
         }
@@ -171,23 +201,29 @@ fn full_exploration() -> f64 {
 
 impl Curriculum {
     pub fn new(cfg: CurriculumConfig) -> Self {
+        let start = if cfg.enabled { cfg.start_success.unwrap_or(0.0) } else { 0.0 };
+        let pct = 100.0 * start;
         let (goal_distance, ghost) = if cfg.enabled {
             (
-                GOAL_DISTANCE[0],
-                if cfg.ghost_follows_curriculum { GHOST[0] } else { cfg.fixed_ghost_probability },
+                interp(pct, &SUCCESS_ANCHORS, &GOAL_DISTANCE),
+                if cfg.ghost_follows_curriculum {
+                    interp(pct, &SUCCESS_ANCHORS, &GHOST)
+                } else {
+                    cfg.fixed_ghost_probability
+                },
             )
         } else {
             (cfg.fixed_goal_distance, cfg.fixed_ghost_probability)
         };
         Self {
-            cfg,
             version: 1,
-            rolling: 0.0,
-            highest: 0.0,
+            rolling: start,
+            highest: start,
             goal_distance,
-            max_scenario: 0,
+            max_scenario: interp(pct, &SUCCESS_ANCHORS, &MAX_SCENARIO) as usize,
             ghost_probability: ghost,
-            exploration: 1.0,
+            exploration: if cfg.enabled { exploration_level(pct) } else { 1.0 },
+            cfg,
             window_goals: 0,
             window_episodes: 0,
             updates: 0,
@@ -410,6 +446,41 @@ mod tests {
     /// (the anchors at the highest success: 0.7 + 0.3·(95 − 90)/10 = 0.85 at 95 %), and a
     /// disabled curriculum's goal distance; each is a new version, and an unchanged config
     /// keeps the saved state as it was.
+    #[test]
+    fn a_curriculum_can_start_at_a_success_already_reached() {
+        let settings = CurriculumSettings { start_success: Some(82.0), ..Default::default() };
+        let following = CurriculumConfig::from_settings(&settings, true, 1.0, 9.0, vec!["random".into()]);
+        assert_eq!(following.start_success, Some(0.82));
+        let mut c = Curriculum::new(following);
+        // At 82 %: the goal anchor's 9 m, scenario 6 (all seven), ghost 0.4, and the entropy
+        // coefficient 0.008 of the anchors' 0.02 → 0.005, so (0.008 − 0.005) / 0.015 = 0.2.
+        assert_eq!((c.rolling, c.highest, c.goal_distance, c.max_scenario), (0.82, 0.82, 9.0, 6));
+        assert!((c.ghost_probability - 0.4).abs() < 1e-12, "{}", c.ghost_probability);
+        assert!((c.exploration - 0.2).abs() < 1e-12, "{}", c.exploration);
+        assert_eq!(c.unlocked().len(), TRAINING_SCENARIOS.len());
+        // A worse window lowers the rolling success, never what was unlocked.
+        assert!(!c.update(0.5));
+        assert!((c.rolling - (0.9 * 0.82 + 0.05)).abs() < 1e-12);
+        assert_eq!((c.highest, c.goal_distance, c.max_scenario), (0.82, 9.0, 6));
+
+        // 55 %: halfway between the anchors at 50 % (4 m, scenario 3) and 60 % (6 m, scenario 5).
+        let settings = CurriculumSettings { start_success: Some(55.0), ..Default::default() };
+        let fixed = CurriculumConfig::from_settings(&settings, false, 0.5, 9.0, vec!["random".into()]);
+        let c = Curriculum::new(fixed);
+        assert!((c.goal_distance - 5.0).abs() < 1e-12, "{}", c.goal_distance);
+        assert_eq!((c.max_scenario, c.ghost_probability), (4, 0.5));
+        // Unset, or with the curriculum disabled, it starts from the bottom as before.
+        let c = Curriculum::new(CurriculumConfig::default());
+        assert_eq!((c.rolling, c.goal_distance, c.max_scenario, c.exploration), (0.0, 1.5, 0, 1.0));
+        let off = CurriculumSettings { enabled: false, start_success: Some(82.0), ..Default::default() };
+        let c = Curriculum::new(CurriculumConfig::from_settings(&off, false, 0.5, 7.0, vec!["a".into()]));
+        assert_eq!((c.rolling, c.goal_distance, c.exploration), (0.0, 7.0, 1.0));
+        // Out of range is a named error.
+        let bad = CurriculumSettings { start_success: Some(120.0), ..Default::default() };
+        assert!(bad.validate().unwrap_err().contains("curriculum.start_success 120"));
+        assert!(CurriculumSettings { window_episodes: 0, ..Default::default() }.validate().is_err());
+    }
+
     #[test]
     fn a_resume_takes_the_fixed_values_of_its_settings() {
         let fixed = CurriculumConfig { fixed_ghost_probability: 1.0, ..Default::default() };
