@@ -263,7 +263,15 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
     let (env_seed, act_seed) = legnav_policy::trainer::actor_seeds(reply.run_seed, id);
     let mut venv = VecEnv::with_model(model.clone(), n, env_seed, settings_for(&model, &curriculum)?)?;
     venv.reset()?;
-    tracing::info!(actor = id, envs = n, transport = link.data.kind().name(), "actor started");
+    tracing::info!(
+        actor = id,
+        envs = n,
+        transport = link.data.kind().name(),
+        goal_distance = curriculum.max_goal_distance,
+        ghost_probability = curriculum.ghost_probability,
+        scenarios = curriculum.unlocked_scenarios.len(),
+        "actor started"
+    );
 
     let mut rng = Pcg64Mcg::seed_from_u64(act_seed);
     let mut policy: Option<Policy> = None;

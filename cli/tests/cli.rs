@@ -398,8 +398,6 @@ fn learner_devices_are_checked_and_run() {
     assert!(!run.exists(), "nothing was written");
 }
 
-/// A tiny CALF + SAC run: progress lines, checkpoint, policy file, resolved config; resuming
-/// continues the step and update counters; a typo in the preset is a named error.
 /// PPO's single-process run: whole rollouts, a checkpoint between them, and a resume that
 /// continues the counters; the service refuses the preset (PPO is on-policy).
 #[test]
@@ -493,17 +491,25 @@ fn train_single_process_ppo_writes_a_run_and_resumes_it() {
     assert!(!out.status.success() && stderr(&out).contains("--resume"), "{}", stderr(&out));
 }
 
-#[test]
-fn train_single_process_writes_a_run_and_resumes_it() {
-    let dir = tempfile::tempdir().unwrap();
-    let preset = include_str!("../../service/presets/sac-quick.toml")
+/// `sac-quick` shrunk to 4 envs and 480 env steps: checkpoints every 240, log lines every 160,
+/// 100 updates of batch 8 after 80 warm-up steps.
+fn tiny_sac_quick() -> String {
+    include_str!("../../service/presets/sac-quick.toml")
         .replace("envs = 16", "envs = 4")
         .replace("total_env_steps = 200_000", "total_env_steps = 480")
         .replace("checkpoint_every_env_steps = 20_000", "checkpoint_every_env_steps = 240")
         .replace("log_every_env_steps = 2_000", "log_every_env_steps = 160")
         .replace("batch_size = 128", "batch_size = 8")
         .replace("learning_starts = 2_000", "learning_starts = 80")
-        .replace("updates_per_transition = 0.0625", "updates_per_transition = 0.25");
+        .replace("updates_per_transition = 0.0625", "updates_per_transition = 0.25")
+}
+
+/// A tiny CALF + SAC run: progress lines, checkpoint, policy file, resolved config; resuming
+/// continues the step and update counters; a typo in the preset is a named error.
+#[test]
+fn train_single_process_writes_a_run_and_resumes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let preset = tiny_sac_quick();
     let config = write(dir.path(), "tiny.toml", &preset);
     let run = dir.path().join("run");
     let run_s = run.to_str().unwrap();
@@ -615,6 +621,52 @@ fn train_single_process_writes_a_run_and_resumes_it() {
 
 /// `legnav train --resume` on a run that never wrote a checkpoint is an error naming it; it
 /// used to start over at step 0 silently.
+/// `--single-process --init-policy`: the run starts from the shipped policy, acts with it from
+/// its first step, and keeps it bit for bit while its critics warm up; a PPO preset refuses it.
+#[test]
+fn train_single_process_warm_starts_from_a_policy_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let preset = tiny_sac_quick()
+        .replace("learning_starts = 80", "learning_starts = 80\ncritic_warmup_updates = 1_000");
+    let config = write(dir.path(), "warm.toml", &preset);
+    let shipped = common::shipped_calf_sac();
+    let run = dir.path().join("run");
+    let out = legnav(&[
+        "train",
+        "--single-process",
+        "--config",
+        &config,
+        "--init-policy",
+        shipped.to_str().unwrap(),
+        "--run-dir",
+        run.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("warm start: the encoder and actor from a policy file"),
+        "{}",
+        stderr(&out)
+    );
+    let (header, _) = legnav_policy::policy_file::load_policy_file(&run.join("policy.safetensors")).unwrap();
+    assert_eq!(header.updates, 100);
+    assert!(common::policy_tensors(&run.join("policy.safetensors")) == common::policy_tensors(&shipped));
+    let resolved = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(
+        resolved.contains("init_policy = ") && resolved.contains("critic_warmup_updates = 1000"),
+        "{resolved}"
+    );
+    let out = legnav(&[
+        "train",
+        "--single-process",
+        "--preset",
+        "ppo-quick",
+        "--init-policy",
+        shipped.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("a warm start is for SAC/TQC presets"), "{}", stderr(&out));
+}
+
 #[test]
 fn resuming_a_run_without_a_checkpoint_is_an_error() {
     let dir = tempfile::tempdir().unwrap();

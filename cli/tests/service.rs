@@ -1097,3 +1097,64 @@ fn a_snapshot_that_cannot_be_kept_does_not_fail_the_checkpoint() {
     assert!(text.contains("the learner finished"), "{text}");
     assert!(run.join("checkpoint/state.postcard").exists());
 }
+
+/// A run warm-started from a shipped policy file (`--init-policy`) with its curriculum started
+/// at 82 % (`curriculum.start_success`): the actors take all seven scenarios at 9 m from their
+/// first episodes, and with the critics' warm-up longer than the run, the policy the run ends
+/// with is the file's encoder and actor, bit for bit, after real updates of its critics. A
+/// file of other networks is refused by name before a run directory is made.
+#[test]
+fn a_run_warm_started_from_a_policy_file_keeps_it_through_the_critics_warm_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let shipped = common::shipped_calf_sac();
+    let smoke = legnav_service::preset::TrainPreset::builtin("smoke").unwrap().to_toml();
+    let config = smoke
+        .replace("[learner]\n", "[learner]\ncritic_warmup_updates = 100000\n")
+        .replace("[curriculum]\n", "[curriculum]\nstart_success = 82.0\n");
+    assert!(config.contains("start_success = 82.0"), "{config}");
+    let preset = dir.path().join("warm.toml");
+    std::fs::write(&preset, config).unwrap();
+    let run = dir.path().join("run");
+    let (status, text) = train_logged(
+        &[
+            "--config",
+            preset.to_str().unwrap(),
+            "--init-policy",
+            shipped.to_str().unwrap(),
+            "--run-dir",
+            run.to_str().unwrap(),
+            "--steps",
+            "1200",
+        ],
+        &dir.path().join("warm.err"),
+    );
+    assert!(status.success(), "exit {status}:\n{text}");
+    assert!(text.contains("warm start: the encoder and actor from a policy file"), "{text}");
+    assert!(text.contains("the actors act with it from their first step"), "{text}");
+    assert!(text.contains("goal_distance=9.0") && text.contains("scenarios=7"), "{text}");
+    let saved = legnav_service::preset::TrainPreset::of_run(&run).unwrap();
+    assert_eq!(saved.run.init_policy.as_deref(), Some(std::fs::canonicalize(&shipped).unwrap().as_path()));
+    let (header, _) = legnav_policy::policy_file::load_policy_file(&run.join("policy.safetensors")).unwrap();
+    assert!(header.updates > 50, "only {} updates of the critics", header.updates);
+    assert!(
+        common::policy_tensors(&run.join("policy.safetensors")) == common::policy_tensors(&shipped),
+        "the warm-up moved the policy"
+    );
+
+    // The TAGD preset's networks are not the file's.
+    let (status, text) = train_logged(
+        &["--preset", "tagd-sac-quick", "--init-policy", shipped.to_str().unwrap(), "--run-dir"]
+            .into_iter()
+            .chain([dir.path().join("tagd").to_str().unwrap()])
+            .collect::<Vec<_>>(),
+        &dir.path().join("tagd.err"),
+    );
+    assert!(!status.success(), "{text}");
+    assert!(text.contains("run.init_policy") && text.contains("its encoder is"), "{text}");
+    assert!(!dir.path().join("tagd").exists(), "a refused warm start made its run directory");
+    let (status, text) = train_logged(
+        &["--preset", "smoke", "--init-policy", "/nonexistent/policy.safetensors"],
+        &dir.path().join("missing.err"),
+    );
+    assert!(!status.success() && text.contains("--init-policy /nonexistent/policy.safetensors"), "{text}");
+}

@@ -11,8 +11,8 @@
 //! waits for the updates it pays for, so one actor with chunks of one step and weights
 //! published after every update reproduces the single-process loop update for update.
 //!
-//! Weights are first published when the warm-up ends (actors act uniformly before), then
-//! every K updates.
+//! Weights are first published when the warm-up ends (actors act uniformly before; a
+//! warm-started learner publishes at once), then every K updates.
 
 pub mod limiter;
 pub mod service;
@@ -213,6 +213,15 @@ impl LearnerCore {
             "learner resumed"
         );
         Ok((core, saved))
+    }
+
+    /// Publishes the weights now rather than when the warm-up ends: a learner warm-started
+    /// from a policy file has its actors act with that policy from their first step instead
+    /// of uniformly (its updates still wait for the warm-up).
+    pub fn publish_initial_weights(&mut self) {
+        if self.state.weights_version == 0 {
+            self.publish();
+        }
     }
 
     fn insert(&mut self, chunk: &DecodedChunk) {

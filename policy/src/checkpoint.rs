@@ -400,6 +400,103 @@ mod tests {
         assert!(names.contains(&"actor.mean.weight"), "{names:?}");
     }
 
+    /// A warm start takes a policy file's encoder and actor, bit for bit: the warm-started
+    /// learner acts as the file's; during `critic_warmup_updates` only the critics move (the
+    /// actor, both encoders and α stay as loaded), after it everything trains.
+    #[test]
+    fn a_warm_start_takes_the_policy_and_warms_up_the_critics_alone() {
+        let mut trained = small_calf_learner(1);
+        let bytes = trained.policy_bytes(3, Some("paper")).unwrap();
+        let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(24, 3, 5) };
+        let cfg = OffPolicyConfig {
+            critic_hidden: vec![16],
+            batch_size: 8,
+            critic_warmup_updates: 2,
+            ..OffPolicyConfig::calf_sac(calf)
+        };
+        let mut fresh = OffPolicy::new(cfg, 77, 2, 9).unwrap();
+        let x = obs(5);
+        let mut rng = Pcg64Mcg::seed_from_u64(0);
+        let theirs = trained.policy().act(&x, 5, ActMode::Deterministic, &mut rng);
+        assert_ne!(fresh.policy().act(&x, 5, ActMode::Deterministic, &mut rng), theirs);
+        let header = fresh.warm_start(&bytes, "calf.safetensors", "paper").unwrap();
+        assert_eq!(header.weights_version, 3);
+        assert_eq!(fresh.policy().act(&x, 5, ActMode::Deterministic, &mut rng), theirs);
+
+        let values = |l: &OffPolicy, prefix: &str| -> Vec<f32> {
+            let mut t = Vec::new();
+            match prefix {
+                "encoder" => collect(&l.nets.encoder, prefix, &mut t),
+                "target_encoder" => collect(&l.nets.target_encoder, prefix, &mut t),
+                "actor" => collect(&l.nets.actor, prefix, &mut t),
+                _ => collect(&l.nets.critics, prefix, &mut t),
+            }
+            t.into_iter().flat_map(|t| t.values).collect()
+        };
+        assert_eq!(values(&fresh, "encoder"), values(&fresh, "target_encoder"));
+        let batch = crate::replay::Batch {
+            size: 8,
+            obs: obs(8),
+            next_obs: obs(8).iter().map(|v| 1.0 - v).collect(),
+            actions: (0..16).map(|i| (i as f32 / 8.0) - 1.0).collect(),
+            rewards: vec![0.5; 8],
+            terminated: vec![0.0; 8],
+        };
+        let parts = ["encoder", "target_encoder", "actor", "critics"];
+        let before: Vec<Vec<f32>> = parts.iter().map(|p| values(&fresh, p)).collect();
+        let alpha = fresh.alpha();
+        for _ in 0..2 {
+            assert_eq!(fresh.update(&batch).skipped, None);
+        }
+        let warmed: Vec<Vec<f32>> = parts.iter().map(|p| values(&fresh, p)).collect();
+        assert_eq!(&warmed[..3], &before[..3], "the encoders and the actor moved during the warm-up");
+        assert_ne!(warmed[3], before[3], "the critics did not learn");
+        assert_eq!(fresh.alpha(), alpha);
+        fresh.update(&batch);
+        let after: Vec<Vec<f32>> = parts.iter().map(|p| values(&fresh, p)).collect();
+        for (k, part) in parts.iter().enumerate() {
+            assert_ne!(after[k], warmed[k], "{part} did not train after the warm-up");
+        }
+        assert_ne!(fresh.alpha(), alpha);
+    }
+
+    /// A policy file of other networks, another profile or broken bytes is refused by name, and
+    /// the learner is left as it was.
+    #[test]
+    fn a_warm_start_from_a_policy_of_other_networks_is_refused_by_name() {
+        let mut fresh = small_calf_learner(4);
+        let untouched = fresh.policy_bytes(0, Some("paper")).unwrap();
+        let err = |l: &mut OffPolicy, bytes: &[u8], profile: &str| {
+            l.warm_start(bytes, "other.safetensors", profile).err().map(|e| e.to_string()).unwrap_or_default()
+        };
+        let calf = CalfConfig { mlp: vec![32, 12], token: 8, heads: 2, ..CalfConfig::paper(24, 3, 5) };
+        let cfg = OffPolicyConfig { critic_hidden: vec![16], ..OffPolicyConfig::calf_sac(calf) };
+        let other = OffPolicy::new(cfg, 77, 2, 1).unwrap().policy_bytes(0, Some("paper")).unwrap();
+        let e = err(&mut fresh, &other, "paper");
+        assert!(e.contains("other.safetensors") && e.contains("its encoder is"), "{e}");
+        let wider = OffPolicyConfig { actor_hidden: vec![8], ..fresh.config().clone() };
+        let other = OffPolicy::new(wider, 77, 2, 1).unwrap().policy_bytes(0, Some("paper")).unwrap();
+        assert!(err(&mut fresh, &other, "paper").contains("its actor_hidden is [8]"));
+        let sim = small_calf_learner(5).policy_bytes(0, Some("legnav-sim")).unwrap();
+        let e = err(&mut fresh, &sim, "paper");
+        assert!(e.contains("its simulator profile is legnav-sim"), "{e}");
+        assert!(err(&mut fresh, b"hello", "paper").contains("not a safetensors file"));
+        assert_eq!(fresh.policy_bytes(0, Some("paper")).unwrap(), untouched);
+    }
+
+    /// A file larger than any policy file can be is refused by its size, before it is read
+    /// (a sparse file: nothing of it is on disk).
+    #[test]
+    fn an_oversized_policy_file_is_refused_before_it_is_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("huge.safetensors");
+        std::fs::File::create(&path).unwrap().set_len(crate::policy_file::MAX_POLICY_FILE_BYTES + 1).unwrap();
+        let e = crate::policy_file::read_policy_bytes(&path).unwrap_err().to_string();
+        assert!(e.contains("huge.safetensors") && e.contains("more than a policy file"), "{e}");
+        let e = crate::policy_file::load_policy_file(&path).err().unwrap().to_string();
+        assert!(e.contains("more than a policy file"), "{e}");
+    }
+
     /// The public code's head (tanh inside the mean, clipped sample) is written into the header
     /// and rebuilt on load: stochastic actions with the same noise agree bit for bit.
     #[test]

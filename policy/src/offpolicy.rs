@@ -111,6 +111,16 @@ pub struct OffPolicyConfig {
     pub updates_per_transition: f64,
     /// Storage of the replay buffer's LiDAR frames.
     pub replay_precision: FramePrecision,
+    /// The first updates of a run train the critics only: the actor, the encoder and α stay as
+    /// they are. For a run warm-started from a policy file (`run.init_policy`), whose critics
+    /// start untrained: an actor stepped against them would unlearn what it knew before they
+    /// value its actions. 0 (the default): every update trains everything.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub critic_warmup_updates: u64,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 impl OffPolicyConfig {
@@ -139,6 +149,7 @@ impl OffPolicyConfig {
             adam_epsilon: 1e-8,
             updates_per_transition: 1.0,
             replay_precision: FramePrecision::F32,
+            critic_warmup_updates: 0,
         }
     }
     /// TQC with the TQC paper's critics (5 × 25 atoms, drop 2 per critic) and the same
@@ -174,6 +185,7 @@ impl OffPolicyConfig {
             adam_epsilon: 1e-5,
             updates_per_transition: 50.0 / 2048.0,
             replay_precision: FramePrecision::F16,
+            critic_warmup_updates: 0,
         }
     }
 
@@ -222,6 +234,7 @@ impl OffPolicyConfig {
             adam_epsilon: 1e-8,
             updates_per_transition: 50.0 / 2048.0,
             replay_precision: FramePrecision::F16,
+            critic_warmup_updates: 0,
         }
     }
 
@@ -246,7 +259,7 @@ impl OffPolicyConfig {
     /// update, none shapes a network, an optimiser's state or the replay buffer. Not the replay
     /// ratio: the service's limiter owes `ratio × inserts − updates` over the whole run, so a new
     /// ratio would owe (or forgive) hundreds of thousands of updates at once.
-    pub const TUNABLE_ON_RESUME: [&'static str; 10] = [
+    pub const TUNABLE_ON_RESUME: [&'static str; 11] = [
         "learning_rate",
         "alpha_learning_rate",
         "gamma",
@@ -257,6 +270,7 @@ impl OffPolicyConfig {
         "max_grad_norm",
         "encoder_gradients",
         "next_action_features",
+        "critic_warmup_updates",
     ];
 
     pub fn validate(&self, obs_len: usize) -> Result<(), String> {
@@ -347,7 +361,7 @@ pub struct OffPolicy {
     pub(crate) optimisers: Optimisers,
     /// Noise of the updates (the acting noise belongs to whoever acts).
     pub(crate) rng: Pcg64Mcg,
-    acting: Option<Policy>,
+    pub(crate) acting: Option<Policy>,
     pub(crate) updates: u64,
     skipped_updates: u64,
     phases: UpdatePhases,
@@ -641,9 +655,22 @@ impl OffPolicy {
         let alpha = self.alpha();
         let mut laps = Laps(std::time::Instant::now());
 
+        // During the critics' warm-up nothing else moves (see `critic_warmup_updates`).
+        let warming_up = self.updates < self.cfg.critic_warmup_updates;
+        let critic_trains_encoder = has_encoder && grads_cfg.from_critic && !warming_up;
+        let actor_trains_encoder = has_encoder && grads_cfg.actor_scale != 0.0 && !warming_up;
+
         // The encoder runs once per update: its graph waits for the one backward pass that
-        // carries both losses' gradients into it (step 3).
-        let (embedding, obs_tokens) = self.nets.encoder.forward_with_tokens(obs);
+        // carries both losses' gradients into it (step 3). When neither loss trains it, it runs
+        // without a graph: burn's autodiff never frees a graph that no backward pass consumes
+        // (a frozen encoder's grew the learner by 3 GB a minute).
+        let (embedding, obs_tokens) = if critic_trains_encoder || actor_trains_encoder {
+            let (embedding, tokens) = self.nets.encoder.forward_with_tokens(obs);
+            (embedding, tokens.map(Tensor::inner))
+        } else {
+            let (embedding, tokens) = self.nets.encoder.valid().forward_with_tokens(obs.inner());
+            (embedding.autodiff(), tokens)
+        };
         self.phases.encoder_forward += laps.lap();
 
         // 1. Target, without gradients: the current actor at s', the target critics. The
@@ -651,12 +678,9 @@ impl OffPolicy {
         let target_features = self.nets.target_encoder.forward(next_obs.clone());
         let next_features = match self.cfg.next_action_features {
             NextActionFeatures::Target => target_features.clone(),
-            NextActionFeatures::Online => self.nets.encoder.valid().successor_forward(
-                &batch.obs,
-                &batch.next_obs,
-                next_obs,
-                obs_tokens.map(Tensor::inner),
-            ),
+            NextActionFeatures::Online => {
+                self.nets.encoder.valid().successor_forward(&batch.obs, &batch.next_obs, next_obs, obs_tokens)
+            }
         };
         let next = self.nets.actor.valid().sample(next_features, next_noise);
         let atoms = self.nets.targets.forward_all(target_features, next.action); // [B, N, out]
@@ -679,8 +703,6 @@ impl OffPolicy {
         // own graphs and report the gradient at it; the encoder's gradient is linear in that
         // gradient, so one pass on g_critic + s·g_actor is the sum of two passes, at the cost
         // of one.
-        let critic_trains_encoder = has_encoder && grads_cfg.from_critic;
-        let actor_trains_encoder = has_encoder && grads_cfg.actor_scale != 0.0;
         let leaf = |tracked: bool| {
             let features = embedding.clone().detach();
             if tracked { features.require_grad() } else { features }
@@ -758,8 +780,11 @@ impl OffPolicy {
         if !(actor_loss_value.is_finite() && actor_norm.is_finite() && encoder_norm.is_finite()) {
             return self.skip(SkippedStep::Actor, critic_loss_value, actor_loss_value, alpha);
         }
-        self.nets.actor = self.optimisers.actor.step(lr, self.nets.actor.clone(), actor_grads);
-        if !encoder_grads.is_empty() {
+        if !warming_up {
+            self.nets.actor = self.optimisers.actor.step(lr, self.nets.actor.clone(), actor_grads);
+        }
+        let encoder_stepped = !encoder_grads.is_empty();
+        if encoder_stepped {
             self.nets.encoder = self.optimisers.encoder.step(lr, self.nets.encoder.clone(), encoder_grads);
         }
         self.acting = None;
@@ -771,12 +796,16 @@ impl OffPolicy {
         let alpha_loss_value = scalar(alpha_loss.clone());
         let grads = GradientsParams::from_grads(alpha_loss.backward(), &self.nets.log_alpha);
         let alpha_lr = self.cfg.alpha_learning_rate.unwrap_or(lr);
-        self.nets.log_alpha = self.optimisers.alpha.step(alpha_lr, self.nets.log_alpha.clone(), grads);
+        if !warming_up {
+            self.nets.log_alpha = self.optimisers.alpha.step(alpha_lr, self.nets.log_alpha.clone(), grads);
+        }
         self.phases.alpha += laps.lap();
 
         // 5. Polyak averaging of the targets.
         self.nets.targets = polyak(self.nets.targets.clone(), &self.nets.critics, self.cfg.tau);
-        if has_encoder {
+        // (An encoder that did not move has nothing to track: (1 − τ)·x + τ·x is x only up to
+        // rounding.)
+        if has_encoder && encoder_stepped {
             self.nets.target_encoder =
                 polyak(self.nets.target_encoder.clone(), &self.nets.encoder, self.cfg.tau);
         }
@@ -934,6 +963,32 @@ mod tests {
         l.nets.targets.visit(&mut Collect(&mut t));
         l.nets.target_encoder.visit(&mut Collect(&mut t));
         t
+    }
+
+    /// The resident memory of this process, in bytes (Linux).
+    fn resident_bytes() -> u64 {
+        let statm = std::fs::read_to_string("/proc/self/statm").unwrap();
+        let pages: u64 = statm.split_whitespace().nth(1).unwrap().parse().unwrap();
+        pages * 4096
+    }
+
+    /// An encoder that no loss trains (the critics' warm-up of a warm-started run) runs without
+    /// an autodiff graph: burn never frees a graph that no backward pass consumes, and the
+    /// frozen encoder's grew the learner by 3 GB a minute.
+    #[test]
+    fn updates_with_a_frozen_encoder_do_not_grow_the_process() {
+        let mut l = learner(EncoderGradients { from_critic: false, actor_scale: 0.0 });
+        for _ in 0..20 {
+            l.update(&batch());
+        }
+        let before = resident_bytes();
+        for _ in 0..300 {
+            l.update(&batch());
+        }
+        // (Of this process alone: nextest runs each test in its own; the old path grew it by
+        // 78 MB here.)
+        let grown = resident_bytes().saturating_sub(before);
+        assert!(grown < 32 << 20, "300 updates grew the process by {} MB", grown >> 20);
     }
 
     /// Every part of an update is timed, and the shares of their sum add up to one.

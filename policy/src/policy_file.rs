@@ -346,6 +346,69 @@ impl OffPolicy {
         }
     }
 
+    /// A warm start: takes the encoder and the actor of a policy file (`bytes`, read from
+    /// `what`), whose header must describe this learner's networks for the simulator profile
+    /// `profile`; the target encoder copies the loaded encoder. The critics, the optimisers and
+    /// α stay as built (so `critic_warmup_updates` should give the critics time to learn the
+    /// loaded policy's values first). On an error nothing of the learner has changed.
+    pub fn warm_start(
+        &mut self,
+        bytes: &[u8],
+        what: &str,
+        profile: &str,
+    ) -> Result<PolicyHeader, CheckpointError> {
+        let header = read_policy_header(bytes, what)?;
+        let ours = self.policy_header(0, Some(profile));
+        let differs = |field: &str, file: String, learner: String| {
+            Err(CheckpointError::Mismatch(
+                what.into(),
+                format!(
+                    "its {field} is {file}, the learner's config has {learner}: it cannot start this run"
+                ),
+            ))
+        };
+        if header.model != ours.model {
+            return differs("encoder", format!("{:?}", header.model), format!("{:?}", ours.model));
+        }
+        if header.actor_hidden != ours.actor_hidden {
+            return differs(
+                "actor_hidden",
+                format!("{:?}", header.actor_hidden),
+                format!("{:?}", ours.actor_hidden),
+            );
+        }
+        if (header.observation_len, header.action_len) != (ours.observation_len, ours.action_len) {
+            return differs(
+                "observation and action length",
+                format!("{} and {}", header.observation_len, header.action_len),
+                format!("{} and {}", ours.observation_len, ours.action_len),
+            );
+        }
+        if header.action_squashing != ours.action_squashing {
+            return differs("action squashing", header.action_squashing.clone(), ours.action_squashing);
+        }
+        if header.actor_activation != ours.actor_activation {
+            return differs(
+                "actor activation",
+                format!("{:?}", header.actor_activation),
+                format!("{:?}", ours.actor_activation),
+            );
+        }
+        if let Some(trained_on) = &header.profile
+            && trained_on != profile
+        {
+            return differs("simulator profile", trained_on.clone(), profile.into());
+        }
+        let (file, _) = parse(bytes, what)?;
+        let encoder = load(self.nets.encoder.clone(), "encoder", &file, None, what)?;
+        let actor = load(self.nets.actor.clone(), "actor", &file, None, what)?;
+        self.nets.target_encoder = encoder.valid();
+        self.nets.encoder = encoder;
+        self.nets.actor = actor;
+        self.acting = None;
+        Ok(header)
+    }
+
     /// The current policy as a policy file (also the weights blob the learner broadcasts).
     pub fn policy_bytes(&self, weights_version: u64, profile: Option<&str>) -> Result<Vec<u8>, String> {
         policy_file_bytes(&self.policy_header(weights_version, profile), &self.nets.encoder, &self.nets.actor)
@@ -404,6 +467,25 @@ pub fn load_policy(bytes: &[u8], what: &str) -> Result<(PolicyHeader, Policy), C
 }
 
 pub fn load_policy_file(path: &Path) -> Result<(PolicyHeader, Policy), CheckpointError> {
-    let bytes = std::fs::read(path).map_err(io(path))?;
+    let bytes = read_policy_bytes(path)?;
     load_policy(&bytes, &path.display().to_string())
+}
+
+/// The largest policy file read: the most parameters a header may describe, as f32, and room
+/// for the header.
+pub const MAX_POLICY_FILE_BYTES: u64 = (MAX_POLICY_PARAMETERS as u64) * 4 + (1 << 20);
+
+/// A policy file's bytes, refused (naming the file) when it is larger than any policy file can
+/// be, before it is read into memory.
+pub fn read_policy_bytes(path: &Path) -> Result<Vec<u8>, CheckpointError> {
+    let len = std::fs::metadata(path).map_err(io(path))?.len();
+    if len > MAX_POLICY_FILE_BYTES {
+        return Err(CheckpointError::Header(
+            path.display().to_string(),
+            format!(
+                "{len} bytes, more than a policy file of at most {MAX_POLICY_PARAMETERS} parameters can be"
+            ),
+        ));
+    }
+    std::fs::read(path).map_err(io(path))
 }

@@ -60,6 +60,9 @@ pub struct OffPolicyTrainer {
     returns: Vec<f32>,
     episode_start: Vec<bool>,
     cache: TokenCache,
+    /// Uniform actions until `learning_starts` (the paper's warm-up); off for a warm-started
+    /// learner, whose policy acts from the first step.
+    uniform_warmup: bool,
 }
 
 impl OffPolicyTrainer {
@@ -100,7 +103,16 @@ impl OffPolicyTrainer {
             returns: Vec::new(),
             episode_start: Vec::new(),
             cache: TokenCache::default(),
+            uniform_warmup: true,
         }
+    }
+
+    /// Acts with the learner's policy from the first step instead of uniformly until
+    /// `learning_starts` (updates still wait for it): for a learner warm-started from a policy
+    /// file, whose first transitions should be its policy's.
+    pub fn acting_from_the_start(mut self) -> Self {
+        self.uniform_warmup = false;
+        self
     }
 
     /// Resets every environment and starts collecting.
@@ -131,7 +143,7 @@ impl OffPolicyTrainer {
         let (n, o, a) = (env.num_envs(), self.learner.observation_len(), self.learner.action_len());
         let cfg = self.learner.config().clone();
         let st = &mut self.state;
-        let actions: Vec<f32> = if st.progress.env_steps < cfg.learning_starts {
+        let actions: Vec<f32> = if self.uniform_warmup && st.progress.env_steps < cfg.learning_starts {
             (0..n * a).map(|_| st.rng.random_range(-1.0f32..1.0)).collect()
         } else {
             let policy = self.learner.policy();
@@ -323,6 +335,27 @@ mod resume_tests {
             learning_starts: 40,
             ..OffPolicyConfig::tqc()
         }
+    }
+
+    /// `acting_from_the_start` acts with the policy during the warm-up: the same episodes as
+    /// a trainer whose warm-up is over (no update in either yet), unlike the uniform warm-up.
+    #[test]
+    fn a_trainer_acting_from_the_start_skips_the_uniform_warm_up() {
+        let run = |learning_starts: usize, acting: bool| {
+            let cfg = OffPolicyConfig { learning_starts, updates_per_transition: 0.001, ..small() };
+            let trainer = OffPolicyTrainer::new(OffPolicy::new(cfg, 3, 1, 9).unwrap(), 5, 1000);
+            let mut trainer = if acting { trainer.acting_from_the_start() } else { trainer };
+            let mut env = PendulumBatch::new(2, 1);
+            trainer.begin(&mut env).unwrap();
+            for _ in 0..5 {
+                trainer.step(&mut env).unwrap();
+            }
+            assert_eq!(trainer.progress().updates, 0);
+            env.observations().to_vec()
+        };
+        let policy_from_the_start = run(0, false);
+        assert_eq!(run(1000, true), policy_from_the_start);
+        assert_ne!(run(1000, false), policy_from_the_start);
     }
 
     /// Save mid-run, continue; load the checkpoint, continue the same way: every weight,

@@ -10,7 +10,6 @@ use crate::{Doing, Result, ServiceError, write_file};
 use legnav_learner::service::LearnerService;
 use legnav_learner::{LearnerCore, LearnerSettings, Shared};
 use legnav_orchestrator::{Curriculum, LearnerSnapshot, Orchestrator, OrchestratorService};
-use legnav_policy::offpolicy::OffPolicy;
 use legnav_policy::run_dir::RunDir;
 use legnav_proto::chunk::{Expect, Layout, ValueRanges};
 use legnav_proto::v1 as pb;
@@ -89,7 +88,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
         // A separate orchestrator keeps its own state file.
         None => Arc::new(String::new),
     };
-    let core = learner_core(&opts, &sim, shared.clone(), run_state, embedded.as_ref())?;
+    let core = learner_core(&opts, shared.clone(), run_state, embedded.as_ref())?;
     let layout = core.learner.config().replay_layout(sim.observation_len());
     lock(&shared).batch_size = core.learner.config().batch_size;
     let expect = chunk_expectations(&layout, &sim);
@@ -274,7 +273,6 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
 /// curriculum), or new; refuses a resume without a checkpoint and a fresh start over one.
 fn learner_core(
     opts: &LearnerOptions,
-    sim: &SimConfig,
     shared: Arc<Mutex<Shared>>,
     run_state: Arc<dyn Fn() -> String + Send + Sync>,
     embedded: Option<&Arc<Mutex<Orchestrator>>>,
@@ -325,10 +323,13 @@ fn learner_core(
                 opts.run_dir.display()
             )));
         }
-        let learner =
-            OffPolicy::new_on(preset.learner.clone(), sim.observation_len(), 2, preset.seed, device)
-                .map_err(|e| ServiceError::Run(format!("learner config: {e}")))?;
-        LearnerCore::new(learner, settings, shared, run_state)
+        let learner = preset.new_learner(device).map_err(ServiceError::Run)?;
+        let mut core = LearnerCore::new(learner, settings, shared, run_state);
+        if preset.run.init_policy.is_some() {
+            core.publish_initial_weights();
+            info!("the warm-started policy published: the actors act with it from their first step");
+        }
+        core
     })
 }
 

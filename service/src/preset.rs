@@ -8,7 +8,7 @@ use legnav_orchestrator::curriculum::{CurriculumConfig, CurriculumSettings};
 use legnav_policy::run_dir::RunDir;
 use serde::{Deserialize, Serialize};
 
-use legnav_policy::offpolicy::OffPolicyConfig;
+use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -110,6 +110,11 @@ pub struct RunSection {
     /// `legnav eval --snapshots` and so that no good policy of a long run is overwritten.
     #[serde(default)]
     pub keep_policy_snapshots: bool,
+    /// A policy file whose encoder and actor a new run starts from, its critics untrained (a
+    /// warm start: [`TrainPreset::new_learner`]). Relative to the directory `legnav train`
+    /// runs in. Read when the run starts, never on a resume (the checkpoint has it all).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_policy: Option<PathBuf>,
 }
 
 const BUILTIN: [(&str, &str); 7] = [
@@ -246,6 +251,44 @@ impl TrainPreset {
         )
     }
 
+    /// The learner a new run starts with: built from `[learner]` and the seed, then, with
+    /// `run.init_policy`, warm-started from that policy file's encoder and actor (each
+    /// mismatch with `[learner]` or `[sim] profile` a named error).
+    pub fn new_learner(&self, device: legnav_policy::device::Device) -> Result<OffPolicy, String> {
+        let (learner, warm) = self.build_learner(device)?;
+        if let (Some(path), Some(header)) = (&self.run.init_policy, warm) {
+            tracing::info!(
+                policy = %path.display(),
+                its_updates = header.updates,
+                critic_warmup_updates = self.learner.critic_warmup_updates,
+                "warm start: the encoder and actor from a policy file, the critics untrained"
+            );
+        }
+        Ok(learner)
+    }
+
+    /// Whether [`TrainPreset::new_learner`] would succeed, for a check before a run starts.
+    pub fn check_learner(&self) -> Result<(), String> {
+        self.build_learner(legnav_policy::cpu_device()).map(drop)
+    }
+
+    fn build_learner(
+        &self,
+        device: legnav_policy::device::Device,
+    ) -> Result<(OffPolicy, Option<legnav_policy::policy_file::PolicyHeader>), String> {
+        let sim = legnav_sim::SimConfig::profile(&self.sim.profile).map_err(|e| e.to_string())?;
+        let mut learner =
+            OffPolicy::new_on(self.learner.clone(), sim.observation_len(), 2, self.seed, device)
+                .map_err(|e| format!("learner config: {e}"))?;
+        let Some(path) = &self.run.init_policy else { return Ok((learner, None)) };
+        let bytes = legnav_policy::policy_file::read_policy_bytes(path)
+            .map_err(|e| format!("run.init_policy: {e}"))?;
+        let header = learner
+            .warm_start(&bytes, &path.display().to_string(), &self.sim.profile)
+            .map_err(|e| format!("run.init_policy: {e}"))?;
+        Ok((learner, Some(header)))
+    }
+
     pub fn builtin_names() -> Vec<&'static str> {
         BUILTIN.iter().map(|(n, _)| *n).collect()
     }
@@ -296,6 +339,7 @@ impl TrainPreset {
     pub fn validate(&self) -> Result<(), String> {
         self.sim.validate()?;
         check_intervals(self.run.log_every_env_steps, self.run.checkpoint_every_env_steps)?;
+        self.curriculum.validate()?;
         let s = &self.service;
         if s.actors == 0 || s.envs_per_actor == 0 || s.chunk_steps == 0 {
             return Err(

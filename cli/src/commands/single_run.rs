@@ -15,6 +15,8 @@ pub struct TrainOptions {
     pub config: Option<PathBuf>,
     pub run_dir: Option<PathBuf>,
     pub resume: Option<PathBuf>,
+    /// A new run's `run.init_policy` (off-policy presets only).
+    pub init_policy: Option<PathBuf>,
     pub steps: Option<usize>,
     /// Turns `run.keep_policy_snapshots` on (never off).
     pub keep_policy_snapshots: bool,

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use legnav_transport::TransportKind;
 
 use super::single_run::TrainOptions;
@@ -28,6 +28,11 @@ pub struct Args {
     /// `--seed`, `--device`, `--actors`, ...) go into the run's `config.toml`.
     #[arg(long, value_name = "DIR", conflicts_with_all = ["preset", "config", "run_dir"])]
     pub resume: Option<PathBuf>,
+    /// Start the new run from this policy file's encoder and actor (a warm start; its critics
+    /// start untrained: see `learner.critic_warmup_updates`). Sets the preset's
+    /// `run.init_policy`; SAC/TQC presets only.
+    #[arg(long, value_name = "FILE", conflicts_with = "resume")]
+    pub init_policy: Option<PathBuf>,
     /// Override the preset's total env steps.
     #[arg(long)]
     pub steps: Option<usize>,
@@ -72,6 +77,7 @@ pub fn run(args: Args) -> Result<()> {
         config,
         run_dir,
         resume,
+        init_policy,
         steps,
         keep_policy_snapshots,
         seed,
@@ -83,12 +89,17 @@ pub fn run(args: Args) -> Result<()> {
         token_file,
         metrics_addr,
     } = args;
+    // Absolute, so that the learner finds it whatever directory it runs in.
+    let init_policy = init_policy
+        .map(|path| std::fs::canonicalize(&path).with_context(|| format!("--init-policy {}", path.display())))
+        .transpose()?;
     if single_process {
         return in_this_process(&TrainOptions {
             preset,
             config,
             run_dir,
             resume,
+            init_policy,
             steps,
             keep_policy_snapshots,
             seed,
@@ -119,6 +130,9 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(d) = device {
         p.run.device = d;
+    }
+    if init_policy.is_some() {
+        p.run.init_policy = init_policy;
     }
     p.validate().map_err(anyhow::Error::msg)?;
     let metrics_addr = legnav_service::http::parse_addr(&metrics_addr)?;

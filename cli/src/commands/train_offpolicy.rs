@@ -10,7 +10,6 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use legnav_policy::offpolicy::OffPolicy;
 use legnav_policy::run_dir::RunDir;
 use legnav_policy::trainer::OffPolicyTrainer;
 use legnav_service::preset::TrainPreset;
@@ -42,6 +41,9 @@ fn load_preset(opts: &TrainOptions) -> Result<TrainPreset> {
         (None, None) => TrainPreset::builtin("sac-quick")?,
         (config, preset) => legnav_service::preset::TrainPreset::load(preset.as_deref(), config.as_deref())?,
     };
+    if opts.init_policy.is_some() {
+        preset.run.init_policy = opts.init_policy.clone();
+    }
     apply_overrides(&mut preset, opts)?;
     Ok(preset)
 }
@@ -76,13 +78,12 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
             let preset = load_preset(opts)?;
             let dir = opts.run_dir.clone().unwrap_or_else(|| default_run_dir(&preset.name));
             refuse_existing_run(&dir)?;
-            let sim = SimConfig::profile(&preset.sim.profile)?;
-            let device = preset.run.device.device()?;
-            let learner =
-                OffPolicy::new_on(preset.learner.clone(), sim.observation_len(), 2, preset.seed, device)
-                    .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
+            let learner = preset.new_learner(preset.run.device.device()?).map_err(anyhow::Error::msg)?;
             let cap = preset.run.replay_capacity;
-            (preset.clone(), dir, OffPolicyTrainer::like_service(learner, preset.seed, cap))
+            let trainer = OffPolicyTrainer::like_service(learner, preset.seed, cap);
+            let trainer =
+                if preset.run.init_policy.is_some() { trainer.acting_from_the_start() } else { trainer };
+            (preset.clone(), dir, trainer)
         }
     };
     let sim = SimConfig::profile(&preset.sim.profile)?;

@@ -82,6 +82,13 @@ fn check_device(device: Option<ComputeDevice>) -> Result<()> {
 
 pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
     check_device(opts.device)?;
+    if let Some(path) = &opts.init_policy {
+        bail!(
+            "--init-policy {}: a warm start is for SAC/TQC presets (it takes an off-policy actor and \
+             encoder); PPO runs start from scratch",
+            path.display()
+        );
+    }
     let (preset, run_dir, mut ppo) = match (&opts.resume, fresh) {
         (Some(dir), _) => {
             let path = RunDir::new(dir).config();

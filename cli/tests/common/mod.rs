@@ -78,3 +78,19 @@ pub fn http_get(addr: &str, path: &str) -> Option<String> {
     let (head, body) = text.split_once("\r\n\r\n")?;
     head.lines().next().is_some_and(|l| l.contains(" 200 ")).then(|| body.to_string())
 }
+
+/// A policy file's tensors by name, as stored (for bit-for-bit comparisons of policies whose
+/// headers differ).
+pub fn policy_tensors(path: &Path) -> Vec<(String, Vec<u8>)> {
+    let bytes = std::fs::read(path).unwrap();
+    let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut all: Vec<(String, Vec<u8>)> =
+        file.tensors().into_iter().map(|(name, view)| (name, view.data().to_vec())).collect();
+    all.sort();
+    all
+}
+
+/// The shipped CALF-SAC policy file.
+pub fn shipped_calf_sac() -> PathBuf {
+    manifest_dir().join("../models/calf-sac.safetensors")
+}
