@@ -82,6 +82,11 @@ pub struct OffPolicyConfig {
     pub encoder_gradients: EncoderGradients,
     pub next_action_features: NextActionFeatures,
     pub learning_rate: f64,
+    /// Learning rate of the actor; default: `learning_rate` (the critics and the encoder keep
+    /// that). Lower, it slows the policy while fresh critics learn to value it, as a run
+    /// warm-started from a policy file needs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actor_learning_rate: Option<f64>,
     /// Learning rate of log α; default: `learning_rate`.
     pub alpha_learning_rate: Option<f64>,
     pub gamma: f32,
@@ -135,6 +140,7 @@ impl OffPolicyConfig {
             encoder_gradients: EncoderGradients { from_critic: true, actor_scale: 0.0 },
             next_action_features: NextActionFeatures::Target,
             learning_rate: 1e-3,
+            actor_learning_rate: None,
             alpha_learning_rate: None,
             gamma: 0.99,
             tau: 0.005,
@@ -171,6 +177,7 @@ impl OffPolicyConfig {
             encoder_gradients: EncoderGradients { from_critic: true, actor_scale: 0.0 },
             next_action_features: NextActionFeatures::Target,
             learning_rate: 3e-4,
+            actor_learning_rate: None,
             alpha_learning_rate: Some(1e-4),
             gamma: 0.99,
             tau: 0.005,
@@ -220,6 +227,7 @@ impl OffPolicyConfig {
             encoder_gradients: EncoderGradients { from_critic: true, actor_scale: 1.0 },
             next_action_features: NextActionFeatures::Target,
             learning_rate: 3e-4,
+            actor_learning_rate: None,
             alpha_learning_rate: None,
             gamma: 0.98,
             tau: 0.005,
@@ -259,8 +267,9 @@ impl OffPolicyConfig {
     /// update, none shapes a network, an optimiser's state or the replay buffer. Not the replay
     /// ratio: the service's limiter owes `ratio × inserts − updates` over the whole run, so a new
     /// ratio would owe (or forgive) hundreds of thousands of updates at once.
-    pub const TUNABLE_ON_RESUME: [&'static str; 11] = [
+    pub const TUNABLE_ON_RESUME: [&'static str; 12] = [
         "learning_rate",
+        "actor_learning_rate",
         "alpha_learning_rate",
         "gamma",
         "tau",
@@ -291,6 +300,17 @@ impl OffPolicyConfig {
         }
         if !(0.0..=1.0).contains(&self.tau) || !(0.0..=1.0).contains(&self.gamma) {
             return Err(format!("tau {} and gamma {} must lie in [0, 1]", self.tau, self.gamma));
+        }
+        for (name, lr) in [
+            ("learning_rate", Some(self.learning_rate)),
+            ("actor_learning_rate", self.actor_learning_rate),
+            ("alpha_learning_rate", self.alpha_learning_rate),
+        ] {
+            if let Some(lr) = lr
+                && !(lr > 0.0 && lr.is_finite())
+            {
+                return Err(format!("{name} {lr} must be positive"));
+            }
         }
         if let Some(n) = self.max_grad_norm
             && !(n > 0.0 && n.is_finite())
@@ -781,7 +801,8 @@ impl OffPolicy {
             return self.skip(SkippedStep::Actor, critic_loss_value, actor_loss_value, alpha);
         }
         if !warming_up {
-            self.nets.actor = self.optimisers.actor.step(lr, self.nets.actor.clone(), actor_grads);
+            let actor_lr = self.cfg.actor_learning_rate.unwrap_or(lr);
+            self.nets.actor = self.optimisers.actor.step(actor_lr, self.nets.actor.clone(), actor_grads);
         }
         let encoder_stepped = !encoder_grads.is_empty();
         if encoder_stepped {
@@ -963,6 +984,54 @@ mod tests {
         l.nets.targets.visit(&mut Collect(&mut t));
         l.nets.target_encoder.visit(&mut Collect(&mut t));
         t
+    }
+
+    fn floats(bytes: &[u8]) -> Vec<f32> {
+        bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+    }
+
+    /// The largest |after − before| over a module's parameters.
+    fn largest_move(before: &[u8], after: &[u8]) -> f32 {
+        floats(before).iter().zip(floats(after)).map(|(b, a)| (a - b).abs()).fold(0.0, f32::max)
+    }
+
+    /// The actor steps at `actor_learning_rate`, the critics and the encoder at `learning_rate`.
+    /// Adam's first step moves a parameter by lr · g / (|g| + ε) (its moments' bias correction
+    /// makes m̂ = g, v̂ = g²): with ε = 1e-12, lr exactly for every parameter with a gradient,
+    /// so the largest move of each module is its learning rate.
+    #[test]
+    fn the_actor_steps_at_its_own_learning_rate() {
+        let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(24, 3, 5) };
+        let moves = |actor_learning_rate: Option<f64>| {
+            let cfg = OffPolicyConfig {
+                critic_hidden: vec![16],
+                learning_rate: 1e-3,
+                actor_learning_rate,
+                adam_epsilon: 1e-12,
+                ..OffPolicyConfig::calf_sac(calf.clone())
+            };
+            let mut l = OffPolicy::new(cfg, 77, 2, 4).unwrap();
+            let part = |l: &OffPolicy, which: usize| {
+                let mut t = Vec::new();
+                match which {
+                    0 => l.nets.actor.visit(&mut Collect(&mut t)),
+                    1 => l.nets.critics.visit(&mut Collect(&mut t)),
+                    _ => l.nets.encoder.visit(&mut Collect(&mut t)),
+                }
+                t
+            };
+            let before: Vec<_> = (0..3).map(|w| part(&l, w)).collect();
+            l.update(&batch());
+            (0..3).map(|w| largest_move(&before[w], &part(&l, w))).collect::<Vec<f32>>()
+        };
+        let close = |got: f32, want: f32| (got - want).abs() <= 0.01 * want;
+        let [actor, critics, encoder] = moves(Some(1e-5))[..] else { unreachable!() };
+        assert!(close(actor, 1e-5), "the actor moved by {actor}, not 1e-5");
+        assert!(close(critics, 1e-3) && close(encoder, 1e-3), "critics {critics}, encoder {encoder}");
+        let [actor, ..] = moves(None)[..] else { unreachable!() };
+        assert!(close(actor, 1e-3), "unset, the actor moved by {actor}, not learning_rate's 1e-3");
+        let zero = OffPolicyConfig { actor_learning_rate: Some(0.0), ..OffPolicyConfig::calf_sac(calf) };
+        assert_eq!(zero.validate(77).unwrap_err(), "actor_learning_rate 0 must be positive");
     }
 
     /// The resident memory of this process, in bytes (Linux).
