@@ -990,9 +990,25 @@ mod tests {
         bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
     }
 
+    fn encoder_values(l: &OffPolicy) -> Vec<f32> {
+        floats(&encoder_weights(l))
+    }
+
+    fn actor_values(l: &OffPolicy) -> Vec<f32> {
+        let mut t = Vec::new();
+        l.nets.actor.visit(&mut Collect(&mut t));
+        floats(&t)
+    }
+
+    fn critic_values(l: &OffPolicy) -> Vec<f32> {
+        let mut t = Vec::new();
+        l.nets.critics.visit(&mut Collect(&mut t));
+        floats(&t)
+    }
+
     /// The largest |after − before| over a module's parameters.
-    fn largest_move(before: &[u8], after: &[u8]) -> f32 {
-        floats(before).iter().zip(floats(after)).map(|(b, a)| (a - b).abs()).fold(0.0, f32::max)
+    fn largest_move(before: &[f32], after: &[f32]) -> f32 {
+        before.iter().zip(after).map(|(b, a)| (a - b).abs()).fold(0.0, f32::max)
     }
 
     /// The actor steps at `actor_learning_rate`, the critics and the encoder at `learning_rate`.
@@ -1011,24 +1027,19 @@ mod tests {
                 ..OffPolicyConfig::calf_sac(calf.clone())
             };
             let mut l = OffPolicy::new(cfg, 77, 2, 4).unwrap();
-            let part = |l: &OffPolicy, which: usize| {
-                let mut t = Vec::new();
-                match which {
-                    0 => l.nets.actor.visit(&mut Collect(&mut t)),
-                    1 => l.nets.critics.visit(&mut Collect(&mut t)),
-                    _ => l.nets.encoder.visit(&mut Collect(&mut t)),
-                }
-                t
-            };
-            let before: Vec<_> = (0..3).map(|w| part(&l, w)).collect();
+            let (actor, critics, encoder) = (actor_values(&l), critic_values(&l), encoder_values(&l));
             l.update(&batch());
-            (0..3).map(|w| largest_move(&before[w], &part(&l, w))).collect::<Vec<f32>>()
+            (
+                largest_move(&actor, &actor_values(&l)),
+                largest_move(&critics, &critic_values(&l)),
+                largest_move(&encoder, &encoder_values(&l)),
+            )
         };
         let close = |got: f32, want: f32| (got - want).abs() <= 0.01 * want;
-        let [actor, critics, encoder] = moves(Some(1e-5))[..] else { unreachable!() };
+        let (actor, critics, encoder) = moves(Some(1e-5));
         assert!(close(actor, 1e-5), "the actor moved by {actor}, not 1e-5");
         assert!(close(critics, 1e-3) && close(encoder, 1e-3), "critics {critics}, encoder {encoder}");
-        let [actor, ..] = moves(None)[..] else { unreachable!() };
+        let (actor, ..) = moves(None);
         assert!(close(actor, 1e-3), "unset, the actor moved by {actor}, not learning_rate's 1e-3");
         let zero = OffPolicyConfig { actor_learning_rate: Some(0.0), ..OffPolicyConfig::calf_sac(calf) };
         assert_eq!(zero.validate(77).unwrap_err(), "actor_learning_rate 0 must be positive");
@@ -1120,11 +1131,7 @@ mod tests {
         let mut l = learner(gradients);
         let before = encoder_values(&l);
         l.update(&batch());
-        before.iter().zip(encoder_values(&l)).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max)
-    }
-
-    fn encoder_values(l: &OffPolicy) -> Vec<f32> {
-        encoder_weights(l).chunks(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+        largest_move(&before, &encoder_values(&l))
     }
 
     /// The critic's and the actor's gradients reach the encoder as one Adam step on
@@ -1157,21 +1164,13 @@ mod tests {
             let mut l = OffPolicy::new(cfg, 77, 2, 4).unwrap();
             let (encoder, actor) = (encoder_values(&l), actor_values(&l));
             l.update(&batch());
-            let moved =
-                |a: &[f32], b: Vec<f32>| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
-            (moved(&encoder, encoder_values(&l)), moved(&actor, actor_values(&l)))
+            (largest_move(&encoder, &encoder_values(&l)), largest_move(&actor, &actor_values(&l)))
         };
         let lr = OffPolicyConfig::calf_sac(CalfConfig::paper(24, 3, 5)).learning_rate as f32;
         let (free_encoder, free_actor) = largest_first_step(None);
         assert!(free_encoder > 0.5 * lr && free_actor > 0.5 * lr, "{free_encoder} {free_actor}");
         let (encoder, actor) = largest_first_step(Some(1e-9));
         assert!(encoder < 1e-3 * lr && actor < 1e-3 * lr, "{encoder} {actor} against a step of {lr}");
-    }
-
-    fn actor_values(l: &OffPolicy) -> Vec<f32> {
-        let mut t = Vec::new();
-        l.nets.actor.visit(&mut Collect(&mut t));
-        t.chunks(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
     }
 
     /// H* moves linearly from `target_entropy` (level 1) to `final_target_entropy` (level 0),
