@@ -1157,4 +1157,17 @@ fn a_run_warm_started_from_a_policy_file_keeps_it_through_the_critics_warm_up() 
         &dir.path().join("missing.err"),
     );
     assert!(!status.success() && text.contains("--init-policy /nonexistent/policy.safetensors"), "{text}");
+    // A KL term to a warm start's policy with no warm start.
+    let smoke =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../service/presets/smoke.toml"))
+            .expect("the smoke preset");
+    let held = dir.path().join("held.toml");
+    std::fs::write(&held, smoke.replace("[learner]\n", "[learner]\ninit_policy_kl_weight = 1.0\n")).unwrap();
+    let held_run = dir.path().join("held");
+    let (status, text) = train_logged(
+        &["--config", held.to_str().unwrap(), "--run-dir", held_run.to_str().unwrap()],
+        &dir.path().join("held.err"),
+    );
+    assert!(!status.success() && text.contains("learner.init_policy_kl_weight"), "{text}");
+    assert!(!held_run.exists(), "a refused run made its run directory");
 }

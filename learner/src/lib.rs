@@ -88,6 +88,7 @@ impl Shared {
             alpha_loss: l.alpha_loss,
             alpha: l.alpha,
             entropy: l.entropy,
+            init_policy_kl: l.init_policy_kl,
             shm_prefix: self.shm.as_ref().map(|s| s.prefix.clone()).unwrap_or_default(),
             shm_key: self.shm.as_ref().map(|s| s.key.clone()).unwrap_or_default().into(),
         }
@@ -482,6 +483,7 @@ fn record_losses(l: &legnav_policy::offpolicy::Losses) {
     metrics::gauge!("legnav_loss", "loss" => "alpha").set(f64::from(l.alpha_loss));
     metrics::gauge!("legnav_entropy_coefficient").set(f64::from(l.alpha));
     metrics::gauge!("legnav_policy_entropy").set(f64::from(l.entropy));
+    metrics::gauge!("legnav_init_policy_kl").set(f64::from(l.init_policy_kl));
 }
 
 /// Starts the learner thread; returns the command channel.

@@ -1,5 +1,5 @@
 //! Trainer checkpoints that resume exactly. A **trainer checkpoint** is a directory: `policy.safetensors`, `networks.safetensors`
-//!   (every network, targets included, with burn's parameter ids so the optimiser states
+//!   (every network, targets included, a warm start's π₀ too, with burn's parameter ids so the optimiser states
 //!   attach again), one burnpack file per Adam state, and `state.postcard` (configuration,
 //!   counters, generator states, replay buffer). It is written into a sibling directory,
 //!   flushed to the disk and swapped into place atomically ([`crate::durable`]), so a complete
@@ -8,6 +8,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
+use burn::module::Module;
 use burn::optim::OptimizerRecord;
 use safetensors::SafeTensors;
 use serde::{Deserialize, Serialize};
@@ -16,6 +17,9 @@ use crate::offpolicy::{OffPolicy, OffPolicyConfig};
 use crate::policy_file::{
     CheckpointError, FORMAT_VERSION, HEADER_KEY, NamedTensor, all_finite, collect, io, load, parse, serialise,
 };
+
+/// The tensor prefix of a warm-started run's π₀ in `networks.safetensors`.
+const INIT_ACTOR: &str = "init_actor";
 
 fn write_optimiser(
     optimiser: &burn::optim::ModuleOptimizer,
@@ -170,6 +174,9 @@ impl OffPolicy {
         collect(&self.nets.critics, "critics", &mut t);
         collect(&self.nets.targets, "targets", &mut t);
         collect(&self.nets.log_alpha, "log_alpha", &mut t);
+        if let Some(init_actor) = &self.nets.init_actor {
+            collect(init_actor, INIT_ACTOR, &mut t);
+        }
         t
     }
 
@@ -286,6 +293,11 @@ impl OffPolicy {
         nets.critics = load(nets.critics.clone(), "critics", &file, ids, &what)?;
         nets.targets = load(nets.targets.clone(), "targets", &file, ids, &what)?;
         nets.log_alpha = load(nets.log_alpha.clone(), "log_alpha", &file, ids, &what)?;
+        // A warm-started run's π₀ (checkpoints of other runs have none).
+        let prefix = format!("{INIT_ACTOR}.");
+        if file.names().iter().any(|name| name.starts_with(&prefix)) {
+            nets.init_actor = Some(load(nets.actor.valid(), INIT_ACTOR, &file, None, &what)?);
+        }
         for (name, slot) in learner.optimisers_mut() {
             read_optimiser(slot, &dir.join(format!("optim-{name}.bpk")))?;
         }
@@ -458,6 +470,69 @@ mod tests {
             assert_ne!(after[k], warmed[k], "{part} did not train after the warm-up");
         }
         assert_ne!(fresh.alpha(), alpha);
+    }
+
+    /// `init_policy_kl_weight` holds a warm-started actor near the file's: the reported KL to
+    /// π₀ is exactly 0 at the first update (the actor is π₀), and after 30 updates at lr 1e-3
+    /// on one batch the held actor's is under a quarter of the free one's (Adam moves every
+    /// parameter ~lr a step, so only the term's pull back keeps it near). A learner that was not
+    /// warm-started reports 0. The checkpoint keeps π₀: a resumed learner has the same.
+    #[test]
+    fn the_kl_weight_holds_a_warm_started_actor_near_the_file_and_resumes_with_it() {
+        let trained = small_calf_learner(1);
+        let bytes = trained.policy_bytes(3, Some("paper")).unwrap();
+        let calf = CalfConfig { mlp: vec![32, 16], token: 8, heads: 2, ..CalfConfig::paper(24, 3, 5) };
+        let warm = |beta: Option<f32>| {
+            let cfg = OffPolicyConfig {
+                critic_hidden: vec![16],
+                batch_size: 8,
+                learning_rate: 1e-3,
+                init_policy_kl_weight: beta,
+                ..OffPolicyConfig::calf_sac(calf.clone())
+            };
+            let mut l = OffPolicy::new(cfg, 77, 2, 9).unwrap();
+            l.warm_start(&bytes, "calf.safetensors", "paper").unwrap();
+            l
+        };
+        let batch = crate::replay::Batch {
+            size: 8,
+            obs: obs(8),
+            next_obs: obs(8).iter().map(|v| 1.0 - v).collect(),
+            actions: (0..16).map(|i| (i as f32 / 8.0) - 1.0).collect(),
+            rewards: (0..8).map(|i| i as f32 / 4.0).collect(),
+            terminated: vec![0.0; 8],
+        };
+        let kl_after = |l: &mut OffPolicy| {
+            let first = l.update(&batch);
+            assert_eq!(first.init_policy_kl, 0.0);
+            let mut last = first;
+            for _ in 0..30 {
+                last = l.update(&batch);
+                assert_eq!(last.skipped, None);
+            }
+            last.init_policy_kl
+        };
+        let (mut free, mut held) = (warm(None), warm(Some(50.0)));
+        let (free_kl, held_kl) = (kl_after(&mut free), kl_after(&mut held));
+        assert!(free_kl > 0.0 && held_kl < 0.25 * free_kl, "held {held_kl}, free {free_kl}");
+        let mut cold = small_calf_learner(2);
+        assert_eq!(cold.update(&batch).init_policy_kl, 0.0);
+
+        let init_actor = |l: &OffPolicy| {
+            let mut t = Vec::new();
+            collect(l.nets.init_actor.as_ref().expect("a warm start keeps π₀"), INIT_ACTOR, &mut t);
+            t.into_iter().flat_map(|t| t.values).collect::<Vec<f32>>()
+        };
+        let mut file_actor = Vec::new();
+        collect(&trained.nets.actor, "actor", &mut file_actor);
+        let file_actor: Vec<f32> = file_actor.into_iter().flat_map(|t| t.values).collect();
+        assert_eq!(init_actor(&held), file_actor);
+        let dir = tempfile::tempdir().unwrap();
+        held.save_trainer(dir.path(), &(), 0, Some("paper")).unwrap();
+        let (resumed, ()) = OffPolicy::load_trainer(dir.path()).unwrap();
+        assert_eq!(init_actor(&resumed), file_actor);
+        cold.save_trainer(dir.path(), &(), 0, Some("paper")).unwrap();
+        assert!(OffPolicy::load_trainer::<()>(dir.path()).unwrap().0.nets.init_actor.is_none());
     }
 
     /// A policy file of other networks, another profile or broken bytes is refused by name, and

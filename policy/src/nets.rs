@@ -194,6 +194,16 @@ impl Actor {
         self.distribution(obs).0.tanh()
     }
 
+    /// The Gaussian the action is squashed from, as (centre, log σ): N(μ, σ²) under tanh for
+    /// `TanhGaussian`, N(tanh μ, σ²) under the clip for `TanhMeanClipped`.
+    pub fn gaussian(&self, obs: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        let (mean, log_std) = self.distribution(obs);
+        match self.head {
+            ActionHead::TanhGaussian => (mean, log_std),
+            ActionHead::TanhMeanClipped => (mean.tanh(), log_std),
+        }
+    }
+
     /// A reparameterised sample. `TanhGaussian`: u = μ + σ·ε, a = tanh(u), with
     /// log π = Σ_i [−ε_i²/2 − log σ_i − ½ log 2π − log(1 − tanh²(u_i) + 1e-6)].
     /// `TanhMeanClipped`: u = tanh(μ) + σ·ε, a = clip(u, −1, 1), with the Gaussian terms only.
@@ -212,6 +222,19 @@ impl Actor {
             }
         }
     }
+}
+
+/// KL(N(m, σ²) ‖ N(m₀, σ₀²)) of diagonal Gaussians given as (centre, log σ) rows, summed over
+/// the action dimensions: Σ_i [log σ₀_i − log σ_i + (σ_i² + (m_i − m₀_i)²) / (2σ₀_i²) − ½],
+/// shape [B, 1]. Two actors of one [`ActionHead`] squash by the same map: for tanh (a
+/// bijection) this is the KL of their actions; for the clip, an upper bound of it.
+pub fn gaussian_kl(
+    (centre, log_std): (Tensor<2>, Tensor<2>),
+    (centre0, log_std0): (Tensor<2>, Tensor<2>),
+) -> Tensor<2> {
+    let spread = (log_std.clone().mul_scalar(2.0).exp() + (centre - centre0).powf_scalar(2.0))
+        / log_std0.clone().mul_scalar(2.0).exp().mul_scalar(2.0);
+    (log_std0 - log_std + spread).sub_scalar(0.5).sum_dim(1)
 }
 
 /// A Gaussian policy with a state-independent log σ and no squashing (PPO): the sample is
@@ -394,6 +417,26 @@ impl LogAlpha {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The Gaussians' KL against hand-computed values: row 0, m = (0.5, 0), σ = (0.5, 1)
+    /// against the standard normal: ln 2 + (0.25 + 0.25)/2 − ½ = ln 2 − 0.25 in the first
+    /// dimension, 0 in the second; row 1, N(0, 1) against m₀ = 1, σ₀ = 2 in both:
+    /// 2·[ln 2 + (1 + 1)/8 − ½] = 2 ln 2 − 0.5. A Gaussian against itself: exactly 0.
+    #[test]
+    fn the_gaussian_kl_matches_the_hand_computed_values() {
+        let device = crate::cpu_device();
+        let rows = |v: [f32; 4]| Tensor::<1>::from_floats(v.as_slice(), &device).reshape([2, 2]);
+        let half = 0.5f32.ln();
+        let two = 2f32.ln();
+        let ours = (rows([0.5, 0.0, 0.0, 0.0]), rows([half, 0.0, 0.0, 0.0]));
+        let reference = (rows([0.0, 0.0, 1.0, 1.0]), rows([0.0, 0.0, two, two]));
+        let kl = crate::tensors::to_vec(gaussian_kl(ours.clone(), reference));
+        let by_hand = [2f32.ln() - 0.25, 2.0 * 2f32.ln() - 0.5];
+        for (got, want) in kl.iter().zip(by_hand) {
+            assert!((got - want).abs() < 1e-6, "{kl:?} against {by_hand:?}");
+        }
+        assert_eq!(crate::tensors::to_vec(gaussian_kl(ours.clone(), ours)), [0.0, 0.0]);
+    }
 
     /// With LayerNorm the critic is Dense → ReLU → LayerNorm per hidden layer: fresh norms
     /// (γ = 1, β = 0) make every hidden activation row zero-mean, unit-variance, so scaling the

@@ -18,7 +18,7 @@ use crate::acting::{ActMode, Policy, normal_noise};
 use crate::calf::CalfConfig;
 use crate::encoder::{Encoder, EncoderSpec};
 use crate::grads::{clip_global_norm, global_norm};
-use crate::nets::{ActionHead, Actor, Critic, Critics, LogAlpha};
+use crate::nets::{ActionHead, Actor, Critic, Critics, LogAlpha, gaussian_kl};
 use crate::quantile::{fused_quantile_huber, quantile_huber_loss};
 use crate::replay::{Batch, FramePrecision, ObsLayout, ReplayBuffer};
 use crate::tensors::matrix;
@@ -122,6 +122,13 @@ pub struct OffPolicyConfig {
     /// value its actions. 0 (the default): every update trains everything.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub critic_warmup_updates: u64,
+    /// β of the term β·KL(π(·|s) ‖ π₀(·|s)) the actor's loss adds, π₀ the actor a warm start
+    /// loaded (`run.init_policy`; kept in the checkpoint): it holds the policy near the one the
+    /// run started from while the fresh critics' values for actions it rarely took are still
+    /// extrapolations. The KL of the Gaussians before the squash ([`gaussian_kl`]); π₀ reads
+    /// the current encoder's features (π₀'s own when the encoder is frozen). None: no term.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_policy_kl_weight: Option<f32>,
 }
 
 fn is_zero(n: &u64) -> bool {
@@ -156,6 +163,7 @@ impl OffPolicyConfig {
             updates_per_transition: 1.0,
             replay_precision: FramePrecision::F32,
             critic_warmup_updates: 0,
+            init_policy_kl_weight: None,
         }
     }
     /// TQC with the TQC paper's critics (5 × 25 atoms, drop 2 per critic) and the same
@@ -193,6 +201,7 @@ impl OffPolicyConfig {
             updates_per_transition: 50.0 / 2048.0,
             replay_precision: FramePrecision::F16,
             critic_warmup_updates: 0,
+            init_policy_kl_weight: None,
         }
     }
 
@@ -243,6 +252,7 @@ impl OffPolicyConfig {
             updates_per_transition: 50.0 / 2048.0,
             replay_precision: FramePrecision::F16,
             critic_warmup_updates: 0,
+            init_policy_kl_weight: None,
         }
     }
 
@@ -267,7 +277,7 @@ impl OffPolicyConfig {
     /// update, none shapes a network, an optimiser's state or the replay buffer. Not the replay
     /// ratio: the service's limiter owes `ratio × inserts − updates` over the whole run, so a new
     /// ratio would owe (or forgive) hundreds of thousands of updates at once.
-    pub const TUNABLE_ON_RESUME: [&'static str; 12] = [
+    pub const TUNABLE_ON_RESUME: [&'static str; 13] = [
         "learning_rate",
         "actor_learning_rate",
         "alpha_learning_rate",
@@ -280,6 +290,7 @@ impl OffPolicyConfig {
         "encoder_gradients",
         "next_action_features",
         "critic_warmup_updates",
+        "init_policy_kl_weight",
     ];
 
     pub fn validate(&self, obs_len: usize) -> Result<(), String> {
@@ -323,6 +334,11 @@ impl OffPolicyConfig {
                 self.encoder_gradients.actor_scale
             ));
         }
+        if let Some(beta) = self.init_policy_kl_weight
+            && !(beta >= 0.0 && beta.is_finite())
+        {
+            return Err(format!("init_policy_kl_weight {beta} must be ≥ 0"));
+        }
         if self.final_target_entropy.is_some_and(|h| !h.is_finite()) {
             return Err("final_target_entropy must be finite".into());
         }
@@ -339,6 +355,10 @@ pub struct Losses {
     pub alpha: f32,
     /// −mean log π of the batch: the policy's entropy estimate.
     pub entropy: f32,
+    /// Mean KL(π ‖ π₀) of the batch to the actor of a warm start (0 when the run was not
+    /// warm-started), with or without `init_policy_kl_weight`.
+    #[serde(default)]
+    pub init_policy_kl: f32,
     /// Set when a loss or a gradient was not finite and the update stopped short of it.
     #[serde(default)]
     pub skipped: Option<SkippedStep>,
@@ -458,6 +478,8 @@ pub(crate) struct Networks {
     pub encoder: Encoder,
     pub target_encoder: Encoder,
     pub actor: Actor,
+    /// The actor a warm start loaded, without autodiff: π₀ of `init_policy_kl_weight`.
+    pub init_actor: Option<Actor>,
     pub critics: Critics,
     pub targets: Critics,
     pub log_alpha: LogAlpha,
@@ -531,6 +553,7 @@ impl OffPolicy {
             target_encoder: encoder.valid(),
             targets: critics.valid(),
             log_alpha: LogAlpha::new(cfg.initial_alpha, &device),
+            init_actor: None,
             encoder,
             actor,
             critics,
@@ -636,7 +659,15 @@ impl OffPolicy {
 
     fn skip(&mut self, step: SkippedStep, critic: f32, actor: f32, alpha: f32) -> Losses {
         self.skipped_updates += 1;
-        Losses { critic, actor, alpha_loss: f32::NAN, alpha, entropy: f32::NAN, skipped: Some(step) }
+        Losses {
+            critic,
+            actor,
+            alpha_loss: f32::NAN,
+            alpha,
+            entropy: f32::NAN,
+            init_policy_kl: f32::NAN,
+            skipped: Some(step),
+        }
     }
 
     /// The current policy, as an inference copy (cached until the next update).
@@ -774,7 +805,17 @@ impl OffPolicy {
         };
         let log_prob = pi.log_prob.clone().detach();
         let entropy = -scalar(log_prob.clone().mean());
-        let actor_loss = (pi.log_prob.mul_scalar(alpha) - q_pi).mean();
+        let mut actor_loss = (pi.log_prob.mul_scalar(alpha) - q_pi).mean();
+        // How far the policy is from a warm start's (reported with or without the term).
+        let mut init_policy_kl = 0.0;
+        if let Some(init_actor) = &self.nets.init_actor {
+            let held = init_actor.gaussian(actor_features.clone().detach().inner());
+            let kl = gaussian_kl(self.nets.actor.gaussian(actor_features.clone()), held).mean();
+            init_policy_kl = scalar(kl.clone().detach());
+            if let Some(beta) = self.cfg.init_policy_kl_weight.filter(|&beta| beta > 0.0) {
+                actor_loss = actor_loss + kl.mul_scalar(beta);
+            }
+        }
         let actor_loss_value = scalar(actor_loss.clone());
         let mut grads = actor_loss.backward();
         let from_actor = actor_trains_encoder.then(|| actor_features.grad(&grads)).flatten();
@@ -838,6 +879,7 @@ impl OffPolicy {
             alpha_loss: alpha_loss_value,
             alpha,
             entropy,
+            init_policy_kl,
             skipped: None,
         }
     }
@@ -1214,8 +1256,12 @@ mod tests {
         assert!(OffPolicy::new(clip, 662, 2, 0).err().unwrap().contains("max_grad_norm"));
         let scale = OffPolicyConfig {
             encoder_gradients: EncoderGradients { from_critic: true, actor_scale: -0.1 },
-            ..calf
+            ..calf.clone()
         };
         assert!(OffPolicy::new(scale, 662, 2, 0).err().unwrap().contains("actor_scale"));
+        for beta in [-1.0, f32::NAN] {
+            let kl = OffPolicyConfig { init_policy_kl_weight: Some(beta), ..calf.clone() };
+            assert!(OffPolicy::new(kl, 662, 2, 0).err().unwrap().contains("init_policy_kl_weight"));
+        }
     }
 }

@@ -348,7 +348,8 @@ impl OffPolicy {
 
     /// A warm start: takes the encoder and the actor of a policy file (`bytes`, read from
     /// `what`), whose header must describe this learner's networks for the simulator profile
-    /// `profile`; the target encoder copies the loaded encoder. The critics, the optimisers and
+    /// `profile`; the target encoder copies the loaded encoder, and a frozen copy of the loaded
+    /// actor stays as π₀ of `init_policy_kl_weight`. The critics, the optimisers and
     /// α stay as built (so `critic_warmup_updates` should give the critics time to learn the
     /// loaded policy's values first). On an error nothing of the learner has changed.
     pub fn warm_start(
@@ -404,6 +405,7 @@ impl OffPolicy {
         let actor = load(self.nets.actor.clone(), "actor", &file, None, what)?;
         self.nets.target_encoder = encoder.valid();
         self.nets.encoder = encoder;
+        self.nets.init_actor = Some(actor.valid());
         self.nets.actor = actor;
         self.acting = None;
         Ok(header)

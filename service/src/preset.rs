@@ -280,7 +280,15 @@ impl TrainPreset {
         let mut learner =
             OffPolicy::new_on(self.learner.clone(), sim.observation_len(), 2, self.seed, device)
                 .map_err(|e| format!("learner config: {e}"))?;
-        let Some(path) = &self.run.init_policy else { return Ok((learner, None)) };
+        let held = self.learner.init_policy_kl_weight.is_some_and(|beta| beta > 0.0);
+        let Some(path) = &self.run.init_policy else {
+            if held {
+                return Err("learner.init_policy_kl_weight holds the policy near a warm start's, and \
+                            this run has none: set run.init_policy (or --init-policy) or leave it out"
+                    .into());
+            }
+            return Ok((learner, None));
+        };
         let bytes = legnav_policy::policy_file::read_policy_bytes(path)
             .map_err(|e| format!("run.init_policy: {e}"))?;
         let header = learner

@@ -63,6 +63,7 @@ pub(crate) async fn run_ticks(t: Ticks) -> &'static str {
             alpha_loss: stats.alpha_loss,
             alpha: stats.alpha,
             entropy: stats.entropy,
+            init_policy_kl: stats.init_policy_kl,
             skipped: None,
         };
         let status = {
@@ -118,6 +119,7 @@ pub(crate) async fn run_ticks(t: Ticks) -> &'static str {
             ("loss/alpha", f64::from(losses.alpha_loss)),
             ("train/alpha", f64::from(losses.alpha)),
             ("train/entropy", f64::from(losses.entropy)),
+            ("train/init_policy_kl", f64::from(losses.init_policy_kl)),
             ("throughput/env_steps_per_s", rate),
             ("throughput/grad_steps_per_s", l.grad_steps_per_s),
             // Exact in the f32 of a TensorBoard scalar up to 2^24 updates.

@@ -167,9 +167,10 @@ pub fn run_token(run: &RunDir) -> Result<String> {
 /// learner restarts from its checkpoint and the actors reconnect by themselves. Ctrl-C or
 /// SIGTERM asks the learner for a final checkpoint, then stops everything.
 pub fn run_train(mut o: TrainServiceOptions) -> Result<()> {
-    if !o.resume && o.preset.run.init_policy.is_some() {
-        // A policy file that cannot start this run is refused here, before anything is made,
-        // rather than by each learner the supervisor would start.
+    if !o.resume && (o.preset.run.init_policy.is_some() || o.preset.learner.init_policy_kl_weight.is_some()) {
+        // A policy file that cannot start this run (or a KL term to one the run lacks) is
+        // refused here, before anything is made, rather than by each learner the supervisor
+        // would start.
         o.preset.check_learner().map_err(ServiceError::Run)?;
     }
     std::fs::create_dir_all(&o.run_dir).doing(|| format!("creating {}", o.run_dir.display()))?;

@@ -164,6 +164,7 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
                 ("loss/actor", f64::from(line.actor_loss)),
                 ("train/alpha", f64::from(line.alpha)),
                 ("train/entropy", f64::from(line.entropy)),
+                ("train/init_policy_kl", f64::from(p.last_losses.init_policy_kl)),
                 ("throughput/env_steps_per_s", line.env_steps_per_s),
                 ("throughput/grad_steps_per_s", line.grad_steps_per_s),
                 ("train/gradient_steps", p.updates as f64),
