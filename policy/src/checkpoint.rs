@@ -392,6 +392,25 @@ mod tests {
         (0..rows * 77).map(|i| ((i * 37) % 101) as f32 / 101.0).collect()
     }
 
+    /// Every float parameter of `module`, in visiting order.
+    fn parameter_values<M: Module>(module: &M) -> Vec<f32> {
+        let mut t = Vec::new();
+        collect(module, "", &mut t);
+        t.into_iter().flat_map(|t| t.values).collect()
+    }
+
+    /// The warm-start tests' batch of 8 (observations from `obs`) with these rewards.
+    fn warm_start_batch(rewards: Vec<f32>) -> crate::replay::Batch {
+        crate::replay::Batch {
+            size: 8,
+            obs: obs(8),
+            next_obs: obs(8).iter().map(|v| 1.0 - v).collect(),
+            actions: (0..16).map(|i| (i as f32 / 8.0) - 1.0).collect(),
+            rewards,
+            terminated: vec![0.0; 8],
+        }
+    }
+
     #[test]
     fn policy_file_round_trips_exactly() {
         let mut learner = small_calf_learner(1);
@@ -435,25 +454,14 @@ mod tests {
         assert_eq!(header.weights_version, 3);
         assert_eq!(fresh.policy().act(&x, 5, ActMode::Deterministic, &mut rng), theirs);
 
-        let values = |l: &OffPolicy, prefix: &str| -> Vec<f32> {
-            let mut t = Vec::new();
-            match prefix {
-                "encoder" => collect(&l.nets.encoder, prefix, &mut t),
-                "target_encoder" => collect(&l.nets.target_encoder, prefix, &mut t),
-                "actor" => collect(&l.nets.actor, prefix, &mut t),
-                _ => collect(&l.nets.critics, prefix, &mut t),
-            }
-            t.into_iter().flat_map(|t| t.values).collect()
+        let values = |l: &OffPolicy, part: &str| match part {
+            "encoder" => parameter_values(&l.nets.encoder),
+            "target_encoder" => parameter_values(&l.nets.target_encoder),
+            "actor" => parameter_values(&l.nets.actor),
+            _ => parameter_values(&l.nets.critics),
         };
         assert_eq!(values(&fresh, "encoder"), values(&fresh, "target_encoder"));
-        let batch = crate::replay::Batch {
-            size: 8,
-            obs: obs(8),
-            next_obs: obs(8).iter().map(|v| 1.0 - v).collect(),
-            actions: (0..16).map(|i| (i as f32 / 8.0) - 1.0).collect(),
-            rewards: vec![0.5; 8],
-            terminated: vec![0.0; 8],
-        };
+        let batch = warm_start_batch(vec![0.5; 8]);
         let parts = ["encoder", "target_encoder", "actor", "critics"];
         let before: Vec<Vec<f32>> = parts.iter().map(|p| values(&fresh, p)).collect();
         let alpha = fresh.alpha();
@@ -494,14 +502,7 @@ mod tests {
             l.warm_start(&bytes, "calf.safetensors", "paper").unwrap();
             l
         };
-        let batch = crate::replay::Batch {
-            size: 8,
-            obs: obs(8),
-            next_obs: obs(8).iter().map(|v| 1.0 - v).collect(),
-            actions: (0..16).map(|i| (i as f32 / 8.0) - 1.0).collect(),
-            rewards: (0..8).map(|i| i as f32 / 4.0).collect(),
-            terminated: vec![0.0; 8],
-        };
+        let batch = warm_start_batch((0..8).map(|i| i as f32 / 4.0).collect());
         let kl_after = |l: &mut OffPolicy| {
             let first = l.update(&batch);
             assert_eq!(first.init_policy_kl, 0.0);
@@ -518,14 +519,9 @@ mod tests {
         let mut cold = small_calf_learner(2);
         assert_eq!(cold.update(&batch).init_policy_kl, 0.0);
 
-        let init_actor = |l: &OffPolicy| {
-            let mut t = Vec::new();
-            collect(l.nets.init_actor.as_ref().expect("a warm start keeps π₀"), INIT_ACTOR, &mut t);
-            t.into_iter().flat_map(|t| t.values).collect::<Vec<f32>>()
-        };
-        let mut file_actor = Vec::new();
-        collect(&trained.nets.actor, "actor", &mut file_actor);
-        let file_actor: Vec<f32> = file_actor.into_iter().flat_map(|t| t.values).collect();
+        let init_actor =
+            |l: &OffPolicy| parameter_values(l.nets.init_actor.as_ref().expect("a warm start keeps π₀"));
+        let file_actor = parameter_values(&trained.nets.actor);
         assert_eq!(init_actor(&held), file_actor);
         let dir = tempfile::tempdir().unwrap();
         held.save_trainer(dir.path(), &(), 0, Some("paper")).unwrap();
