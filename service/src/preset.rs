@@ -117,9 +117,10 @@ pub struct RunSection {
     pub init_policy: Option<PathBuf>,
 }
 
-const BUILTIN: [(&str, &str); 7] = [
+const BUILTIN: [(&str, &str); 8] = [
     ("sac", include_str!("../presets/sac.toml")),
     ("sac-2core", include_str!("../presets/sac-2core.toml")),
+    ("sac-2core-half-ghost", include_str!("../presets/sac-2core-half-ghost.toml")),
     ("tqc", include_str!("../presets/tqc.toml")),
     ("sac-quick", include_str!("../presets/sac-quick.toml")),
     ("tagd-sac-quick", include_str!("../presets/tagd-sac-quick.toml")),
@@ -418,6 +419,26 @@ mod tests {
             tqc.learner.critic,
             CriticKind::Quantile { critics: 5, quantiles: 25, drop_per_critic: 2 }
         );
+    }
+
+    /// `sac-2core-half-ghost` is `sac-2core` with the two changes the shipped policy's run
+    /// made late (humans that react in half the episodes, the curriculum paced without
+    /// passive collisions) from the first episode, and a seed of its own: nothing else, so
+    /// that its curve compares with the second run's.
+    #[test]
+    fn the_half_ghost_preset_is_sac_2core_with_two_changes() {
+        let base = TrainPreset::builtin("sac-2core").unwrap();
+        let half = TrainPreset::builtin("sac-2core-half-ghost").unwrap();
+        assert_eq!((base.sim.ghost_probability, half.sim.ghost_probability), (1.0, 0.5));
+        assert!(!base.curriculum.ignore_passive_collisions && half.curriculum.ignore_passive_collisions);
+        assert_ne!(base.seed, half.seed);
+        let mut undone = half.clone();
+        undone.name = base.name.clone();
+        undone.description = base.description.clone();
+        undone.seed = base.seed;
+        undone.sim.ghost_probability = base.sim.ghost_probability;
+        undone.curriculum.ignore_passive_collisions = false;
+        assert_eq!(undone, base);
     }
 
     /// What a preset leaves out, the profile decides, and the resolved preset says it: the
