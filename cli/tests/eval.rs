@@ -5,6 +5,7 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
+use legnav_eval::metrics::OutcomeClass;
 use legnav_eval::runner::EpisodeRecord;
 use legnav_policy::calf::CalfConfig;
 use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
@@ -72,7 +73,16 @@ fn dashboard_suite_with_a_learned_policy_and_planners() {
         let expected = !(slowest && r.scenario == "u-turn-corridor");
         assert_eq!(r.metrics.reachable_in_time, expected, "{} at {} m/s", r.scenario, r.v_max);
         assert!(!r.metrics.success || r.metrics.reachable_in_time, "{r:?}");
+        // A success ends inside the last goal's 0.3 m disc, a timeout outside its waypoint's
+        // (inside it, the waypoint would have been taken).
+        if r.metrics.success {
+            assert!(r.metrics.final_goal_distance.is_some_and(|d| d < 0.3), "{r:?}");
+        }
+        if r.metrics.outcome == OutcomeClass::Timeout {
+            assert!(r.metrics.final_goal_distance.is_some_and(|d| d >= 0.3), "{r:?}");
+        }
     }
+    assert!(records.iter().any(|r| r.metrics.outcome == OutcomeClass::Timeout), "`zero` times out");
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
     for method in ["| CALF | E2E RL |", "| MPPI | Model-Based |", "| zero | Reference |"] {
         assert!(table.contains(method), "{method} missing from\n{table}");

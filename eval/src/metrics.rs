@@ -17,6 +17,10 @@
 //! - **YS**: of the steps with a pedestrian in the frontal yield zone, the share with v ≤ v_stop
 //!   (undefined for episodes without such steps, which the mean skips);
 //! - extra: the public code's linear + angular jerk of the commands and its social score F_SC;
+//! - **timeouts near a waypoint**: timeouts that ended within [`NEAR_GOAL_DISTANCE`] of the
+//!   waypoint the robot was driving to. A policy that circles its goal (turning at ω_max too
+//!   fast to enter the 0.3 m disc) or stops just short of it shows here, apart from one stuck
+//!   far away behind an obstacle or a crowd;
 //! - **reachable in time**: whether the chain can be driven within the episode limit at all:
 //!   the shortest path through the goal discs (ℓ − r_goal·(2n − 1) for n waypoints: each disc
 //!   can be entered r_goal early and, but for the last, left r_goal late) is at most
@@ -31,6 +35,11 @@ use serde::{Deserialize, Serialize};
 /// Bins of the speed histograms (Fig. 10): 0.1 m/s wide from 0 to 2 m/s, the last one open.
 pub const SPEED_BINS: usize = 20;
 pub const SPEED_BINS_PER_M_S: f32 = 10.0;
+
+/// A timeout that ended this close to its current waypoint counts as one "near a waypoint",
+/// metres: about three goal radii, so that a robot orbiting the 0.3 m disc at ω_max (seen at
+/// 0.4–0.6 m) counts and one held up a room away does not.
+pub const NEAR_GOAL_DISTANCE: f32 = 1.0;
 
 /// Constants the metrics need from the simulator configuration.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -70,6 +79,9 @@ pub struct StepSample {
     /// Robot disc to the nearest shoe (or body) edge; +∞ without pedestrians.
     pub gap: f32,
     pub yield_zone_occupied: bool,
+    /// Robot centre to the waypoint it is driving to after the step (on the step that reaches
+    /// the last goal, to that goal); `None` for an episode without waypoints.
+    pub goal_distance: Option<f32>,
 }
 
 /// An episode recorded step by step; [`EpisodeTrace::finish`] turns it into metrics.
@@ -180,6 +192,7 @@ impl EpisodeTrace {
             speed_hist_commanded: hist_cmd,
             speed_hist_applied: hist_applied,
             reachable_in_time: self.reachable_in_time(p),
+            final_goal_distance: self.steps.last().and_then(|s| s.goal_distance),
         }
     }
 }
@@ -284,6 +297,10 @@ pub struct EpisodeMetrics {
     /// written before this field was kept read as reachable.
     #[serde(default = "reachable_unless_known")]
     pub reachable_in_time: bool,
+    /// Robot centre to the waypoint it was driving to at the last step (under the goal radius
+    /// for a success); `None` in records written before this field was kept.
+    #[serde(default)]
+    pub final_goal_distance: Option<f32>,
 }
 
 fn reachable_unless_known() -> bool {
@@ -345,6 +362,8 @@ pub struct Summary {
     pub acr_obstacle: Estimate,
     pub pcr: Estimate,
     pub tr: Estimate,
+    /// Percent of all episodes: timeouts within [`NEAR_GOAL_DISTANCE`] of their waypoint.
+    pub tr_near_goal: Estimate,
     /// Over successful episodes (the paper's table).
     pub spl: Estimate,
     /// Over all episodes, failures counting 0 (Anderson et al. 2018).
@@ -376,6 +395,10 @@ pub fn summarise(eps: &[&EpisodeMetrics]) -> Summary {
         acr_obstacle: rate(&is(OutcomeClass::ObstacleCollision)),
         pcr: rate(&is(OutcomeClass::PassiveCollision)),
         tr: rate(&|e| matches!(e.outcome, OutcomeClass::Timeout | OutcomeClass::Unfinished)),
+        tr_near_goal: rate(&|e| {
+            e.outcome == OutcomeClass::Timeout
+                && e.final_goal_distance.is_some_and(|d| d <= NEAR_GOAL_DISTANCE)
+        }),
         spl: mean_estimate(successes().map(|e| e.spl)),
         spl_all: mean_estimate(eps.iter().map(|e| e.spl)),
         ttg_s: mean_estimate(successes().map(|e| e.time_s)),
@@ -441,6 +464,7 @@ mod tests {
             position: Vec2::new(x, y),
             gap,
             yield_zone_occupied: occupied,
+            goal_distance: Some((Vec2::new(x, y) - Vec2::new(3.0, 0.0)).norm()),
         }
     }
 
@@ -554,6 +578,34 @@ mod tests {
         let m = t.finish(&Events { timeout: true, ..Events::default() }, &params());
         assert_eq!((m.yield_score, m.min_human_gap), (None, None));
         assert_eq!(m.space_compliance, Some(1.0));
+    }
+
+    /// Three timeouts on the chain (0,0) → (3,0): one circling 0.5 m from the waypoint, one
+    /// stopped exactly 1 m short, one 2 m short; a success and a collision near the goal.
+    /// Only the first two are timeouts near a waypoint: 2 of 5 episodes, 40 %.
+    #[test]
+    fn timeouts_near_a_waypoint_by_hand() {
+        let p = params();
+        let timeout = Events { timeout: true, ..Events::default() };
+        let ending_at = |x: f32, y: f32, events: &Events| {
+            let mut t = EpisodeTrace::default();
+            t.begin(Vec2::ZERO, &[Vec2::new(3.0, 0.0)], 1.0, f32::INFINITY);
+            t.push(sample(1.0, 0.0, 1.0, 0.0, f32::INFINITY, false));
+            t.push(sample(x, y, 0.5, 1.0, f32::INFINITY, false));
+            t.finish(events, &p)
+        };
+        let circling = ending_at(3.0, 0.5, &timeout);
+        assert_eq!(circling.final_goal_distance, Some(0.5));
+        let short = ending_at(2.0, 0.0, &timeout);
+        let far = ending_at(1.0, 0.0, &timeout);
+        assert_eq!(far.final_goal_distance, Some(2.0));
+        let success = detour().finish(&GOAL, &p);
+        assert_eq!(success.final_goal_distance, Some(0.0));
+        let crash = ending_at(3.0, 0.5, &Events { active: true, ..Events::default() });
+        let s = summarise(&[&circling, &short, &far, &success, &crash]);
+        assert_eq!(s.tr.value, Some(60.0));
+        assert_eq!(s.tr_near_goal.value, Some(40.0));
+        assert_eq!(s.tr_near_goal.n, 5);
     }
 
     #[test]

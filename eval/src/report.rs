@@ -68,12 +68,13 @@ const PAPER_COLUMNS: [Column; 10] = [
     ("YS (%) ↑", |s| s.ys, 1),
 ];
 
-const EXTRA_COLUMNS: [Column; 5] = [
+const EXTRA_COLUMNS: [Column; 6] = [
     ("Act. human col. (%)", |s| s.acr_human, 1),
     ("Obst. col. (%)", |s| s.acr_obstacle, 1),
     ("SPL, all episodes", |s| s.spl_all, 2),
     ("Lin.+ang. jerk (code)", |s| s.command_jerk, 1),
     ("Reachable in time (%)", |s| s.reachable, 1),
+    ("Timeouts near a waypoint (%)", |s| s.tr_near_goal, 1),
 ];
 
 fn value(e: &Estimate, decimals: usize) -> String {
@@ -114,7 +115,15 @@ pub fn markdown(
     let _ =
         writeln!(md, "yield zone was ever occupied. Reachable in time: episodes whose chain can be driven");
     let _ = writeln!(md, "within the step limit at v_max along the shortest path through the goal discs; no");
-    let _ = writeln!(md, "SR on the same episodes can exceed it.\n");
+    let _ = writeln!(
+        md,
+        "SR on the same episodes can exceed it. Timeouts near a waypoint: the robot ended within"
+    );
+    let _ = writeln!(
+        md,
+        "{} m of the waypoint it was driving to (circling it or stopped short of it).\n",
+        crate::metrics::NEAR_GOAL_DISTANCE
+    );
     let head: Vec<&str> = EXTRA_COLUMNS.iter().map(|c| c.0).collect();
     let _ = writeln!(md, "| Method | {} | Social score F_SC | Episodes |", head.join(" | "));
     let _ = writeln!(md, "|---|{}---:|---:|", "---:|".repeat(head.len()));
@@ -217,5 +226,6 @@ mod tests {
         assert_eq!(csv_key("SPL, all episodes"), "spl_all_episodes");
         assert_eq!(csv_key("Lin.+ang. jerk (code)"), "lin_ang_jerk");
         assert_eq!(csv_key("Reachable in time (%)"), "reachable_in_time");
+        assert_eq!(csv_key("Timeouts near a waypoint (%)"), "timeouts_near_a_waypoint");
     }
 }

@@ -326,12 +326,14 @@ pub fn run_batch(
             .for_each(|(((env, row), slot), cmd)| {
                 let info = *env.step(*cmd, row);
                 let r = env.robot();
+                let position = Vec2::new(r.x, r.y);
                 slot.trace.push(StepSample {
                     commanded: *cmd,
                     applied: [r.v, r.omega],
-                    position: Vec2::new(r.x, r.y),
+                    position,
                     gap: info.min_shoe_gap,
                     yield_zone_occupied: info.yield_zone_occupied,
+                    goal_distance: env.remaining_waypoints().first().map(|&w| (w - position).norm()),
                 });
                 if info.outcome.is_some() {
                     slot.done = Some(slot.trace.finish(&info.events, &params));

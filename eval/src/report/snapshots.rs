@@ -333,6 +333,7 @@ mod tests {
                         speed_hist_commanded: [0; crate::metrics::SPEED_BINS],
                         speed_hist_applied: [0; crate::metrics::SPEED_BINS],
                         reachable_in_time: true,
+                        final_goal_distance: None,
                     },
                 }
             })
