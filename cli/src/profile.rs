@@ -7,7 +7,8 @@ use legnav_sim::SimConfig;
 
 #[derive(Clone, Debug, clap::Args)]
 pub struct ConfigArgs {
-    /// Built-in simulator profile: `paper` (default) or `legnav-sim`.
+    /// Built-in simulator profile: `paper` (default), `legnav-sim`, or `paper-goal-4m` (paper with
+    /// goal offsets and distance observed over 4 m instead of 16.97 m).
     #[arg(long, default_value = "paper")]
     pub profile: String,
     /// A complete simulator configuration in TOML (overrides --profile).

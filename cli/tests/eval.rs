@@ -279,6 +279,13 @@ fn bad_policies_are_refused_with_the_reason() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("--profile legnav-sim"), "{}", stderr(&o));
 
+    // The same layout and length, only the goal's distance scale differs: still refused.
+    let fine = policy_file(dir.path(), "goal-4m.safetensors", "paper-goal-4m", 662);
+    let o = run(&fine);
+    assert!(!o.status.success());
+    let why = stderr(&o);
+    assert!(why.contains("--profile paper-goal-4m") && why.contains("distance_scale: 4.0"), "{why}");
+
     let dwa_cfg = dir.path().join("dwa.toml");
     std::fs::write(&dwa_cfg, "v_sampels = 3\n").unwrap();
     let o = run(&format!("dwa:{}", dwa_cfg.display()));

@@ -304,9 +304,9 @@ pub fn check_compatible(header: &PolicyHeader, cfg: &SimConfig) -> Result<(), St
         && trained.observation != cfg.observation
     {
         return Err(format!(
-            "it was trained on the `{profile}` observation layout ({:?}), the evaluation uses {:?}; \
-             pass --profile {profile}",
-            trained.observation.layout, cfg.observation.layout
+            "it was trained on the `{profile}` observation ({:?}), the evaluation's is {:?}; pass \
+             --profile {profile}",
+            trained.observation, cfg.observation
         ));
     }
     if let legnav_policy::encoder::EncoderSpec::Tagd(t) = &header.model

@@ -293,7 +293,7 @@ mod tests {
     #[test]
     fn the_driver_reads_what_the_simulator_wrote() {
         let dir = tempfile::tempdir().expect("tempdir");
-        for profile in ["paper", "legnav-sim"] {
+        for profile in legnav_sim::config::PROFILE_NAMES {
             // An untrained CALF-SAC policy: the token cache and the v_max decoding take part.
             let cfg = SimConfig::profile(profile).expect("profile");
             let (frames, len) = (cfg.observation.frames, cfg.observation_len());

@@ -63,7 +63,7 @@ impl Default for ServiceSection {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SimSection {
-    /// Simulator profile (`paper` or `legnav-sim`).
+    /// Simulator profile (`paper`, `legnav-sim` or `paper-goal-4m`).
     pub profile: String,
     /// Scenario names drawn uniformly at each reset.
     pub scenarios: Vec<String>,

@@ -2,7 +2,9 @@
 //!
 //! Two profiles ship as TOML inside the crate (`profiles/*.toml`): `paper` (default) and
 //! `legnav-sim` (the public JAX code). Each difference between the two (docs/model.md) is one field here; the formula
-//! variants are enum fields, so both behaviours run through the same code paths.
+//! variants are enum fields, so both behaviours run through the same code paths. A third,
+//! `paper-goal-4m`, is `paper` observed differently (its goal offsets and distance over 4 m,
+//! [`GOAL_4M_DISTANCE_SCALE`]): the same world, episodes and rewards.
 
 use serde::{Deserialize, Serialize};
 
@@ -12,7 +14,14 @@ const PAPER_TOML: &str = include_str!("../profiles/paper.toml");
 const LEGNAV_SIM_TOML: &str = include_str!("../profiles/legnav-sim.toml");
 
 /// Names of the built-in profiles, the default first.
-pub const PROFILE_NAMES: [&str; 2] = ["paper", "legnav-sim"];
+pub const PROFILE_NAMES: [&str; 3] = ["paper", "legnav-sim", "paper-goal-4m"];
+
+/// `paper-goal-4m`'s observation distance scale, metres. `paper` divides the goal offsets and
+/// distance by the 12 m room's diagonal (16.97 m), so the 0.3 m goal disc and a robot 0.5 m
+/// from its goal differ by 0.012 in the inputs; policies trained on it time out circling
+/// their goal (models/README.md, "Why the snapshots dip"). Over 4 m the difference is 0.05,
+/// and a 9 m goal reads as 2.25.
+pub const GOAL_4M_DISTANCE_SCALE: f32 = 4.0;
 
 /// Fixed capacity of pedestrian slots per environment (paper and code: 24).
 pub const MAX_PEDESTRIANS: usize = 24;
@@ -346,10 +355,17 @@ impl Default for SimConfig {
 }
 
 impl SimConfig {
-    /// One of the built-in profiles by name (`paper`, `legnav-sim`).
+    /// One of the built-in profiles by name ([`PROFILE_NAMES`]).
     pub fn profile(name: &str) -> Result<Self, SimError> {
         let text = match name {
             "paper" => PAPER_TOML,
+            "paper-goal-4m" => {
+                let mut cfg = Self::from_toml_str(PAPER_TOML)?;
+                cfg.profile = name.to_string();
+                cfg.observation.distance_scale = GOAL_4M_DISTANCE_SCALE;
+                cfg.validate()?;
+                return Ok(cfg);
+            }
             "legnav-sim" => LEGNAV_SIM_TOML,
             other => {
                 return Err(SimError::Config(format!(
@@ -692,6 +708,20 @@ mod tests {
         // The public code's Yielding Score cone, narrower than its reward's (1.8 m, ±90°).
         assert_eq!(c.metrics, MetricsConfig { yield_score_radius: 1.5, yield_score_half_angle_deg: 45.0 });
         assert_eq!((c.reward.yield_term.radius, c.reward.yield_term.half_angle_deg), (1.8, 90.0));
+    }
+
+    /// `paper-goal-4m` is `paper` but for its name and the observation's distance scale, and
+    /// so writes paper's observation values with the goal entries × 16.97/4.
+    #[test]
+    fn the_goal_4m_profile_is_paper_observed_over_4_m() {
+        let (paper, fine) =
+            (SimConfig::profile("paper").unwrap(), SimConfig::profile("paper-goal-4m").unwrap());
+        assert_eq!(fine.profile, "paper-goal-4m");
+        assert_eq!(fine.observation.distance_scale, 4.0);
+        let mut undone = fine.clone();
+        undone.profile = paper.profile.clone();
+        undone.observation.distance_scale = paper.observation.distance_scale;
+        assert_eq!(undone, paper);
     }
 
     #[test]

@@ -621,6 +621,25 @@ mod tests {
         }
     }
 
+    /// The same scene under `paper-goal-4m`: the goal (3, −4 in the robot frame, 5 m away)
+    /// reads over 4 m; the angle, kinematics and scans are paper's.
+    #[test]
+    fn the_goal_4m_profile_observes_the_goal_over_4_m() {
+        let scene = || robot_at(2.0, 3.0, FRAC_PI_2, Vec2::new(5.0, 7.0));
+        let (_, paper) = env_with("paper", |_| {}, scene());
+        let (_, fine) = env_with("paper-goal-4m", |_| {}, scene());
+        for f in 0..3 {
+            assert!(close(fine[3 * f], 1.0) && close(fine[3 * f + 1], -0.75), "4/4 and −3/4");
+        }
+        assert!(close(fine[12], 1.25), "5 m over 4 m");
+        let goal_entries = [0, 1, 3, 4, 6, 7, 12];
+        for (i, (a, b)) in paper.iter().zip(&fine).enumerate() {
+            if !goal_entries.contains(&i) {
+                assert_eq!(a, b, "entry {i} does not depend on the distance scale");
+            }
+        }
+    }
+
     #[test]
     fn stacks_are_fifo_and_kinematics_exact() {
         let (mut env, first) = env_with("paper", |_| {}, robot_at(2.0, 3.0, FRAC_PI_2, Vec2::new(5.0, 7.0)));
