@@ -79,9 +79,6 @@ pub struct StepSample {
     /// Robot disc to the nearest shoe (or body) edge; +∞ without pedestrians.
     pub gap: f32,
     pub yield_zone_occupied: bool,
-    /// Robot centre to the waypoint it is driving to after the step (on the step that reaches
-    /// the last goal, to that goal); `None` for an episode without waypoints.
-    pub goal_distance: Option<f32>,
 }
 
 /// An episode recorded step by step; [`EpisodeTrace::finish`] turns it into metrics.
@@ -130,8 +127,10 @@ impl EpisodeTrace {
         shortest <= self.v_max * p.dt * p.max_steps as f32
     }
 
-    /// The episode's metrics given how it ended (`events` of its last step).
-    pub fn finish(&self, events: &Events, p: &MetricParams) -> EpisodeMetrics {
+    /// The episode's metrics given how it ended: `events` of its last step, and `goal_distance`
+    /// after it, from the robot centre to the waypoint it was driving to (on the step that
+    /// reaches the last goal, to that goal; `None` for an episode without waypoints).
+    pub fn finish(&self, events: &Events, goal_distance: Option<f32>, p: &MetricParams) -> EpisodeMetrics {
         let collided = events.active || events.passive || events.obstacle || events.wall;
         let outcome = if events.goal && !collided {
             OutcomeClass::Success
@@ -192,7 +191,7 @@ impl EpisodeTrace {
             speed_hist_commanded: hist_cmd,
             speed_hist_applied: hist_applied,
             reachable_in_time: self.reachable_in_time(p),
-            final_goal_distance: self.steps.last().and_then(|s| s.goal_distance),
+            final_goal_distance: goal_distance,
         }
     }
 }
@@ -464,7 +463,6 @@ mod tests {
             position: Vec2::new(x, y),
             gap,
             yield_zone_occupied: occupied,
-            goal_distance: Some((Vec2::new(x, y) - Vec2::new(3.0, 0.0)).norm()),
         }
     }
 
@@ -492,7 +490,7 @@ mod tests {
 
     #[test]
     fn episode_metrics_by_hand() {
-        let m = detour().finish(&GOAL, &params());
+        let m = detour().finish(&GOAL, Some(0.0), &params());
         assert_eq!(m.outcome, OutcomeClass::Success);
         assert_eq!((m.steps, m.time_s), (4, 2.0));
         // L = 1 + 2 + 1 + 1 = 5, ℓ = 3: SPL = 3/5.
@@ -528,7 +526,7 @@ mod tests {
         let with = |f: &dyn Fn(&mut Events)| {
             let mut e = Events::default();
             f(&mut e);
-            t.finish(&e, &p)
+            t.finish(&e, Some(1.0), &p)
         };
         let both = with(&|e| {
             e.goal = true;
@@ -557,7 +555,7 @@ mod tests {
             t.begin(Vec2::ZERO, waypoints, v_max, f32::INFINITY);
             let by_trace = t.reachable_in_time(&p);
             assert_eq!(
-                t.finish(&Events { timeout: true, ..Events::default() }, &p).reachable_in_time,
+                t.finish(&Events { timeout: true, ..Events::default() }, Some(1.0), &p).reachable_in_time,
                 by_trace
             );
             by_trace
@@ -575,7 +573,7 @@ mod tests {
         let mut t = EpisodeTrace::default();
         t.begin(Vec2::ZERO, &[Vec2::new(1.0, 0.0)], 1.0, f32::INFINITY);
         t.push(sample(0.5, 0.0, 1.0, 0.0, f32::INFINITY, false));
-        let m = t.finish(&Events { timeout: true, ..Events::default() }, &params());
+        let m = t.finish(&Events { timeout: true, ..Events::default() }, Some(0.5), &params());
         assert_eq!((m.yield_score, m.min_human_gap), (None, None));
         assert_eq!(m.space_compliance, Some(1.0));
     }
@@ -592,14 +590,14 @@ mod tests {
             t.begin(Vec2::ZERO, &[Vec2::new(3.0, 0.0)], 1.0, f32::INFINITY);
             t.push(sample(1.0, 0.0, 1.0, 0.0, f32::INFINITY, false));
             t.push(sample(x, y, 0.5, 1.0, f32::INFINITY, false));
-            t.finish(events, &p)
+            t.finish(events, Some((Vec2::new(x, y) - Vec2::new(3.0, 0.0)).norm()), &p)
         };
         let circling = ending_at(3.0, 0.5, &timeout);
         assert_eq!(circling.final_goal_distance, Some(0.5));
         let short = ending_at(2.0, 0.0, &timeout);
         let far = ending_at(1.0, 0.0, &timeout);
         assert_eq!(far.final_goal_distance, Some(2.0));
-        let success = detour().finish(&GOAL, &p);
+        let success = detour().finish(&GOAL, Some(0.0), &p);
         assert_eq!(success.final_goal_distance, Some(0.0));
         let crash = ending_at(3.0, 0.5, &Events { active: true, ..Events::default() });
         let s = summarise(&[&circling, &short, &far, &success, &crash]);
@@ -632,7 +630,7 @@ mod tests {
     #[test]
     fn social_score_by_hand() {
         let p = params();
-        let good = detour().finish(&GOAL, &p);
+        let good = detour().finish(&GOAL, Some(0.0), &p);
         let mut slow = good.clone();
         slow.steps = 8;
         slow.uncomfortable = false;
@@ -652,8 +650,8 @@ mod tests {
     #[test]
     fn summary_rates_and_means() {
         let p = params();
-        let good = detour().finish(&GOAL, &p);
-        let crash = detour().finish(&Events { active: true, ..Events::default() }, &p);
+        let good = detour().finish(&GOAL, Some(0.0), &p);
+        let crash = detour().finish(&Events { active: true, ..Events::default() }, Some(0.0), &p);
         let s = summarise(&[&good, &good, &crash, &crash]);
         assert_eq!(s.sr.value, Some(50.0));
         assert_eq!(s.acr.value, Some(50.0));

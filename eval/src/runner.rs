@@ -333,10 +333,10 @@ pub fn run_batch(
                     position,
                     gap: info.min_shoe_gap,
                     yield_zone_occupied: info.yield_zone_occupied,
-                    goal_distance: env.remaining_waypoints().first().map(|&w| (w - position).norm()),
                 });
                 if info.outcome.is_some() {
-                    slot.done = Some(slot.trace.finish(&info.events, &params));
+                    let goal_distance = env.remaining_waypoints().first().map(|&w| (w - position).norm());
+                    slot.done = Some(slot.trace.finish(&info.events, goal_distance, &params));
                 }
             });
         if let Some((row, f)) = watch.as_mut()

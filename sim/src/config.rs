@@ -360,7 +360,7 @@ impl SimConfig {
         let text = match name {
             "paper" => PAPER_TOML,
             "paper-goal-4m" => {
-                let mut cfg = Self::from_toml_str(PAPER_TOML)?;
+                let mut cfg = Self::profile("paper")?;
                 cfg.profile = name.to_string();
                 cfg.observation.distance_scale = GOAL_4M_DISTANCE_SCALE;
                 cfg.validate()?;
