@@ -578,16 +578,21 @@ fn a_separate_orchestrator_runs_the_curriculum_and_survives_a_restart() {
 
 /// A learner serving shared memory killed with SIGKILL leaves its iceoryx2 node behind; the
 /// restarted learner removes it on start, opens the run's services again, and a new actor
-/// trains through them.
+/// trains through them. The test's processes run under their own iceoryx2 file prefix
+/// (`LEGNAV_SHM_PREFIX`): under the shared default, a process of another test running at the
+/// same time could clean up the killed nodes first and leave the restarted learner nothing to
+/// remove.
 #[test]
 fn a_restarted_learner_removes_what_a_killed_one_left_in_shared_memory() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let run_s = run.to_str().unwrap();
+    let prefix = format!("legnav_restart_test_{}_", std::process::id());
     let learner = |resume: bool, log: &str| {
         let mut c = Command::new(env!("CARGO_BIN_EXE_legnav"));
         c.args(["learner", "--preset", "smoke", "--run-dir", run_s, "--listen", "127.0.0.1:0"])
             .args(["--transport", "shm", "--metrics-addr", "off"])
+            .env("LEGNAV_SHM_PREFIX", &prefix)
             .env("RUST_LOG", "info")
             .env("NO_COLOR", "1")
             .stdout(std::fs::File::create(dir.path().join(format!("{log}.out"))).unwrap())
@@ -601,6 +606,7 @@ fn a_restarted_learner_removes_what_a_killed_one_left_in_shared_memory() {
         legnav()
             .args(["actor", "--learner", addr, "--envs", "4", "--transport", "shm", "--id", "0"])
             .args(["--connect-timeout", "20", "--metrics-addr", "off"])
+            .env("LEGNAV_SHM_PREFIX", &prefix)
             .spawn()
             .unwrap()
     };

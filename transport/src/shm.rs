@@ -126,9 +126,29 @@ pub fn service_prefix(run_id: &str, run_dir: &std::path::Path) -> String {
     format!("legnav/{id}-{hash:08x}")
 }
 
-fn config() -> Config {
-    // Built-in defaults, not a config file found by chance in the working directory or home.
-    Config::default()
+/// The environment variable that replaces iceoryx2's file prefix (`iox2_`) for every node,
+/// service and segment this process opens. Processes with different prefixes do not see each
+/// other at all, dead nodes included: a learner starting under one prefix cleans up only what
+/// died under it. Every process of a run must share it (children inherit it).
+pub const SHM_PREFIX_ENV: &str = "LEGNAV_SHM_PREFIX";
+
+fn config() -> Result<Config, TransportError> {
+    config_with_prefix(std::env::var_os(SHM_PREFIX_ENV).as_deref())
+}
+
+/// Built-in defaults, not a config file found by chance in the working directory or home,
+/// with `prefix` (from [`SHM_PREFIX_ENV`]) as the file prefix where one is given.
+fn config_with_prefix(prefix: Option<&std::ffi::OsStr>) -> Result<Config, TransportError> {
+    let mut config = Config::default();
+    if let Some(prefix) = prefix {
+        config.global.prefix = FileName::new(prefix.as_encoded_bytes()).map_err(|e| {
+            TransportError::Shm(format!(
+                "{SHM_PREFIX_ENV}={prefix:?} is not a usable file-name prefix \
+                 (non-empty, at most 255 bytes, no '/' or NUL): {e:?}"
+            ))
+        })?;
+    }
+    Ok(config)
 }
 
 fn node(name: &str) -> Result<Node<ipc::Service>, TransportError> {
@@ -137,7 +157,7 @@ fn node(name: &str) -> Result<Node<ipc::Service>, TransportError> {
     let name = NodeName::new(name).map_err(|e| shm_error("node name", e))?;
     NodeBuilder::new()
         .name(&name)
-        .config(&config())
+        .config(&config()?)
         // Ctrl-C and SIGTERM belong to the process (its final checkpoint), not to iceoryx2.
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
@@ -236,9 +256,9 @@ impl Backoff {
 
 /// Removes the nodes (files, segments) of processes that died without cleaning up, as a
 /// learner starting after a SIGKILL finds them; says how many.
-fn remove_dead_nodes() {
+fn remove_dead_nodes() -> Result<(), TransportError> {
     let mut dead = Vec::new();
-    let listed = Node::<ipc::Service>::list(&config(), |state| {
+    let listed = Node::<ipc::Service>::list(&config()?, |state| {
         if let NodeState::Dead(view) = state {
             dead.push(view);
         }
@@ -246,7 +266,7 @@ fn remove_dead_nodes() {
     });
     if let Err(e) = listed {
         tracing::warn!(error = ?e, "could not list shared-memory nodes");
-        return;
+        return Ok(());
     }
     let found = dead.len();
     let removed = dead.into_iter().map(|v| v.try_remove_stale_resources()).filter(Result::is_ok).count();
@@ -257,6 +277,7 @@ fn remove_dead_nodes() {
             "removed shared-memory resources of dead processes"
         );
     }
+    Ok(())
 }
 
 /// The learner's shared-memory server thread.
@@ -336,7 +357,7 @@ type Active = iceoryx2::active_request::ActiveRequest<ipc::Service, [u8], (), [u
 
 impl ServerPorts {
     fn open(prefix: &str, key: ShmKey) -> Result<Self, TransportError> {
-        remove_dead_nodes();
+        remove_dead_nodes()?;
         let node = node(&format!("legnav-learner-{}", std::process::id()))?;
         let chunks = chunk_service(&node, prefix)?;
         let weights = weights_service(&node, prefix)?;
@@ -654,6 +675,8 @@ impl DataPlane for ShmDataPlane {
 mod tests {
     use std::cell::Cell;
 
+    use iceoryx2::node::NodeView;
+
     use super::*;
 
     /// A server that answers and lets go of the request while the client is between its look
@@ -736,5 +759,38 @@ mod tests {
         assert!(weights.publisher_builder().create().is_err(), "a second weights publisher was created");
         assert!(weights.subscriber_builder().create().is_ok(), "subscribers are still welcome");
         drop(ports);
+    }
+
+    /// A node made under one file prefix is invisible under another (so a learner cleans up only
+    /// what died under its own prefix), and a prefix iceoryx2 cannot use is named, not accepted.
+    #[test]
+    fn the_prefix_separates_nodes_and_a_bad_one_is_named() {
+        let mine = format!("legnav_prefix_test_{}_", std::process::id());
+        let other = format!("{mine}other_");
+        let config = config_with_prefix(Some(mine.as_ref())).unwrap();
+        let name = NodeName::new("legnav-prefix-test").unwrap();
+        let node = NodeBuilder::new().name(&name).config(&config).create::<ipc::Service>().unwrap();
+        let listed = |config: &Config| {
+            let mut names = Vec::new();
+            Node::<ipc::Service>::list(config, |state| {
+                if let NodeState::Alive(view) = state
+                    && let Some(details) = view.details()
+                {
+                    names.push(details.name().to_string());
+                }
+                CallbackProgression::Continue
+            })
+            .unwrap();
+            names
+        };
+        assert!(listed(&config).iter().any(|n| n == "legnav-prefix-test"));
+        let elsewhere = config_with_prefix(Some(other.as_ref())).unwrap();
+        assert!(!listed(&elsewhere).iter().any(|n| n == "legnav-prefix-test"));
+        drop(node);
+        for bad in ["", "a/b"] {
+            let err = config_with_prefix(Some(bad.as_ref())).unwrap_err().to_string();
+            assert!(err.contains(SHM_PREFIX_ENV), "{err}");
+        }
+        assert_eq!(config_with_prefix(None).unwrap().global.prefix, Config::default().global.prefix);
     }
 }
