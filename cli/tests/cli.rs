@@ -626,7 +626,7 @@ fn train_single_process_writes_a_run_and_resumes_it() {
 #[test]
 fn train_single_process_warm_starts_from_a_policy_file() {
     let dir = tempfile::tempdir().unwrap();
-    let preset = tiny_sac_quick()
+    let preset = common::on_the_shipped_profile(&tiny_sac_quick())
         .replace("learning_starts = 80", "learning_starts = 80\ncritic_warmup_updates = 1_000");
     let config = write(dir.path(), "warm.toml", &preset);
     let shipped = common::shipped_calf_sac();

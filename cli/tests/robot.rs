@@ -172,18 +172,23 @@ fn a_policy_drives_the_simulated_robot_exactly_as_in_process() {
     std::fs::write(&policy, learner.policy_bytes(0, Some("paper")).expect("bytes")).expect("write");
     lockstep_matches_in_process(&learned, "paper", policy.to_str().expect("utf-8"), "random", 7);
     // The shipped CALF-SAC policy drives the robot to its goal over ROS 2, with the commands of
-    // the same episode in process. Random at v_max 0.9, humans reacting: of seeds 1–16 it
-    // reached the goal in 5, 8, 10, 11, 12, 15 and 16 here (in the others a pedestrian walks
-    // into it, it into one, or it runs out of time); two of the three longest short ones (28,
-    // 23 and 21 steps; seed 15 takes 452) must reach the goal, so that a machine whose
-    // floating point turns one marginal episode the other way does not fail it.
+    // the same episode in process, under the profile its file names (`paper-goal-4m`). Random
+    // at v_max 0.9, humans reacting: of seeds 1–24 it reached the goal in 4–7, 9–12, 16–18,
+    // 20, 22 and 23 here (in the others a pedestrian walks into it); two of three middling
+    // ones (seeds 10, 17 and 20: 26, 42 and 66 steps) must reach the goal, so that a machine
+    // whose floating point turns one marginal episode the other way does not fail it.
     let file = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/calf-sac.safetensors");
-    let reached = [10, 12, 8]
+    let profile = legnav_policy::policy_file::load_policy_file(std::path::Path::new(file))
+        .expect("the shipped policy file")
+        .0
+        .profile
+        .expect("the shipped file names its profile");
+    let reached = [10, 17, 20]
         .into_iter()
         .filter(|&seed| {
             let shipped = dir.path().join(format!("shipped-{seed}"));
             std::fs::create_dir(&shipped).expect("mkdir");
-            lockstep_matches_in_process(&shipped, "paper", file, "random", seed) == "goal"
+            lockstep_matches_in_process(&shipped, &profile, file, "random", seed) == "goal"
         })
         .count();
     assert!(reached >= 2, "the shipped policy reached {reached} of 3 goals over ROS 2");

@@ -1114,7 +1114,7 @@ fn a_run_warm_started_from_a_policy_file_keeps_it_through_the_critics_warm_up() 
     let dir = tempfile::tempdir().unwrap();
     let shipped = common::shipped_calf_sac();
     let smoke = legnav_service::preset::TrainPreset::builtin("smoke").unwrap().to_toml();
-    let config = smoke
+    let config = common::on_the_shipped_profile(&smoke)
         .replace("[learner]\n", "[learner]\ncritic_warmup_updates = 100000\n")
         .replace("[curriculum]\n", "[curriculum]\nstart_success = 82.0\n");
     assert!(config.contains("start_success = 82.0"), "{config}");

@@ -94,3 +94,13 @@ pub fn policy_tensors(path: &Path) -> Vec<(String, Vec<u8>)> {
 pub fn shipped_calf_sac() -> PathBuf {
     manifest_dir().join("../models/calf-sac.safetensors")
 }
+
+/// `preset` (TOML of a `profile = "paper"` preset) on the simulator profile the shipped
+/// CALF-SAC file names in its header, so that a warm start from it is accepted.
+pub fn on_the_shipped_profile(preset: &str) -> String {
+    let (header, _) =
+        legnav_policy::policy_file::load_policy_file(&shipped_calf_sac()).expect("the shipped file");
+    let profile = header.profile.expect("the shipped file names its profile");
+    assert!(preset.contains("profile = \"paper\"\n"), "not a paper preset:\n{preset}");
+    preset.replace("profile = \"paper\"\n", &format!("profile = \"{profile}\"\n"))
+}
