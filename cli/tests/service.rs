@@ -631,6 +631,48 @@ fn a_restarted_learner_removes_what_a_killed_one_left_in_shared_memory() {
     assert!(log.contains("removed shared-memory resources of dead processes"), "no cleanup logged:\n{log}");
 }
 
+/// An actor under another iceoryx2 file prefix than its learner's cannot see the learner's
+/// services; its error says which prefix it is under and that the learner must share it.
+#[test]
+fn an_actor_under_another_shared_memory_prefix_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let learner = Command::new(env!("CARGO_BIN_EXE_legnav"))
+        .args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
+        .args(["--transport", "shm", "--metrics-addr", "off"])
+        .env("LEGNAV_SHM_PREFIX", format!("legnav_learner_side_{}_", std::process::id()))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut procs = Killed(vec![learner]);
+    let addr = wait_addr(&run);
+    let actor_prefix = format!("legnav_actor_side_{}_", std::process::id());
+    let log = dir.path().join("actor.err");
+    procs.0.push(
+        Command::new(env!("CARGO_BIN_EXE_legnav"))
+            .args(["actor", "--learner", &addr, "--envs", "2", "--transport", "shm", "--id", "0"])
+            .args(["--connect-timeout", "2", "--metrics-addr", "off"])
+            .env("LEGNAV_SHM_PREFIX", &actor_prefix)
+            .env("NO_COLOR", "1")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap(),
+    );
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let wanted = format!("LEGNAV_SHM_PREFIX=\"{actor_prefix}\": the learner must have the same");
+    loop {
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        if text.contains(&wanted) {
+            assert!(text.contains("no learner served"), "{text}");
+            break;
+        }
+        assert!(Instant::now() < deadline, "no error naming the prefix in 60 s:\n{text}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
 /// `openssl` runs, or the test skips (it is on every Debian machine this project uses).
 fn openssl(dir: &Path, args: &[&str]) -> bool {
     Command::new("openssl")

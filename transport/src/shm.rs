@@ -136,6 +136,15 @@ fn config() -> Result<Config, TransportError> {
     config_with_prefix(std::env::var_os(SHM_PREFIX_ENV).as_deref())
 }
 
+/// Where this process's [`SHM_PREFIX_ENV`] is set, the words that say so, for errors about a
+/// learner not found: one started without it (or with another) cannot be seen from here.
+fn prefix_hint() -> String {
+    match std::env::var_os(SHM_PREFIX_ENV) {
+        Some(prefix) => format!(" (under {SHM_PREFIX_ENV}={prefix:?}: the learner must have the same)"),
+        None => String::new(),
+    }
+}
+
 /// Built-in defaults, not a config file found by chance in the working directory or home,
 /// with `prefix` (from [`SHM_PREFIX_ENV`]) as the file prefix where one is given.
 fn config_with_prefix(prefix: Option<&std::ffi::OsStr>) -> Result<Config, TransportError> {
@@ -572,9 +581,10 @@ impl ShmDataPlane {
             drop(pending);
             if start.elapsed() > timeout {
                 return Err(TransportError::Disconnected(format!(
-                    "no learner served {} for {} s",
+                    "no learner served {} for {} s{}",
                     self.prefix,
-                    timeout.as_secs()
+                    timeout.as_secs(),
+                    prefix_hint()
                 )));
             }
             let _ = ports.node.try_cleanup_dead_nodes();
