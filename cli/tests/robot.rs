@@ -5,6 +5,8 @@
 //! Needs `unshare --net` (root); skips with a message otherwise, fails instead when
 //! `LEGNAV_REQUIRE_NETNS` is set.
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
 
@@ -177,12 +179,9 @@ fn a_policy_drives_the_simulated_robot_exactly_as_in_process() {
     // 20, 22 and 23 here (in the others a pedestrian walks into it); two of three middling
     // ones (seeds 10, 17 and 20: 26, 42 and 66 steps) must reach the goal, so that a machine
     // whose floating point turns one marginal episode the other way does not fail it.
-    let file = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/calf-sac.safetensors");
-    let profile = legnav_policy::policy_file::load_policy_file(std::path::Path::new(file))
-        .expect("the shipped policy file")
-        .0
-        .profile
-        .expect("the shipped file names its profile");
+    let shipped_file = common::shipped_calf_sac();
+    let file = shipped_file.to_str().expect("utf-8");
+    let profile = common::shipped_calf_sac_profile();
     let reached = [10, 17, 20]
         .into_iter()
         .filter(|&seed| {

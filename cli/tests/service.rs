@@ -17,13 +17,18 @@ fn wait_addr(dir: &Path) -> String {
     format!("http://{}", wait_file(&dir.join("learner.addr"), 60))
 }
 
-/// `legnav learner --preset smoke` in `run` on a free port of 127.0.0.1, plus `extra`.
+/// `legnav learner --preset smoke` in `run` on a free port of 127.0.0.1, plus `extra`, not
+/// started yet (for a test that sets its environment).
+fn smoke_learner_command(run: &Path, extra: &[&str]) -> Command {
+    let mut c = legnav();
+    c.args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
+        .args(extra);
+    c
+}
+
+/// [`smoke_learner_command`], started.
 fn smoke_learner(run: &Path, extra: &[&str]) -> Child {
-    legnav()
-        .args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
-        .args(extra)
-        .spawn()
-        .unwrap()
+    smoke_learner_command(run, extra).spawn().unwrap()
 }
 
 /// The token the supervised runs of these tests are given (a server without a token admits it).
@@ -637,12 +642,8 @@ fn a_restarted_learner_removes_what_a_killed_one_left_in_shared_memory() {
 fn an_actor_under_another_shared_memory_prefix_says_so() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let learner = Command::new(env!("CARGO_BIN_EXE_legnav"))
-        .args(["learner", "--preset", "smoke", "--run-dir", run.to_str().unwrap(), "--listen", "127.0.0.1:0"])
-        .args(["--transport", "shm", "--metrics-addr", "off"])
+    let learner = smoke_learner_command(&run, &["--transport", "shm", "--metrics-addr", "off"])
         .env("LEGNAV_SHM_PREFIX", format!("legnav_learner_side_{}_", std::process::id()))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
     let mut procs = Killed(vec![learner]);
@@ -650,12 +651,11 @@ fn an_actor_under_another_shared_memory_prefix_says_so() {
     let actor_prefix = format!("legnav_actor_side_{}_", std::process::id());
     let log = dir.path().join("actor.err");
     procs.0.push(
-        Command::new(env!("CARGO_BIN_EXE_legnav"))
+        legnav()
             .args(["actor", "--learner", &addr, "--envs", "2", "--transport", "shm", "--id", "0"])
             .args(["--connect-timeout", "2", "--metrics-addr", "off"])
             .env("LEGNAV_SHM_PREFIX", &actor_prefix)
             .env("NO_COLOR", "1")
-            .stdout(std::process::Stdio::null())
             .stderr(std::fs::File::create(&log).unwrap())
             .spawn()
             .unwrap(),

@@ -95,12 +95,17 @@ pub fn shipped_calf_sac() -> PathBuf {
     manifest_dir().join("../models/calf-sac.safetensors")
 }
 
+/// The simulator profile the shipped CALF-SAC file names in its header.
+pub fn shipped_calf_sac_profile() -> String {
+    let (header, _) =
+        legnav_policy::policy_file::load_policy_file(&shipped_calf_sac()).expect("the shipped file");
+    header.profile.expect("the shipped file names its profile")
+}
+
 /// `preset` (TOML of a `profile = "paper"` preset) on the simulator profile the shipped
 /// CALF-SAC file names in its header, so that a warm start from it is accepted.
 pub fn on_the_shipped_profile(preset: &str) -> String {
-    let (header, _) =
-        legnav_policy::policy_file::load_policy_file(&shipped_calf_sac()).expect("the shipped file");
-    let profile = header.profile.expect("the shipped file names its profile");
+    let profile = shipped_calf_sac_profile();
     assert!(preset.contains("profile = \"paper\"\n"), "not a paper preset:\n{preset}");
     preset.replace("profile = \"paper\"\n", &format!("profile = \"{profile}\"\n"))
 }
