@@ -1103,6 +1103,89 @@ fn a_resume_with_more_steps_trains_on_to_them() {
     assert_eq!(saved.sim.ghost_probability, 0.5);
 }
 
+/// A preset's `[[schedule]]` with real processes: smoke with the learning rate lowered from
+/// update 20 and the ghost probability halved from update 50 (of about 470 in 4 000 env
+/// steps, a few seconds: the orchestrator looks once a second). The learner changes its learning rate at update 20 and the orchestrator the ghost
+/// probability at its first tick past 50; the run's config.toml keeps the schedule; a resume past both entries
+/// starts with both in force (the learner before its first update, the curriculum before its
+/// first reset); the single-process loop follows the same schedule; and a bad entry is
+/// refused by number before anything is written.
+#[test]
+fn a_scheduled_preset_changes_its_settings_at_their_counts_and_on_a_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let smoke = include_str!("../../service/presets/smoke.toml");
+    let schedule = "\n[[schedule]]\nfrom_updates = 20\nlearner = { learning_rate = 1e-4 }\n\n\
+                    [[schedule]]\nfrom_updates = 50\nsim = { ghost_probability = 0.5 }\n";
+    let preset = dir.path().join("scheduled.toml");
+    std::fs::write(&preset, format!("{smoke}{schedule}")).unwrap();
+    let preset = preset.to_str().unwrap();
+
+    let (status, log) = train_logged(
+        &["--config", preset, "--run-dir", run.to_str().unwrap(), "--steps", "4000"],
+        &dir.path().join("first.err"),
+    );
+    assert!(status.success(), "{log}");
+    let lr_line = log.lines().find(|l| l.contains("schedule: the learner's settings changed")).unwrap_or("");
+    assert!(
+        lr_line.contains("updates=20 from_updates=20") && lr_line.contains("learning_rate: 0.0003 → 0.0001"),
+        "{log}"
+    );
+    let ghost_line =
+        log.lines().find(|l| l.contains("schedule: the ghost probability changed")).unwrap_or("");
+    assert!(ghost_line.contains("ghost_probability=0.5 was=1.0"), "{log}");
+    let updates_then: u64 = ghost_line
+        .split("updates=")
+        .nth(1)
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(0);
+    assert!(updates_then >= 50, "the ghost probability changed at update {updates_then}: {ghost_line}");
+    let saved = legnav_service::preset::TrainPreset::of_run(&run).unwrap();
+    assert_eq!(saved.schedule.len(), 2, "config.toml lost the schedule");
+    assert_eq!(saved.learner.learning_rate, 3e-4, "config.toml keeps the preset's own [learner]");
+
+    let (status, resumed) =
+        train_logged(&["--resume", run.to_str().unwrap(), "--steps", "4400"], &dir.path().join("resume.err"));
+    assert!(status.success(), "{resumed}");
+    let learner_resumed = resumed.find("learner resumed").expect("no resume logged");
+    let lr_again = resumed.find("schedule: the learner's settings changed").expect("lr not rescheduled");
+    assert!(lr_again < learner_resumed, "the schedule applied after the resumed learner started:\n{resumed}");
+    assert!(resumed.contains("from_updates=20"), "{resumed}");
+    let ghost_again = resumed.find("schedule: the ghost probability changed").expect("ghost not rescheduled");
+    let listening = resumed.find("learner listening").expect("the learner never listened");
+    assert!(
+        ghost_again < listening,
+        "the ghost schedule applied only after the actors could reset:\n{resumed}"
+    );
+
+    let single = dir.path().join("single");
+    let (status, log) = train_logged(
+        &["--single-process", "--config", preset, "--run-dir", single.to_str().unwrap(), "--steps", "1200"],
+        &dir.path().join("single.err"),
+    );
+    assert!(status.success(), "{log}");
+    assert!(log.contains("learning_rate: 0.0003 → 0.0001") && log.contains("ghost_probability=0.5"), "{log}");
+
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(
+        &bad,
+        format!("{smoke}\n[[schedule]]\nfrom_updates = 40\nlearner = {{ critic_hidden = [64] }}\n"),
+    )
+    .unwrap();
+    let never = dir.path().join("never");
+    let (status, log) = train_logged(
+        &["--config", bad.to_str().unwrap(), "--run-dir", never.to_str().unwrap()],
+        &dir.path().join("bad.err"),
+    );
+    assert!(!status.success());
+    assert!(
+        log.contains("schedule entry 1 (from_updates 40)") && log.contains("learner.critic_hidden"),
+        "{log}"
+    );
+    assert!(!never.exists(), "a refused preset made its run directory");
+}
+
 /// `legnav train ARGS` under the supervised token, its uncoloured log in `log`: how it exited,
 /// and the log.
 fn train_logged(args: &[&str], log: &Path) -> (std::process::ExitStatus, String) {

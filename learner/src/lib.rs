@@ -48,6 +48,10 @@ pub struct LearnerSettings {
     pub replay_capacity: usize,
     pub seed: u64,
     pub token: Option<legnav_proto::Secret>,
+    /// The learner's settings from given gradient-step counts on (a preset's `[[schedule]]`,
+    /// each entry the whole configuration in force from its count, in rising order); empty:
+    /// the preset's `[learner]` throughout.
+    pub schedule: Vec<(u64, legnav_policy::offpolicy::OffPolicyConfig)>,
 }
 
 /// Counters shared by the learner thread and the gRPC handlers.
@@ -171,7 +175,9 @@ impl LearnerCore {
             run_state: String::new(),
         };
         locked(&shared).limiter = state.limiter.clone();
-        Self::assemble(learner, state, settings, shared, run_state)
+        let mut core = Self::assemble(learner, state, settings, shared, run_state);
+        core.follow_schedule();
+        core
     }
 
     fn assemble(
@@ -202,6 +208,9 @@ impl LearnerCore {
         state.limiter.tolerance = settings.tolerance_updates;
         let saved = std::mem::take(&mut state.run_state);
         let mut core = Self::assemble(learner, state, settings, shared, run_state);
+        // A run resumed past a schedule entry runs with that entry's settings from its first
+        // update, not with `[learner]`'s.
+        core.follow_schedule();
         core.publish();
         {
             let mut s = locked(&core.shared);
@@ -321,6 +330,25 @@ impl LearnerCore {
         run.keep_snapshot(self.learner.updates(), self.state.limiter.inserted, &bytes)
     }
 
+    /// Retunes the learner to the schedule's entry in force at its update count (see
+    /// [`OffPolicy::follow_schedule`]). The preset checked every entry when it was loaded, so a
+    /// refusal here is a bug; it is logged and the learner keeps the settings it has.
+    fn follow_schedule(&mut self) {
+        match self.learner.follow_schedule(&self.settings.schedule) {
+            Ok(None) => {}
+            Ok(Some((from_updates, changes))) => {
+                tracing::info!(
+                    updates = self.learner.updates(),
+                    from_updates,
+                    changes = changes.join(", "),
+                    "schedule: the learner's settings changed"
+                );
+                locked(&self.shared).batch_size = self.learner.config().batch_size;
+            }
+            Err(e) => tracing::error!(error = %e, "schedule: the entry in force could not be applied"),
+        }
+    }
+
     fn update(&mut self) {
         if self.panic_at_update.is_some_and(|u| self.learner.updates() >= u) {
             panic!("{PANIC_AT_UPDATE_ENV} reached: the learner thread panics as asked");
@@ -345,6 +373,7 @@ impl LearnerCore {
             return;
         }
         record_losses(&losses);
+        self.follow_schedule();
         let u = self.learner.updates();
         if u == 1 || u.is_multiple_of(self.settings.publish_every_updates) {
             self.publish();

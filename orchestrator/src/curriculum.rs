@@ -139,6 +139,13 @@ pub struct CurriculumConfig {
     #[serde(default)]
     pub ignore_passive_collisions: bool,
     pub fixed_ghost_probability: f64,
+    /// Where the ghost probability does not follow the curriculum: the value in force from
+    /// each gradient-step count on (a preset's `[[schedule]]` entries that set
+    /// `sim.ghost_probability`, in rising order), replacing `fixed_ghost_probability` from
+    /// there ([`Curriculum::follow_schedule`]). Absent from the checkpoints of runs that
+    /// predate it.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ghost_schedule: Vec<(u64, f64)>,
     /// See [`CurriculumSettings::start_success`] (a fraction here, as `rolling`); absent from
     /// the checkpoints of runs that predate it, which started from the bottom.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -165,6 +172,7 @@ impl CurriculumConfig {
             ghost_follows_curriculum,
             ignore_passive_collisions: settings.ignore_passive_collisions,
             fixed_ghost_probability,
+            ghost_schedule: Vec::new(),
             start_success: settings.start_success.map(|pct| pct / 100.0),
             fixed_goal_distance,
             fixed_scenarios,
@@ -297,6 +305,36 @@ impl Curriculum {
         changed
     }
 
+    /// Sets the ghost probability the schedule has in force after `updates` gradient steps
+    /// (`fixed_ghost_probability` before its first entry), where it does not follow the
+    /// curriculum; returns true when it changed (a new version, which the actors apply at
+    /// their next resets). The run's once-a-second loop calls it with the learner's count,
+    /// and a resumed learner before its first update.
+    pub fn follow_schedule(&mut self, updates: u64) -> bool {
+        if self.cfg.enabled && self.cfg.ghost_follows_curriculum {
+            return false;
+        }
+        let ghost = self
+            .cfg
+            .ghost_schedule
+            .iter()
+            .rev()
+            .find(|(from, _)| *from <= updates)
+            .map_or(self.cfg.fixed_ghost_probability, |(_, p)| *p);
+        if ghost == self.ghost_probability {
+            return false;
+        }
+        tracing::info!(
+            updates,
+            ghost_probability = ghost,
+            was = self.ghost_probability,
+            "schedule: the ghost probability changed"
+        );
+        self.ghost_probability = ghost;
+        self.version += 1;
+        true
+    }
+
     /// A saved curriculum (the JSON that checkpoints and the orchestrator's state file keep),
     /// checked: a state no curriculum can reach is refused with what is wrong, never used.
     pub fn restore(json: &str) -> Result<Self, String> {
@@ -308,6 +346,9 @@ impl Curriculum {
         unit("highest", c.highest)?;
         unit("ghost_probability", c.ghost_probability)?;
         unit("exploration", c.exploration)?;
+        for (from, p) in &c.cfg.ghost_schedule {
+            unit(&format!("the ghost probability scheduled from update {from}"), *p)?;
+        }
         if c.max_scenario >= TRAINING_SCENARIOS.len() {
             return Err(format!(
                 "max_scenario {} is beyond the {} training scenarios",
@@ -510,6 +551,39 @@ mod tests {
         let resumed = Curriculum::resumed_under(&saved, disabled).unwrap();
         assert_eq!((resumed.goal_distance, resumed.ghost_probability), (3.0, 1.0));
         assert_eq!(resumed.version, c.version + 1);
+    }
+
+    /// The ghost schedule [0.5 from 0 (fixed), 1.0 from 100, 0.2 from 300]: each value holds
+    /// from its count, each change is one new version, a count between entries changes
+    /// nothing, and a resumed state under the schedule takes the value in force once told the
+    /// count. A curriculum whose ghost probability follows its anchors ignores the schedule.
+    #[test]
+    fn the_ghost_schedule_applies_from_each_entry() {
+        let cfg = CurriculumConfig {
+            fixed_ghost_probability: 0.5,
+            ghost_schedule: vec![(100, 1.0), (300, 0.2)],
+            ..Default::default()
+        };
+        let mut c = Curriculum::new(cfg.clone());
+        assert_eq!((c.ghost_probability, c.version), (0.5, 1));
+        assert!(!c.follow_schedule(99));
+        assert!(c.follow_schedule(100));
+        assert_eq!((c.ghost_probability, c.version), (1.0, 2));
+        assert!(!c.follow_schedule(299));
+        assert!(c.follow_schedule(1_000));
+        assert_eq!((c.ghost_probability, c.version), (0.2, 3));
+        assert_eq!(c.to_proto().ghost_probability, 0.2);
+
+        let saved = serde_json::to_string(&c).unwrap();
+        let mut resumed = Curriculum::resumed_under(&saved, cfg.clone()).unwrap();
+        assert_eq!(resumed.ghost_probability, 0.5, "the fixed value until the count is known");
+        assert!(resumed.follow_schedule(150));
+        assert_eq!(resumed.ghost_probability, 1.0);
+
+        let following = CurriculumConfig { ghost_follows_curriculum: true, ..cfg };
+        let mut c = Curriculum::new(following);
+        assert!(!c.follow_schedule(1_000));
+        assert_eq!(c.ghost_probability, 0.0);
     }
 
     #[test]

@@ -607,6 +607,26 @@ impl OffPolicy {
         self.target_entropy = [start, self.cfg.final_target_entropy.unwrap_or(start)];
         Ok(changes)
     }
+
+    /// Follows a schedule of settings (a preset's `[[schedule]]`, resolved: each entry is the
+    /// whole configuration in force from that gradient-step count on, in rising order): where
+    /// the entry in force at this learner's update count differs from what it runs with, it
+    /// [`retune`](Self::retune)s to it and returns the entry's count with the changes. Before
+    /// the first entry nothing changes (the preset's own `[learner]` holds). Called after every
+    /// update and on a resume, so a run resumed past an entry runs with that entry's settings.
+    pub fn follow_schedule(
+        &mut self,
+        schedule: &[(u64, OffPolicyConfig)],
+    ) -> Result<Option<(u64, Vec<String>)>, String> {
+        let Some((from, cfg)) = schedule.iter().rev().find(|(from, _)| *from <= self.updates) else {
+            return Ok(None);
+        };
+        if cfg == &self.cfg {
+            return Ok(None);
+        }
+        Ok(Some((*from, self.retune(cfg)?)))
+    }
+
     pub fn updates(&self) -> u64 {
         self.updates
     }
@@ -970,6 +990,38 @@ mod tests {
         assert_eq!(all_weights(&retuned), all_weights(&built), "the retuned learner took another step");
         // Retuning to the settings it has changes nothing.
         assert!(retuned.retune(&new).unwrap().is_empty());
+    }
+
+    /// A schedule's entry takes over at its update count: a learner that follows
+    /// [lr 1e-4 from update 2] steps as the base config (3e-4) for two updates, then as one
+    /// built with 1e-4 (same weights after the third update as that learner given the same
+    /// batches after the switch); nothing changes again while the entry holds, and an entry
+    /// that would change a fixed setting is refused by name.
+    #[test]
+    fn a_schedule_entry_applies_from_its_update_count() {
+        let gradients = EncoderGradients { from_critic: true, actor_scale: 0.0 };
+        let mut scheduled = learner(gradients);
+        let slower = OffPolicyConfig { learning_rate: 1e-4, ..scheduled.config().clone() };
+        let schedule = vec![(2, slower.clone())];
+        assert_eq!(scheduled.follow_schedule(&schedule).unwrap(), None, "before its entry");
+        scheduled.update(&batch());
+        assert_eq!(scheduled.follow_schedule(&schedule).unwrap(), None);
+        scheduled.update(&batch());
+        let (from, changes) = scheduled.follow_schedule(&schedule).unwrap().expect("the entry applies at 2");
+        assert_eq!((from, changes), (2, vec!["learning_rate: 0.0003 → 0.0001".to_string()]));
+        assert_eq!(scheduled.config(), &slower);
+        assert_eq!(scheduled.follow_schedule(&schedule).unwrap(), None, "it applies once");
+        // The same two updates at 3e-4, then lr 1e-4, by hand.
+        let mut by_hand = learner(gradients);
+        by_hand.update(&batch());
+        by_hand.update(&batch());
+        by_hand.retune(&slower).unwrap();
+        scheduled.update(&batch());
+        by_hand.update(&batch());
+        assert_eq!(all_weights(&scheduled), all_weights(&by_hand));
+        let wider = OffPolicyConfig { critic_hidden: vec![32], ..slower };
+        let err = scheduled.follow_schedule(&[(1, wider)]).unwrap_err();
+        assert!(err.contains("learner.critic_hidden"), "{err}");
     }
 
     /// A setting that shapes the networks, the optimisers or the replay buffer cannot change on

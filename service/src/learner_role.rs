@@ -289,6 +289,7 @@ fn learner_core(
         replay_capacity: preset.run.replay_capacity,
         seed: preset.seed,
         token: opts.token.clone().map(legnav_proto::Secret::new),
+        schedule: preset.resolved_schedule().learner,
     };
     let has_checkpoint = checkpoint_present(&opts.run_dir)?;
     if opts.resume && !has_checkpoint {
@@ -314,6 +315,11 @@ fn learner_core(
                 ))
             })?;
             lock(o).curriculum = c;
+        }
+        if let Some(o) = embedded {
+            // The ghost probability in force at the resumed count from the first reset on,
+            // not the preset's `[sim]` value until the first tick.
+            lock(o).curriculum.follow_schedule(core.learner.updates());
         }
         core
     } else {

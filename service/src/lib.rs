@@ -12,6 +12,7 @@ pub mod live_dashboard;
 pub mod orchestrator_role;
 pub mod preset;
 pub mod run_loop;
+pub mod schedule;
 pub mod status_client;
 pub mod supervisor;
 

@@ -10,6 +10,8 @@ use serde::{Deserialize, Serialize};
 
 use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
 
+use crate::schedule::{ResolvedSchedule, ScheduleEntry};
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainPreset {
@@ -24,6 +26,10 @@ pub struct TrainPreset {
     pub service: ServiceSection,
     #[serde(default)]
     pub curriculum: CurriculumSettings,
+    /// Settings that change at given gradient-step counts (`[[schedule]]`; see
+    /// [`crate::schedule`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub schedule: Vec<ScheduleEntry>,
 }
 
 /// How the learner, its rate limiter and the actors run.
@@ -117,10 +123,11 @@ pub struct RunSection {
     pub init_policy: Option<PathBuf>,
 }
 
-const BUILTIN: [(&str, &str); 8] = [
+const BUILTIN: [(&str, &str); 9] = [
     ("sac", include_str!("../presets/sac.toml")),
     ("sac-2core", include_str!("../presets/sac-2core.toml")),
     ("sac-2core-half-ghost", include_str!("../presets/sac-2core-half-ghost.toml")),
+    ("sac-2core-shipped", include_str!("../presets/sac-2core-shipped.toml")),
     ("tqc", include_str!("../presets/tqc.toml")),
     ("sac-quick", include_str!("../presets/sac-quick.toml")),
     ("tagd-sac-quick", include_str!("../presets/tagd-sac-quick.toml")),
@@ -243,12 +250,37 @@ impl TrainPreset {
     /// The orchestrator's curriculum for this preset: its `[curriculum]` section, with the fixed
     /// goal distance, ghost probability and scenarios of `[sim]` for a disabled curriculum.
     pub fn curriculum_config(&self) -> CurriculumConfig {
-        CurriculumConfig::from_settings(
+        let mut cfg = CurriculumConfig::from_settings(
             &self.curriculum,
             self.ghost_follows_curriculum(),
             f64::from(self.sim.ghost_probability),
             f64::from(self.sim.max_goal_distance),
             self.sim.scenarios.clone(),
+        );
+        cfg.ghost_schedule = self.resolved_schedule().ghost;
+        cfg
+    }
+
+    /// The `[[schedule]]` resolved against `[learner]`. [`Self::validate`] resolved it when the
+    /// preset was loaded and after every override, so a failure here is a bug: it is logged
+    /// and the run keeps its preset's settings throughout.
+    pub fn resolved_schedule(&self) -> ResolvedSchedule {
+        self.try_resolve_schedule().unwrap_or_else(|e| {
+            tracing::error!(error = %e, "the preset's schedule does not resolve: it is not followed");
+            ResolvedSchedule::default()
+        })
+    }
+
+    fn try_resolve_schedule(&self) -> Result<ResolvedSchedule, String> {
+        if self.schedule.is_empty() {
+            return Ok(ResolvedSchedule::default());
+        }
+        let sim = legnav_sim::SimConfig::profile(&self.sim.profile).map_err(|e| e.to_string())?;
+        crate::schedule::resolve(
+            &self.learner,
+            &self.schedule,
+            sim.observation_len(),
+            self.curriculum.enabled && self.ghost_follows_curriculum(),
         )
     }
 
@@ -366,6 +398,7 @@ impl TrainPreset {
         if self.run.replay_capacity == 0 {
             return Err("run.replay_capacity must be positive".into());
         }
+        self.try_resolve_schedule()?;
         // TAGD decodes its own input: its numbers must be the simulator's.
         if let legnav_policy::encoder::EncoderSpec::Tagd(t) = &self.learner.encoder {
             let sim = legnav_sim::SimConfig::profile(&self.sim.profile).map_err(|e| e.to_string())?;
@@ -439,6 +472,26 @@ mod tests {
         undone.sim.ghost_probability = base.sim.ghost_probability;
         undone.curriculum.ignore_passive_collisions = false;
         assert_eq!(undone, base);
+    }
+
+    /// The shipped policy's recipe is sac-2core-half-ghost under `paper-goal-4m` with the two
+    /// changes its run made part-way, scheduled at the counts it made them.
+    #[test]
+    fn the_shipped_recipe_is_the_half_ghost_preset_with_its_schedule() {
+        let half = TrainPreset::builtin("sac-2core-half-ghost").unwrap();
+        let shipped = TrainPreset::builtin("sac-2core-shipped").unwrap();
+        assert_eq!(shipped.sim.profile, "paper-goal-4m");
+        let schedule = shipped.resolved_schedule();
+        let slower = OffPolicyConfig { learning_rate: 1e-4, ..half.learner.clone() };
+        assert_eq!(schedule.learner, vec![(245_474, slower)]);
+        assert_eq!(schedule.ghost, vec![(280_492, 1.0)]);
+        assert_eq!(shipped.curriculum_config().ghost_schedule, schedule.ghost);
+        let mut undone = shipped.clone();
+        undone.name = half.name.clone();
+        undone.description = half.description.clone();
+        undone.sim.profile = half.sim.profile.clone();
+        undone.schedule.clear();
+        assert_eq!(undone, half);
     }
 
     /// What a preset leaves out, the profile decides, and the resolved preset says it: the

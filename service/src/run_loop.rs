@@ -68,6 +68,7 @@ pub(crate) async fn run_ticks(t: Ticks) -> &'static str {
         };
         let status = {
             let mut o = lock(orchestrator);
+            o.curriculum.follow_schedule(l.updates);
             o.prune();
             o.export_metrics();
             o.status(&l)

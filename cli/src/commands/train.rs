@@ -14,7 +14,7 @@ pub struct Args {
     /// Run everything in this process (the reference the service is checked against).
     #[arg(long)]
     pub single_process: bool,
-    /// A built-in preset: smoke, sac-quick, tqc-quick, tagd-sac-quick, sac-2core, sac-2core-half-ghost, sac, tqc
+    /// A built-in preset: smoke, sac-quick, tqc-quick, tagd-sac-quick, sac-2core, sac-2core-half-ghost, sac-2core-shipped, sac, tqc
     /// (service and single process), ppo-quick (single process).
     #[arg(long, conflicts_with = "config")]
     pub preset: Option<String>,

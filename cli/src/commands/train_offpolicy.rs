@@ -99,6 +99,8 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
         .0
         .wrapping_add(u64::from(trainer.state.resumes) << 32);
     let mut venv = VecEnv::with_model(model, preset.sim.envs, env_seed, settings)?;
+    let schedule = preset.resolved_schedule();
+    follow_schedule(&mut trainer, &mut venv, &schedule, preset.sim.ghost_probability)?;
     trainer.begin(&mut venv)?;
     info!(
         preset = %preset.name,
@@ -121,6 +123,7 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
     bar.set_position(trainer.progress().env_steps as u64);
     while trainer.progress().env_steps < preset.run.total_env_steps {
         trainer.step(&mut venv)?;
+        follow_schedule(&mut trainer, &mut venv, &schedule, preset.sim.ghost_probability)?;
         bar.set_position(trainer.progress().env_steps as u64);
         for info in venv.infos() {
             if let Some(outcome) = info.outcome {
@@ -181,6 +184,39 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
     }
     bar.finish_and_clear();
     info!(run_dir = %run_dir.display(), "done");
+    Ok(())
+}
+
+/// The preset's `[[schedule]]` at the learner's update count: its learner settings (checked
+/// after every env step, so an entry applies within the few updates one step pays for) and its
+/// ghost probability for the next resets.
+fn follow_schedule(
+    trainer: &mut OffPolicyTrainer,
+    venv: &mut VecEnv,
+    schedule: &legnav_service::schedule::ResolvedSchedule,
+    base_ghost: f32,
+) -> Result<()> {
+    if let Some((from_updates, changes)) =
+        trainer.learner.follow_schedule(&schedule.learner).map_err(anyhow::Error::msg)?
+    {
+        info!(
+            updates = trainer.learner.updates(),
+            from_updates,
+            changes = changes.join(", "),
+            "schedule: the learner's settings changed"
+        );
+    }
+    let ghost = schedule.ghost_at(base_ghost, trainer.learner.updates());
+    if ghost != venv.settings().ghost_probability {
+        info!(
+            updates = trainer.learner.updates(),
+            ghost_probability = ghost,
+            "schedule: the ghost probability changed"
+        );
+        let mut settings = venv.settings().clone();
+        settings.ghost_probability = ghost;
+        venv.set_settings(settings);
+    }
     Ok(())
 }
 
