@@ -83,6 +83,7 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
         "legnav_ghost_probability ",
         "legnav_env_steps_total ",
         "legnav_replay_size ",
+        "legnav_learning_rate ",
         "legnav_policy_lag_versions_bucket{le=\"0\"}",
         "legnav_loss{loss=\"critic\"}",
         "legnav_entropy_coefficient ",
@@ -91,6 +92,7 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
         assert!(text.contains(family), "{family} missing from\n{text}");
     }
     assert!(value(&text, "legnav_env_steps_total").unwrap() > 0.0);
+    assert_eq!(value(&text, "legnav_learning_rate"), Some(3e-4), "the smoke preset's learning rate");
     // The actor's own endpoint.
     let actor_text = get(&format!("127.0.0.1:{actor_port}"), "/metrics").unwrap_or_default();
     assert!(value(&actor_text, "legnav_actor_env_steps_total").unwrap_or(0.0) > 0.0, "{actor_text}");
@@ -197,7 +199,9 @@ fn service_metrics_scraped_directly_and_by_prometheus() {
             "episode/success_rate",
             "episode/outcome/timeout",
             "curriculum/level",
+            "curriculum/ghost_probability",
             "loss/critic",
+            "train/learning_rate",
             "train/alpha",
             "throughput/env_steps_per_s",
             "throughput/grad_steps_per_s",

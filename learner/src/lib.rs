@@ -73,6 +73,8 @@ pub struct Shared {
     /// learner thread hands it to the learner after each update (it moves SAC/TQC's entropy
     /// target). A separate orchestrator does not reach it; the level then stays at 1.
     pub exploration: Option<f32>,
+    /// The learning rate the learner steps with now (a schedule may move it).
+    pub learning_rate: f64,
 }
 
 impl Shared {
@@ -93,6 +95,7 @@ impl Shared {
             alpha: l.alpha,
             entropy: l.entropy,
             init_policy_kl: l.init_policy_kl,
+            learning_rate: self.learning_rate,
             shm_prefix: self.shm.as_ref().map(|s| s.prefix.clone()).unwrap_or_default(),
             shm_key: self.shm.as_ref().map(|s| s.key.clone()).unwrap_or_default().into(),
         }
@@ -188,7 +191,10 @@ impl LearnerCore {
         run_state: Arc<dyn Fn() -> String + Send + Sync>,
     ) -> Self {
         let panic_at_update = panic_at_update();
-        Self { learner, state, settings, shared, run_state, batch: Batch::default(), panic_at_update }
+        let core =
+            Self { learner, state, settings, shared, run_state, batch: Batch::default(), panic_at_update };
+        core.share_settings();
+        core
     }
 
     /// Continues from `run_dir/checkpoint` under the run's learner settings of now (`config`,
@@ -343,10 +349,19 @@ impl LearnerCore {
                     changes = changes.join(", "),
                     "schedule: the learner's settings changed"
                 );
-                locked(&self.shared).batch_size = self.learner.config().batch_size;
+                self.share_settings();
             }
             Err(e) => tracing::error!(error = %e, "schedule: the entry in force could not be applied"),
         }
+    }
+
+    /// The settings a schedule may move, for `GetStats`, `/metrics` and TensorBoard.
+    fn share_settings(&self) {
+        let cfg = self.learner.config();
+        let mut s = locked(&self.shared);
+        s.batch_size = cfg.batch_size;
+        s.learning_rate = cfg.learning_rate;
+        metrics::gauge!("legnav_learning_rate").set(cfg.learning_rate);
     }
 
     fn update(&mut self) {
@@ -476,6 +491,7 @@ pub fn describe_metrics() {
     metrics::describe_counter!("legnav_grad_steps_total", "gradient steps taken by the learner");
     metrics::describe_gauge!("legnav_weights_version", "version of the newest published weights");
     metrics::describe_gauge!("legnav_replay_size", "transitions held by the replay buffer");
+    metrics::describe_gauge!("legnav_learning_rate", "learning rate of the critics and the encoder now");
     metrics::describe_gauge!("legnav_loss", "losses of the latest gradient step");
     metrics::describe_gauge!("legnav_entropy_coefficient", "SAC/TQC entropy coefficient alpha");
     metrics::describe_histogram!(
