@@ -178,9 +178,7 @@ impl LearnerCore {
             run_state: String::new(),
         };
         locked(&shared).limiter = state.limiter.clone();
-        let mut core = Self::assemble(learner, state, settings, shared, run_state);
-        core.follow_schedule();
-        core
+        Self::assemble(learner, state, settings, shared, run_state)
     }
 
     fn assemble(
@@ -337,20 +335,13 @@ impl LearnerCore {
     }
 
     /// Retunes the learner to the schedule's entry in force at its update count (see
-    /// [`OffPolicy::follow_schedule`]). The preset checked every entry when it was loaded, so a
+    /// [`OffPolicy::follow_schedule`], which logs the changes). A new learner has none in force
+    /// (entries start after update 0). The preset checked every entry when it was loaded, so a
     /// refusal here is a bug; it is logged and the learner keeps the settings it has.
     fn follow_schedule(&mut self) {
         match self.learner.follow_schedule(&self.settings.schedule) {
             Ok(None) => {}
-            Ok(Some((from_updates, changes))) => {
-                tracing::info!(
-                    updates = self.learner.updates(),
-                    from_updates,
-                    changes = changes.join(", "),
-                    "schedule: the learner's settings changed"
-                );
-                self.share_settings();
-            }
+            Ok(Some(_)) => self.share_settings(),
             Err(e) => tracing::error!(error = %e, "schedule: the entry in force could not be applied"),
         }
     }

@@ -611,9 +611,10 @@ impl OffPolicy {
     /// Follows a schedule of settings (a preset's `[[schedule]]`, resolved: each entry is the
     /// whole configuration in force from that gradient-step count on, in rising order): where
     /// the entry in force at this learner's update count differs from what it runs with, it
-    /// [`retune`](Self::retune)s to it and returns the entry's count with the changes. Before
-    /// the first entry nothing changes (the preset's own `[learner]` holds). Called after every
-    /// update and on a resume, so a run resumed past an entry runs with that entry's settings.
+    /// [`retune`](Self::retune)s to it, logs the changes and returns the entry's count with
+    /// them. Before the first entry nothing changes (the preset's own `[learner]` holds).
+    /// Called after every update and on a resume, so a run resumed past an entry runs with that
+    /// entry's settings.
     pub fn follow_schedule(
         &mut self,
         schedule: &[(u64, OffPolicyConfig)],
@@ -624,7 +625,14 @@ impl OffPolicy {
         if cfg == &self.cfg {
             return Ok(None);
         }
-        Ok(Some((*from, self.retune(cfg)?)))
+        let changes = self.retune(cfg)?;
+        tracing::info!(
+            updates = self.updates,
+            from_updates = from,
+            changes = changes.join(", "),
+            "schedule: the learner's settings changed"
+        );
+        Ok(Some((*from, changes)))
     }
 
     pub fn updates(&self) -> u64 {

@@ -90,7 +90,6 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     };
     let core = learner_core(&opts, shared.clone(), run_state, embedded.as_ref())?;
     let layout = core.learner.config().replay_layout(sim.observation_len());
-    lock(&shared).batch_size = core.learner.config().batch_size;
     let expect = chunk_expectations(&layout, &sim);
     if let (Some(o), Some(_)) = (&embedded, opts.metrics_addr) {
         let (w, o) = (shared.clone(), o.clone());

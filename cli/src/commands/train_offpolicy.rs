@@ -196,16 +196,8 @@ fn follow_schedule(
     schedule: &legnav_service::schedule::ResolvedSchedule,
     base_ghost: f32,
 ) -> Result<()> {
-    if let Some((from_updates, changes)) =
-        trainer.learner.follow_schedule(&schedule.learner).map_err(anyhow::Error::msg)?
-    {
-        info!(
-            updates = trainer.learner.updates(),
-            from_updates,
-            changes = changes.join(", "),
-            "schedule: the learner's settings changed"
-        );
-    }
+    // The learner logs its own changes.
+    trainer.learner.follow_schedule(&schedule.learner).map_err(anyhow::Error::msg)?;
     let ghost = schedule.ghost_at(base_ghost, trainer.learner.updates());
     if ghost != venv.settings().ghost_probability {
         info!(
