@@ -119,6 +119,7 @@ fn two_process_smoke_and_resume(transport: &str) {
     assert!(s["curriculum"]["unlocked"].as_array().unwrap().iter().any(|x| x == "random"));
     assert_eq!(s["rejected_messages"], 0, "{s}");
     assert!(s["actors"][0]["alive"].as_bool().unwrap());
+    assert_eq!(s["learning_rate"], 3e-4, "the smoke preset's learning rate: {s}");
     terminate(&mut procs.0[0]);
     assert!(run.join("checkpoint/state.postcard").exists());
     assert!(run.join("policy.safetensors").exists());

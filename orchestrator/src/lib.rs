@@ -70,6 +70,8 @@ pub struct LearnerSnapshot {
     pub samples_per_insert: f64,
     pub rejected: u64,
     pub rejected_by_reason: BTreeMap<String, u64>,
+    /// The learning rate in force (a `[[schedule]]` entry changes it part-way).
+    pub learning_rate: f64,
 }
 
 impl LearnerSnapshot {
@@ -84,6 +86,7 @@ impl LearnerSnapshot {
             samples_per_insert: s.samples_per_insert,
             rejected: s.rejected_by_reason.values().sum(),
             rejected_by_reason: s.rejected_by_reason.clone().into_iter().collect(),
+            learning_rate: s.learning_rate,
         }
     }
 }
@@ -407,6 +410,7 @@ impl Orchestrator {
             rejected_by_reason: rejected.into_iter().collect(),
             samples_per_insert: learner.samples_per_insert,
             env_steps: self.actors.values().map(|a| a.env_steps).sum(),
+            learning_rate: learner.learning_rate,
         }
     }
 

@@ -56,6 +56,7 @@ pub fn status_json(s: &pb::RunStatus) -> serde_json::Value {
         "env_steps_per_s": s.env_steps_per_s,
         "grad_steps_per_s": s.grad_steps_per_s,
         "samples_per_insert": s.samples_per_insert,
+        "learning_rate": s.learning_rate,
         "curriculum": {"version": c.version, "level": c.level, "unlocked": c.unlocked_scenarios,
             "max_goal_distance": c.max_goal_distance, "ghost_probability": c.ghost_probability,
             "rolling_success": c.rolling_success, "highest_success": c.highest_success},

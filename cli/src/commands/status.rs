@@ -51,8 +51,8 @@ fn print_status(addr: &str, json: bool, token: Option<&str>) -> Result<()> {
         s.run_id, s.transitions_inserted, s.learner_updates, s.weights_version
     );
     println!(
-        "env steps/s {:.0}  gradient steps/s {:.2}  samples/insert {:.2}  replay {}",
-        s.env_steps_per_s, s.grad_steps_per_s, s.samples_per_insert, s.replay_size
+        "env steps/s {:.0}  gradient steps/s {:.2}  samples/insert {:.2}  replay {}  learning rate {}",
+        s.env_steps_per_s, s.grad_steps_per_s, s.samples_per_insert, s.replay_size, s.learning_rate
     );
     println!(
         "curriculum v{}: level {} {:?}, goal ≤ {:.1} m, ghost {:.2}, rolling success {:.3} (highest {:.3})",
