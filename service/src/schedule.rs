@@ -46,9 +46,10 @@ pub struct ScheduleEntry {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ScheduledSim {
-    /// Share of episodes whose pedestrians do not see the robot, from the entry on.
+    /// Share of episodes whose pedestrians do not see the robot, from the entry on. An f64, as
+    /// the curriculum keeps it, so that 0.8 is logged and exported as 0.8; the sim rounds it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub ghost_probability: Option<f32>,
+    pub ghost_probability: Option<f64>,
 }
 
 impl ScheduledSim {
@@ -116,7 +117,7 @@ pub fn resolve(
                                (curriculum.ghost_follows_curriculum): it cannot also be scheduled"
                     .into()));
             }
-            resolved.ghost.push((entry.from_updates, f64::from(p)));
+            resolved.ghost.push((entry.from_updates, p));
         }
         if entry.learner.is_empty() {
             continue;
@@ -180,12 +181,13 @@ mod tests {
 
     /// Two learner entries and one ghost entry: each learner entry is the whole config with
     /// its changes over the one before (lr 1e-4, then τ 0.01 with lr still 1e-4), a nested
-    /// table merges field by field, and the ghost probability is in force from its count.
+    /// table merges field by field, and the ghost probability is in force from its count, as
+    /// written.
     #[test]
     fn entries_resolve_over_the_settings_before_them() {
         let steps = entries(
             "[[schedule]]\nfrom_updates = 100\nlearner = { learning_rate = 1e-4 }\n\
-             [[schedule]]\nfrom_updates = 200\nsim = { ghost_probability = 1.0 }\n\
+             [[schedule]]\nfrom_updates = 200\nsim = { ghost_probability = 0.8 }\n\
              [[schedule]]\nfrom_updates = 300\nlearner = { tau = 0.01, encoder_gradients = { actor_scale = 0.1 } }\n",
         );
         let r = resolve(&base(), &steps, OBS, false).unwrap();
@@ -194,8 +196,8 @@ mod tests {
         third.encoder_gradients.actor_scale = 0.1;
         assert!(third.encoder_gradients.from_critic, "the nested table kept its other field");
         assert_eq!(r.learner, vec![(100, first), (300, third)]);
-        assert_eq!(r.ghost, vec![(200, 1.0)]);
-        assert_eq!((r.ghost_at(0.5, 199), r.ghost_at(0.5, 200), r.ghost_at(0.5, 10_000)), (0.5, 1.0, 1.0));
+        assert_eq!(r.ghost, vec![(200, 0.8)], "0.8 as written, not 0.8 rounded to an f32 and back");
+        assert_eq!((r.ghost_at(0.5, 199), r.ghost_at(0.5, 200), r.ghost_at(0.5, 10_000)), (0.5, 0.8, 0.8));
         assert_eq!(resolve(&base(), &[], OBS, true).unwrap(), ResolvedSchedule::default());
     }
 
