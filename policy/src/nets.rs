@@ -501,9 +501,16 @@ mod tests {
         assert_eq!(normed.norms.len(), 2);
         assert_eq!(normed.num_params(), plain.num_params() + 2 * (8 + 4));
         // A first layer without bias: doubling the input doubles its ReLU output, which the
-        // norm undoes (up to its ε).
+        // norm undoes up to its ε. The layer's weights are fixed so that its output has a
+        // variance near 0.2 and ε's share stays below 1e-4; random weights can leave one small
+        // unit alive, where ε alone moved Q by 4e-3 (a CI failure).
         let mut c = Critic::with_layer_norm(3, 1, &[8, 4], 1, true, &device);
         let mut layers = c.net.layers().to_vec();
+        let weights: Vec<f32> = (0..4 * 8).map(|i| ((i % 7) as f32 - 3.0) * 0.5).collect();
+        layers[0].weight = burn::module::Param::from_tensor(Tensor::<2>::from_data(
+            TensorData::new(weights, [4, 8]),
+            &device,
+        ));
         layers[0].bias = None;
         c.net = Mlp::from_layers(layers, Activation::Relu);
         let x = |k: f32| {
@@ -511,7 +518,7 @@ mod tests {
         };
         let a = |k: f32| Tensor::<2>::from_data(TensorData::new(vec![0.3 * k], [1, 1]), &device);
         let q = |k: f32| c.forward(x(k), a(k)).into_data().try_to_vec::<f32>().unwrap_or_default()[0];
-        assert!((q(1.0) - q(2.0)).abs() < 1e-3, "{} vs {}", q(1.0), q(2.0));
+        assert!((q(1.0) - q(2.0)).abs() < 2e-4, "{} vs {}", q(1.0), q(2.0));
     }
 
     /// The public code's head: a = clip(tanh(μ) + σ·ε, −1, 1) and log π = Σ(−ε²/2 − log σ −
