@@ -359,9 +359,10 @@ impl LearnerCore {
         if self.panic_at_update.is_some_and(|u| self.learner.updates() >= u) {
             panic!("{PANIC_AT_UPDATE_ENV} reached: the learner thread panics as asked");
         }
-        let cfg = self.learner.config();
-        let b = cfg.batch_size;
-        self.state.buffer.sample(b, &mut self.state.rng, &mut self.batch);
+        if let Some(std) = self.learner.sample_batch(&self.state.buffer, &mut self.state.rng, &mut self.batch)
+        {
+            metrics::gauge!("legnav_reward_std").set(std);
+        }
         let losses = self.learner.update(&self.batch);
         // A skipped update still spends its place in the samples-per-insert budget: a batch
         // that keeps producing non-finite losses must not make the learner spin.
@@ -485,6 +486,10 @@ pub fn describe_metrics() {
     metrics::describe_gauge!("legnav_learning_rate", "learning rate of the critics and the encoder now");
     metrics::describe_gauge!("legnav_loss", "losses of the latest gradient step");
     metrics::describe_gauge!("legnav_entropy_coefficient", "SAC/TQC entropy coefficient alpha");
+    metrics::describe_gauge!(
+        "legnav_reward_std",
+        "standard deviation of the replay's rewards, which sampled rewards are divided by (learner.normalise_rewards)"
+    );
     metrics::describe_histogram!(
         "legnav_policy_lag_versions",
         "weights versions between a chunk's policy and the newest, per chunk"

@@ -408,6 +408,7 @@ mod tests {
             actions: (0..16).map(|i| (i as f32 / 8.0) - 1.0).collect(),
             rewards,
             terminated: vec![0.0; 8],
+            discounts: Vec::new(),
         }
     }
 
@@ -705,6 +706,7 @@ mod tests {
             actions: values(16),
             rewards: values(8),
             terminated: vec![0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+            discounts: Vec::new(),
         };
         let close = |a: f32, b: f32| (a - b).abs() <= 1e-4 * (1.0 + a.abs().max(b.abs()));
         for step in 0..3 {

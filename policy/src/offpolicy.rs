@@ -129,11 +129,41 @@ pub struct OffPolicyConfig {
     /// the current encoder's features (π₀'s own when the encoder is frozen). None: no term.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_policy_kl_weight: Option<f32>,
+    /// Each sampled batch's rewards are divided by the standard deviation of the rewards in
+    /// the replay buffer (not centred), as the public code's SAC divides them by the root of a
+    /// running variance: the critics fit values of about unit scale whatever the reward's
+    /// terms weigh, so the clipping norm and the entropy bonus meet values of one size. The
+    /// statistics are those of the transitions the buffer holds, recomputed for every batch,
+    /// not a running estimate since the start: nothing to keep in a checkpoint, and they follow
+    /// the curriculum as the buffer does. false (the default): rewards as the simulator gives.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub normalise_rewards: bool,
+    /// Transitions per return in the critics' target: with n > 1 a sampled transition is
+    /// followed through its episode for up to n steps, its target Σₖ γᵏ rₖ + γᵐ·(Q − α log π)
+    /// at the m-th next observation (m < n where the episode ends or the buffer does not hold
+    /// the rest). The intermediate steps' entropy terms are left out and the steps after the
+    /// first were acted by older policies without correction (the plain n-step return). Needs
+    /// a frame-stacked encoder (CALF, TAGD): the replay follows episodes by frame ids. 1 (the
+    /// default): one-step targets.
+    #[serde(default = "one_step", skip_serializing_if = "is_one_step")]
+    pub n_step: usize,
 }
 
 fn is_zero(n: &u64) -> bool {
     *n == 0
 }
+
+fn one_step() -> usize {
+    1
+}
+
+fn is_one_step(n: &usize) -> bool {
+    *n == 1
+}
+
+/// The longest n-step return a config may ask for: beyond it γⁿ-discounted bootstrapping is
+/// mostly the older policies' rewards.
+pub const MAX_N_STEP: usize = 32;
 
 impl OffPolicyConfig {
     /// SAC with the RL Zoo's Pendulum-v1 settings (lr 1e-3, SB3 defaults otherwise).
@@ -164,6 +194,8 @@ impl OffPolicyConfig {
             replay_precision: FramePrecision::F32,
             critic_warmup_updates: 0,
             init_policy_kl_weight: None,
+            normalise_rewards: false,
+            n_step: 1,
         }
     }
     /// TQC with the TQC paper's critics (5 × 25 atoms, drop 2 per critic) and the same
@@ -174,7 +206,8 @@ impl OffPolicyConfig {
 
     /// CALF with the public code's SAC settings: heads on the 128-d embedding, critics 256-128
     /// (Dense → ReLU → LayerNorm) on [embedding, action], encoder trained by the critics only, lr 3e-4 (α 1e-4), Adam
-    /// ε 1e-5, gradients clipped at a global norm of 10, batch 512, target entropy −1.
+    /// ε 1e-5, gradients clipped at a global norm of 10, batch 512, target entropy −1, rewards
+    /// divided by their standard deviation.
     pub fn calf_sac(calf: CalfConfig) -> Self {
         Self {
             critic: CriticKind::Twin,
@@ -202,13 +235,16 @@ impl OffPolicyConfig {
             replay_precision: FramePrecision::F16,
             critic_warmup_updates: 0,
             init_policy_kl_weight: None,
+            normalise_rewards: true,
+            n_step: 1,
         }
     }
 
     /// CALF with TQC as the public code runs it, except that the truncation is the TQC paper's
     /// 2 atoms per critic (the code drops 3 of 125): the actor's encoder gradient at the public
     /// code's 0.1 relative to its atom-summed critic loss (0.1 / 115 against our mean over the
-    /// 115 kept atoms), next action from the online encoder, target entropy −2, buffer 300 k.
+    /// 115 kept atoms), next action from the online encoder, target entropy −2, buffer 300 k,
+    /// rewards as the simulator gives them (the public TQC does not normalise them).
     pub fn calf_tqc(calf: CalfConfig) -> Self {
         Self {
             critic: CriticKind::Quantile { critics: 5, quantiles: 25, drop_per_critic: 2 },
@@ -218,6 +254,7 @@ impl OffPolicyConfig {
             target_entropy: Some(-2.0),
             buffer_size: 300_000,
             updates_per_transition: 20.0 / 2048.0,
+            normalise_rewards: false,
             ..Self::calf_sac(calf)
         }
     }
@@ -253,6 +290,8 @@ impl OffPolicyConfig {
             replay_precision: FramePrecision::F16,
             critic_warmup_updates: 0,
             init_policy_kl_weight: None,
+            normalise_rewards: false,
+            n_step: 1,
         }
     }
 
@@ -277,7 +316,7 @@ impl OffPolicyConfig {
     /// update, none shapes a network, an optimiser's state or the replay buffer. Not the replay
     /// ratio: the service's limiter owes `ratio × inserts − updates` over the whole run, so a new
     /// ratio would owe (or forgive) hundreds of thousands of updates at once.
-    pub const TUNABLE_ON_RESUME: [&'static str; 13] = [
+    pub const TUNABLE_ON_RESUME: [&'static str; 15] = [
         "learning_rate",
         "actor_learning_rate",
         "alpha_learning_rate",
@@ -291,6 +330,8 @@ impl OffPolicyConfig {
         "next_action_features",
         "critic_warmup_updates",
         "init_policy_kl_weight",
+        "normalise_rewards",
+        "n_step",
     ];
 
     pub fn validate(&self, obs_len: usize) -> Result<(), String> {
@@ -322,6 +363,16 @@ impl OffPolicyConfig {
             {
                 return Err(format!("{name} {lr} must be positive"));
             }
+        }
+        if !(1..=MAX_N_STEP).contains(&self.n_step) {
+            return Err(format!("n_step {} must lie in 1..={MAX_N_STEP}", self.n_step));
+        }
+        if self.n_step > 1 && self.replay_layout(obs_len).frames == 0 {
+            return Err(format!(
+                "n_step {} needs a frame-stacked encoder (calf, tagd): the replay follows episodes by their \
+                 frames, and a flat observation has none",
+                self.n_step
+            ));
         }
         if let Some(n) = self.max_grad_norm
             && !(n > 0.0 && n.is_finite())
@@ -717,6 +768,30 @@ impl OffPolicy {
         self.policy().act(obs, rows, mode, rng)
     }
 
+    /// A batch of `batch_size` transitions drawn from `buffer` for the next [`update`](Self::update),
+    /// as `n_step`-step returns when it is above 1 ([`ReplayBuffer::sample_n_step`]), its
+    /// rewards divided by √(Var + 10⁻⁸) of the buffer's rewards when `normalise_rewards`
+    /// is set (the ε of gym's and SB3's reward normalisation; LegNav's rewards always vary).
+    /// Returns the σ it divided by, if it did.
+    pub fn sample_batch<R: Rng + ?Sized>(
+        &self,
+        buffer: &ReplayBuffer,
+        rng: &mut R,
+        out: &mut Batch,
+    ) -> Option<f64> {
+        match self.cfg.n_step {
+            1 => buffer.sample(self.cfg.batch_size, rng, out),
+            n => buffer.sample_n_step(self.cfg.batch_size, n, self.cfg.gamma, rng, out),
+        }
+        if !self.cfg.normalise_rewards {
+            return None;
+        }
+        let std = (buffer.reward_variance() + 1e-8).sqrt();
+        let scale = (1.0 / std) as f32;
+        out.rewards.iter_mut().for_each(|r| *r *= scale);
+        Some(std)
+    }
+
     /// One gradient step on `batch`.
     pub fn update(&mut self, batch: &Batch) -> Losses {
         let (b, o, a) = (batch.size, self.obs_len, self.action_len);
@@ -763,7 +838,11 @@ impl OffPolicy {
         };
         let next = self.nets.actor.valid().sample(next_features, next_noise);
         let atoms = self.nets.targets.forward_all(target_features, next.action); // [B, N, out]
-        let discount = not_done.mul_scalar(self.cfg.gamma);
+        let discount = if batch.discounts.is_empty() {
+            not_done.mul_scalar(self.cfg.gamma)
+        } else {
+            matrix(&batch.discounts, b, 1, &self.plain)
+        };
         let soft = next.log_prob.mul_scalar(alpha);
         let target = match self.cfg.critic {
             CriticKind::Twin => {
@@ -1050,6 +1129,42 @@ mod tests {
         assert_eq!(l.config(), &before);
     }
 
+    /// With `normalise_rewards` a sampled batch's rewards are the stored ones over the buffer's
+    /// standard deviation: stored 0, 2 and 4 (variance 8/3, σ = 1.632993) come back as 0,
+    /// 1.224745 and 2.44949; without it, as stored.
+    #[test]
+    fn normalised_rewards_are_divided_by_the_buffers_standard_deviation() {
+        let mut buffer = ReplayBuffer::new(8, 77, 2);
+        for r in [0.0, 2.0, 4.0] {
+            buffer.push(0, &[0.5; 77], &[0.0, 0.0], r, &[0.5; 77], false);
+        }
+        let drawn = |normalise: bool| {
+            let mut l = learner(EncoderGradients { from_critic: true, actor_scale: 0.0 });
+            let cfg = OffPolicyConfig { normalise_rewards: normalise, batch_size: 64, ..l.config().clone() };
+            l.retune(&cfg).unwrap();
+            let mut batch = Batch::default();
+            let std = l.sample_batch(&buffer, &mut Pcg64Mcg::seed_from_u64(3), &mut batch);
+            assert_eq!(std.is_some(), normalise);
+            assert!(std.is_none_or(|s| (s - (8.0f64 / 3.0).sqrt()).abs() < 1e-6), "{std:?}");
+            assert_eq!(batch.size, 64);
+            let mut values: Vec<f32> = batch.rewards.clone();
+            values.sort_by(f32::total_cmp);
+            values.dedup();
+            values
+        };
+        assert_eq!(drawn(false), vec![0.0, 2.0, 4.0]);
+        let normalised = drawn(true);
+        assert_eq!(normalised.len(), 3, "{normalised:?}");
+        for (got, want) in normalised.iter().zip([0.0, 1.224_745, 2.449_49]) {
+            assert!((got - want).abs() < 1e-5, "{normalised:?}");
+        }
+        assert!(OffPolicyConfig::calf_sac(CalfConfig::paper(24, 3, 5)).normalise_rewards, "the public SAC's");
+        assert!(
+            !OffPolicyConfig::calf_tqc(CalfConfig::paper(24, 3, 5)).normalise_rewards,
+            "the public TQC's"
+        );
+    }
+
     fn batch() -> Batch {
         let mut rng = Pcg64Mcg::seed_from_u64(8);
         let mut v = |n: usize| (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<f32>>();
@@ -1060,6 +1175,7 @@ mod tests {
             actions: v(16),
             rewards: v(8),
             terminated: vec![0.0; 8],
+            discounts: Vec::new(),
         }
     }
 
@@ -1323,5 +1439,69 @@ mod tests {
             let kl = OffPolicyConfig { init_policy_kl_weight: Some(beta), ..calf.clone() };
             assert!(OffPolicy::new(kl, 662, 2, 0).err().unwrap().contains("init_policy_kl_weight"));
         }
+        for n in [0, MAX_N_STEP + 1] {
+            let e = OffPolicy::new(OffPolicyConfig { n_step: n, ..calf.clone() }, 662, 2, 0).err().unwrap();
+            assert!(e.contains(&format!("n_step {n} must lie in 1..=32")), "{e}");
+        }
+        let flat = OffPolicyConfig { n_step: 3, ..OffPolicyConfig::sac() };
+        assert!(OffPolicy::new(flat, 3, 1, 0).err().unwrap().contains("needs a frame-stacked encoder"));
+        assert!(OffPolicy::new(OffPolicyConfig { n_step: 3, ..calf }, 662, 2, 0).is_ok());
+    }
+
+    /// With `n_step = 3` the learner's batches are 3-step returns at its γ: an episode of four
+    /// steps, rewards 1, terminated at the last; from its first step 1 + 0.99 + 0.99² = 2.9701
+    /// and γ³ = 0.970299, from its third 1 + 0.99 = 1.99 and 0 (it terminated).
+    #[test]
+    fn the_learner_samples_n_step_returns_at_its_discount() {
+        let mut l = learner(EncoderGradients { from_critic: true, actor_scale: 0.0 });
+        let cfg =
+            OffPolicyConfig { n_step: 3, normalise_rewards: false, batch_size: 200, ..l.config().clone() };
+        l.retune(&cfg).unwrap();
+        let mut buffer = cfg.replay_buffer(77, 2, 64);
+        // Global part 5 values, then frames t, t + 1, t + 2 of 24 values each.
+        let obs = |t: usize| -> Vec<f32> {
+            let mut o = vec![t as f32; 5];
+            for f in 0..3 {
+                o.extend(std::iter::repeat_n((t + f) as f32 + 0.5, 24));
+            }
+            o
+        };
+        for t in 0..4 {
+            buffer.push(0, &obs(t), &[0.0, 0.0], 1.0, &obs(t + 1), t == 3);
+        }
+        let mut batch = Batch::default();
+        l.sample_batch(&buffer, &mut Pcg64Mcg::seed_from_u64(1), &mut batch);
+        let mut rows: Vec<(usize, f32, f32)> =
+            (0..200).map(|i| (batch.obs[i * 77] as usize, batch.rewards[i], batch.discounts[i])).collect();
+        rows.sort_by_key(|r| r.0);
+        rows.dedup_by_key(|r| r.0);
+        let want = [(0, 2.9701, 0.970_299), (1, 2.9701, 0.0), (2, 1.99, 0.0), (3, 1.0, 0.0)];
+        assert_eq!(rows.len(), 4, "{rows:?}");
+        for ((t, r, d), (wt, wr, wd)) in rows.into_iter().zip(want) {
+            assert_eq!(t, wt);
+            assert!((r - wr).abs() < 1e-5 && (d - wd).abs() < 1e-6, "t = {t}: {r}, {d}");
+        }
+    }
+
+    /// The update bootstraps with the batch's discounts when it has them: γ·(1 − terminated)
+    /// written out takes the one-step update exactly; other discounts (an n-step batch's γᵐ)
+    /// take another.
+    #[test]
+    fn written_out_discounts_are_the_one_step_target() {
+        let gradients = EncoderGradients { from_critic: true, actor_scale: 0.0 };
+        let (mut implicit, mut explicit, mut longer) =
+            (learner(gradients), learner(gradients), learner(gradients));
+        let one_step = batch();
+        let gamma = implicit.config().gamma;
+        let written = Batch {
+            discounts: one_step.terminated.iter().map(|&d| gamma * (1.0 - d)).collect(),
+            ..one_step.clone()
+        };
+        let three_step = Batch { discounts: vec![gamma.powi(3); 8], ..one_step.clone() };
+        implicit.update(&one_step);
+        explicit.update(&written);
+        longer.update(&three_step);
+        assert_eq!(all_weights(&implicit), all_weights(&explicit));
+        assert_ne!(all_weights(&implicit), all_weights(&longer));
     }
 }

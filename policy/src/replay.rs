@@ -9,8 +9,15 @@
 //!
 //! Frames live in a ring of their own; a transition whose oldest frame has been overwritten is
 //! dropped (from the old end) or skipped when sampled, never rebuilt from newer data.
+//!
+//! For n-step returns the buffer follows an episode forward from a sampled transition: the
+//! transition that continues it is the one whose observation is this one's next observation,
+//! which the frame ids tell exactly (a continuing step reuses the ids of the frames it shares).
+//! Those links are derived, not stored: built from the ids on the first n-step sample (so a
+//! buffer read back from a checkpoint has them too) and kept up to date by `push` after that.
 
 use std::collections::HashMap;
+use std::sync::OnceLock;
 
 use half::f16;
 use rand::{Rng, RngExt};
@@ -58,6 +65,9 @@ pub struct Batch {
     pub actions: Vec<f32>,
     pub rewards: Vec<f32>,
     pub terminated: Vec<f32>,
+    /// Per row, the factor of the bootstrapped value in the target: γᵐ·(1 − terminated) for
+    /// an m-step return. Empty for one-step batches, where it is γ·(1 − terminated).
+    pub discounts: Vec<f32>,
 }
 
 /// The whole buffer, serialisable for trainer checkpoints.
@@ -82,6 +92,24 @@ pub struct ReplayBuffer {
     next_frame_id: u64,
     /// Per stream (one environment of one actor): the frame ids of its last next observation.
     streams: HashMap<u64, Vec<u64>>,
+    /// Which transition continues which, for n-step returns (see the module's comment).
+    #[serde(skip)]
+    links: OnceLock<Links>,
+}
+
+/// No transition (yet) continues this one's episode.
+const NO_SLOT: u32 = u32::MAX;
+
+/// The successor links of the transitions, derived from their frame ids.
+#[derive(Clone, Debug, Default)]
+struct Links {
+    /// Per slot: the slot of the transition that continues its episode, or [`NO_SLOT`]. A link
+    /// may outlive its target (overwritten since): [`ReplayBuffer::successor`] checks the ids.
+    next: Vec<u32>,
+    /// Newest frame id of a next observation → the not terminated transition that ends with
+    /// it and whose successor has not arrived (one per live stream, plus truncated episodes'
+    /// last steps until they are overwritten).
+    pending: HashMap<u64, u32>,
 }
 
 impl ReplayBuffer {
@@ -123,6 +151,7 @@ impl ReplayBuffer {
             },
             next_frame_id: 0,
             streams: HashMap::new(),
+            links: OnceLock::new(),
         }
     }
 
@@ -255,6 +284,17 @@ impl ReplayBuffer {
         let (g, a, n, i) = (self.layout.global, self.action_len, self.layout.frames, self.head);
         debug_assert_eq!(obs.len(), self.layout.observation_len());
         debug_assert_eq!(next_obs.len(), self.layout.observation_len());
+        let mut links = self.links.take();
+        if let Some(links) = &mut links
+            && i < self.rewards.len()
+            && n > 0
+        {
+            // The transition overwritten here waits for no successor any more.
+            let key = self.frame_ids[i * 2 * n + 2 * n - 1];
+            if links.pending.get(&key) == Some(&(i as u32)) {
+                links.pending.remove(&key);
+            }
+        }
         if self.rewards.len() == i {
             self.global.resize((i + 1) * g, 0.0);
             self.next_global.resize((i + 1) * g, 0.0);
@@ -280,6 +320,10 @@ impl ReplayBuffer {
             known.extend_from_slice(next_ids);
             self.streams.insert(stream, known);
             self.frame_ids = ids;
+        }
+        if let Some(mut links) = links {
+            self.link(&mut links, i);
+            self.links = OnceLock::from(links);
         }
         self.head = (self.head + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
@@ -313,7 +357,7 @@ impl ReplayBuffer {
             return;
         }
         while self.len > 0 {
-            let tail = (self.head + self.capacity - self.len) % self.capacity;
+            let tail = self.oldest_slot();
             if self.transition_alive(tail) {
                 break;
             }
@@ -336,8 +380,117 @@ impl ReplayBuffer {
         }
     }
 
+    /// The slot of the oldest transition held (of the next one to be written when empty).
+    fn oldest_slot(&self) -> usize {
+        (self.head + self.capacity - self.len) % self.capacity
+    }
+
+    /// Records slot `i`, just written: it continues the transition waiting for its observation,
+    /// if any, and waits for its own successor unless it terminated.
+    fn link(&self, links: &mut Links, i: usize) {
+        let n = self.layout.frames;
+        if n == 0 {
+            return;
+        }
+        if links.next.len() <= i {
+            links.next.resize(i + 1, NO_SLOT);
+        }
+        links.next[i] = NO_SLOT;
+        let ids = &self.frame_ids[i * 2 * n..(i + 1) * 2 * n];
+        if let Some(before) = links.pending.remove(&ids[n - 1])
+            && self.continues(before as usize, i)
+        {
+            links.next[before as usize] = i as u32;
+        }
+        if !self.terminated[i] {
+            links.pending.insert(ids[2 * n - 1], i as u32);
+        }
+    }
+
+    /// Whether the transition in `slot` starts from the next observation of the one in
+    /// `before`: the same frames (by id) and the same global part.
+    fn continues(&self, before: usize, slot: usize) -> bool {
+        let (g, n) = (self.layout.global, self.layout.frames);
+        let next_ids = &self.frame_ids[before * 2 * n + n..(before + 1) * 2 * n];
+        let obs_ids = &self.frame_ids[slot * 2 * n..slot * 2 * n + n];
+        next_ids == obs_ids
+            && self.next_global[before * g..(before + 1) * g] == self.global[slot * g..(slot + 1) * g]
+    }
+
+    /// The links of the transitions held, in the order they were pushed.
+    fn build_links(&self) -> Links {
+        let mut links = Links::default();
+        let oldest = self.oldest_slot();
+        for k in 0..self.len {
+            self.link(&mut links, (oldest + k) % self.capacity);
+        }
+        links
+    }
+
+    /// The live transition that continues the episode of the one in `slot`, if the buffer
+    /// holds it.
+    fn successor(&self, links: &Links, slot: usize) -> Option<usize> {
+        let next = *links.next.get(slot)?;
+        if next == NO_SLOT {
+            return None;
+        }
+        let next = next as usize;
+        let live = (next + self.capacity - self.oldest_slot()) % self.capacity;
+        (live < self.len && self.transition_alive(next) && self.continues(slot, next)).then_some(next)
+    }
+
+    /// The (population) variance of the rewards of the transitions the buffer holds, 0 when it
+    /// is empty. One pass in f64 over at most `capacity` values (≈ 0.2 ms for 300 k), so it is
+    /// exact for any buffer and needs nothing in a checkpoint.
+    pub fn reward_variance(&self) -> f64 {
+        if self.len == 0 {
+            return 0.0;
+        }
+        let oldest = self.oldest_slot();
+        let end = oldest + self.len;
+        let (first, wrapped) = if end <= self.capacity {
+            (&self.rewards[oldest..end], &self.rewards[..0])
+        } else {
+            (&self.rewards[oldest..], &self.rewards[..end - self.capacity])
+        };
+        let (mut sum, mut squares) = (0.0f64, 0.0f64);
+        for &r in first.iter().chain(wrapped) {
+            let r = f64::from(r);
+            sum += r;
+            squares += r * r;
+        }
+        let n = self.len as f64;
+        let mean = sum / n;
+        (squares / n - mean * mean).max(0.0)
+    }
+
     /// `size` transitions drawn uniformly with replacement, written into `out`.
     pub fn sample<R: Rng + ?Sized>(&self, size: usize, rng: &mut R, out: &mut Batch) {
+        self.draw(size, rng, out, None);
+    }
+
+    /// `size` transitions drawn uniformly with replacement, each followed through its episode
+    /// for up to `steps` transitions: the reward is Σₖ γᵏ·rₖ over the m ≤ `steps` it took
+    /// (fewer where the episode terminated, was truncated or the buffer does not hold the
+    /// continuation), the next observation the m-th one's, and `out.discounts` γᵐ, or 0 where
+    /// it terminated. Draws the same transitions as [`sample`](Self::sample) from the same
+    /// generator. Needs a frame-stacked layout (the links are frame ids).
+    pub fn sample_n_step<R: Rng + ?Sized>(
+        &self,
+        size: usize,
+        steps: usize,
+        gamma: f32,
+        rng: &mut R,
+        out: &mut Batch,
+    ) {
+        assert!(
+            self.layout.frames > 0,
+            "n-step returns follow episodes by frame ids: a flat layout has none"
+        );
+        self.draw(size, rng, out, Some((steps.max(1), gamma)));
+    }
+
+    fn draw<R: Rng + ?Sized>(&self, size: usize, rng: &mut R, out: &mut Batch, n_step: Option<(usize, f32)>) {
         assert!(self.len > 0, "sampling an empty buffer");
         let a = self.action_len;
         out.size = size;
@@ -346,7 +499,9 @@ impl ReplayBuffer {
         out.actions.clear();
         out.rewards.clear();
         out.terminated.clear();
-        let oldest = self.head + self.capacity - self.len;
+        out.discounts.clear();
+        let links = n_step.map(|_| self.links.get_or_init(|| self.build_links()));
+        let oldest = self.oldest_slot();
         let mut drawn = 0;
         while drawn < size {
             let slot = (oldest + rng.random_range(0..self.len)) % self.capacity;
@@ -356,10 +511,27 @@ impl ReplayBuffer {
                 continue;
             }
             self.write_observation(slot, false, &mut out.obs);
-            self.write_observation(slot, true, &mut out.next_obs);
             out.actions.extend_from_slice(&self.actions[slot * a..(slot + 1) * a]);
-            out.rewards.push(self.rewards[slot]);
-            out.terminated.push(if self.terminated[slot] { 1.0 } else { 0.0 });
+            let (last, reward) = match (n_step, links) {
+                (Some((steps, gamma)), Some(links)) => {
+                    let (mut last, mut reward, mut discount) = (slot, self.rewards[slot], gamma);
+                    for _ in 1..steps {
+                        if self.terminated[last] {
+                            break;
+                        }
+                        let Some(next) = self.successor(links, last) else { break };
+                        reward += discount * self.rewards[next];
+                        discount *= gamma;
+                        last = next;
+                    }
+                    out.discounts.push(if self.terminated[last] { 0.0 } else { discount });
+                    (last, reward)
+                }
+                _ => (slot, self.rewards[slot]),
+            };
+            self.write_observation(last, true, &mut out.next_obs);
+            out.rewards.push(reward);
+            out.terminated.push(if self.terminated[last] { 1.0 } else { 0.0 });
             drawn += 1;
         }
     }
@@ -393,6 +565,25 @@ mod tests {
             assert_eq!(batch.terminated[k], if r == 4.0 { 1.0 } else { 0.0 });
         }
         assert_eq!(b.bytes_per_transition(), (4 * 6 + 1) as f64);
+    }
+
+    /// The variance is that of the transitions still held: 1 and 2 give ¼; after 3, 4 and 5
+    /// overwrite the ring of three, 3, 4, 5 give ⅔ (mean 4); an empty buffer gives 0.
+    #[test]
+    fn reward_variance_is_that_of_the_live_rewards() {
+        let mut b = ReplayBuffer::new(3, 1, 1);
+        assert_eq!(b.reward_variance(), 0.0);
+        let push = |b: &mut ReplayBuffer, r: f32| b.push(0, &[0.0], &[0.0], r, &[0.0], false);
+        push(&mut b, 1.0);
+        push(&mut b, 2.0);
+        assert!((b.reward_variance() - 0.25).abs() < 1e-12, "{}", b.reward_variance());
+        for r in [3.0, 4.0, 5.0] {
+            push(&mut b, r);
+        }
+        assert!((b.reward_variance() - 2.0 / 3.0).abs() < 1e-12, "{}", b.reward_variance());
+        // The live range wraps the ring's end (oldest at slot 2): the same three values.
+        push(&mut b, 6.0);
+        assert!((b.reward_variance() - 2.0 / 3.0).abs() < 1e-12, "{}", b.reward_variance());
     }
 
     /// A fake environment with N = 3 frames of 4 values: the frame pushed at step t of
@@ -552,5 +743,124 @@ mod tests {
             assert_eq!(batch.obs[i * o + 2 + 8], t + 0.5, "oldest frame of the stack is intact");
             assert_eq!(batch.next_obs[i * o + 2], t + 0.5);
         }
+    }
+
+    /// Two interleaved streams: stream 0's episodes last 5 steps and terminate, rewards 1…5;
+    /// stream 1's last 2 and are truncated (not terminated), rewards 10, 11. Pushed through a
+    /// ring of 16 (the oldest overwritten), each ending at an episode's end. A 3-step return
+    /// at γ = ½, by hand: stream 0, t = 0: 1 + ½·2 + ¼·3 = 2.75, γ³ = 0.125, next observation
+    /// that of t = 3; t = 1: 2 + 1.5 + 1 = 4.5, 0.125; t = 2: 3 + 2 + 1.25 = 6.25, then the
+    /// episode terminated: 0; t = 3: 4 + 2.5 = 6.5, 0; t = 4: 5, 0. Stream 1, t = 0: 10 + 5.5
+    /// = 15.5, γ² = 0.25, next that of t = 2 (the truncated episode's final observation, not
+    /// the next episode's first); t = 1: 11, 0.5.
+    fn n_step_buffer() -> ReplayBuffer {
+        let mut buffer = ReplayBuffer::with_layout(16, LAYOUT, 1, FramePrecision::F32);
+        push_n_step_rounds(&mut buffer, |_, _| {});
+        buffer
+    }
+
+    /// Pushes [`n_step_buffer`]'s ten rounds, calling `before_round` before each.
+    fn push_n_step_rounds(buffer: &mut ReplayBuffer, mut before_round: impl FnMut(&mut ReplayBuffer, usize)) {
+        let mut envs: Vec<FakeEnv> =
+            (0..2).map(|k| FakeEnv { k, episode: 0, t: 0, stack: Vec::new() }).collect();
+        for e in &mut envs {
+            e.reset();
+        }
+        for round in 0..10 {
+            before_round(buffer, round);
+            for (k, env) in envs.iter_mut().enumerate() {
+                let (obs, t) = (env.obs(), env.t);
+                env.step();
+                let (reward, length) = if k == 0 { (t as f32 + 1.0, 5) } else { (10.0 + t as f32, 2) };
+                let ended = env.t == length;
+                buffer.push(k as u64, &obs, &[0.0], reward, &env.obs(), ended && k == 0);
+                if ended {
+                    env.episode += 1;
+                    env.reset();
+                }
+            }
+        }
+    }
+
+    /// (return, discount, t of the next observation).
+    type NStepRow = (f32, f32, usize);
+
+    /// (stream, t) → its row, as in [`n_step_buffer`].
+    const N_STEP_BY_HAND: [((usize, usize), NStepRow); 7] = [
+        ((0, 0), (2.75, 0.125, 3)),
+        ((0, 1), (4.5, 0.125, 4)),
+        ((0, 2), (6.25, 0.0, 5)),
+        ((0, 3), (6.5, 0.0, 5)),
+        ((0, 4), (5.0, 0.0, 5)),
+        ((1, 0), (15.5, 0.25, 2)),
+        ((1, 1), (11.0, 0.5, 2)),
+    ];
+
+    fn check_n_step_rows(batch: &Batch) {
+        let o = LAYOUT.observation_len();
+        let expected: HashMap<(usize, usize), NStepRow> = N_STEP_BY_HAND.into_iter().collect();
+        let mut seen = std::collections::HashSet::new();
+        for i in 0..batch.size {
+            // The global part holds 1000·k + 100·episode + t.
+            let value = batch.obs[i * o] as usize;
+            let (k, episode, t) = (value / 1000, value % 1000 / 100, value % 100);
+            let (reward, discount, next_t) = expected[&(k, t)];
+            assert_eq!(batch.rewards[i], reward, "stream {k}, t = {t}");
+            assert_eq!(batch.discounts[i], discount, "stream {k}, t = {t}");
+            assert_eq!(batch.terminated[i], if discount == 0.0 { 1.0 } else { 0.0 });
+            let next = (1000 * k + 100 * episode + next_t) as f32;
+            assert_eq!(batch.next_obs[i * o], next, "stream {k}, t = {t}: the next observation");
+            assert_eq!(batch.next_obs[(i + 1) * o - 1], next, "its newest frame too");
+            seen.insert((k, t));
+        }
+        assert_eq!(seen.len(), 7, "every step of both episodes was drawn: {seen:?}");
+    }
+
+    #[test]
+    fn n_step_returns_follow_each_episode_to_its_end_by_hand() {
+        let buffer = n_step_buffer();
+        let mut batch = Batch::default();
+        buffer.sample_n_step(400, 3, 0.5, &mut Pcg64Mcg::seed_from_u64(2), &mut batch);
+        check_n_step_rows(&batch);
+        // The same draws as one-step sampling, from the same generator.
+        let mut one = Batch::default();
+        buffer.sample(400, &mut Pcg64Mcg::seed_from_u64(2), &mut one);
+        assert_eq!(one.obs, batch.obs);
+        assert!(one.discounts.is_empty());
+        // n = 1 is the one-step batch, with its discounts written out.
+        let mut n1 = Batch::default();
+        buffer.sample_n_step(400, 1, 0.5, &mut Pcg64Mcg::seed_from_u64(2), &mut n1);
+        assert_eq!(
+            (&n1.next_obs, &n1.rewards, &n1.terminated),
+            (&one.next_obs, &one.rewards, &one.terminated)
+        );
+        let by_flag: Vec<f32> = one.terminated.iter().map(|&d| 0.5 * (1.0 - d)).collect();
+        assert_eq!(n1.discounts, by_flag);
+    }
+
+    /// The links are derived: a buffer read back from a checkpoint (which does not store them)
+    /// rebuilds them on its first n-step sample, and one whose links were built early and kept
+    /// up by later pushes, through overwrites, has the same.
+    #[test]
+    fn n_step_links_are_rebuilt_after_a_checkpoint_and_kept_by_pushes() {
+        let buffer = n_step_buffer();
+        let restored: ReplayBuffer = postcard::from_bytes(&postcard::to_stdvec(&buffer).unwrap()).unwrap();
+        let mut from_disk = Batch::default();
+        restored.sample_n_step(400, 3, 0.5, &mut Pcg64Mcg::seed_from_u64(5), &mut from_disk);
+        check_n_step_rows(&from_disk);
+        // Links built after two rounds, then kept up through eight more (and four overwrites).
+        let mut early = ReplayBuffer::with_layout(16, LAYOUT, 1, FramePrecision::F32);
+        push_n_step_rounds(&mut early, |b, round| {
+            if round == 2 {
+                b.sample_n_step(8, 3, 0.5, &mut Pcg64Mcg::seed_from_u64(0), &mut Batch::default());
+            }
+        });
+        let full = n_step_buffer();
+        let mut kept = Batch::default();
+        early.sample_n_step(400, 3, 0.5, &mut Pcg64Mcg::seed_from_u64(5), &mut kept);
+        check_n_step_rows(&kept);
+        let mut fresh = Batch::default();
+        full.sample_n_step(400, 3, 0.5, &mut Pcg64Mcg::seed_from_u64(5), &mut fresh);
+        assert_eq!((kept.rewards, kept.discounts), (fresh.rewards, fresh.discounts));
     }
 }

@@ -463,6 +463,7 @@ mod tests {
             actions: v(8),
             rewards: v(4),
             terminated: vec![0.0; 4],
+            discounts: Vec::new(),
         };
         let before = learner.policy().act(
             &batch.obs,

@@ -187,7 +187,7 @@ impl OffPolicyTrainer {
             st.owed_updates += n as f64 * cfg.updates_per_transition;
             while st.owed_updates >= 1.0 {
                 let rng = st.sample_rng.as_mut().unwrap_or(&mut st.rng);
-                st.buffer.sample(cfg.batch_size, rng, &mut self.batch);
+                self.learner.sample_batch(&st.buffer, rng, &mut self.batch);
                 st.progress.last_losses = self.learner.update(&self.batch);
                 st.owed_updates -= 1.0;
                 // The cached tokens of older frames came from the CNN before this update.
