@@ -802,7 +802,6 @@ impl OffPolicy {
         let actions = matrix(&batch.actions, b, a, &self.device);
         let next_obs = matrix(&batch.next_obs, b, o, &self.plain);
         let reward = matrix(&batch.rewards, b, 1, &self.plain);
-        let not_done = matrix(&batch.terminated, b, 1, &self.plain).neg().add_scalar(1.0);
         let next_noise = normal_noise(&mut self.rng, b, a, &self.plain);
         let noise = normal_noise(&mut self.rng, b, a, &self.device);
         // α of this step is read before its own update (SB3's order).
@@ -839,6 +838,7 @@ impl OffPolicy {
         let next = self.nets.actor.valid().sample(next_features, next_noise);
         let atoms = self.nets.targets.forward_all(target_features, next.action); // [B, N, out]
         let discount = if batch.discounts.is_empty() {
+            let not_done = matrix(&batch.terminated, b, 1, &self.plain).neg().add_scalar(1.0);
             not_done.mul_scalar(self.cfg.gamma)
         } else {
             matrix(&batch.discounts, b, 1, &self.plain)

@@ -500,7 +500,8 @@ impl ReplayBuffer {
         out.rewards.clear();
         out.terminated.clear();
         out.discounts.clear();
-        let links = n_step.map(|_| self.links.get_or_init(|| self.build_links()));
+        let n_step =
+            n_step.map(|(steps, gamma)| (steps, gamma, self.links.get_or_init(|| self.build_links())));
         let oldest = self.oldest_slot();
         let mut drawn = 0;
         while drawn < size {
@@ -512,8 +513,8 @@ impl ReplayBuffer {
             }
             self.write_observation(slot, false, &mut out.obs);
             out.actions.extend_from_slice(&self.actions[slot * a..(slot + 1) * a]);
-            let (last, reward) = match (n_step, links) {
-                (Some((steps, gamma)), Some(links)) => {
+            let (last, reward) = match n_step {
+                Some((steps, gamma, links)) => {
                     let (mut last, mut reward, mut discount) = (slot, self.rewards[slot], gamma);
                     for _ in 1..steps {
                         if self.terminated[last] {
@@ -527,7 +528,7 @@ impl ReplayBuffer {
                     out.discounts.push(if self.terminated[last] { 0.0 } else { discount });
                     (last, reward)
                 }
-                _ => (slot, self.rewards[slot]),
+                None => (slot, self.rewards[slot]),
             };
             self.write_observation(last, true, &mut out.next_obs);
             out.rewards.push(reward);
