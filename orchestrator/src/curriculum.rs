@@ -89,6 +89,13 @@ pub struct CurriculumSettings {
     /// 0.2 m per window. Unset: from the bottom, as the paper trains.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub start_success: Option<f64>,
+    /// The farthest the curriculum takes the goal distance, metres; the anchors go on
+    /// unlocking scenarios and lowering the exploration level above it. Unset: the anchors'
+    /// 9 m, as the paper trains. For a recipe that holds the training distribution still
+    /// once it is reached (the fourteenth run's test-suite score fell while its goals went
+    /// from 6 m to 9 m; `models/README.md`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub goal_distance_limit: Option<f64>,
 }
 
 impl CurriculumSettings {
@@ -104,6 +111,13 @@ impl CurriculumSettings {
         {
             return Err(format!("curriculum.start_success {p} is not a success rate in [0, 100] %"));
         }
+        if let Some(limit) = self.goal_distance_limit
+            && !(limit > 0.0 && limit.is_finite())
+        {
+            return Err(format!(
+                "curriculum.goal_distance_limit {limit} must be a positive distance in metres"
+            ));
+        }
         Ok(())
     }
 }
@@ -117,6 +131,7 @@ impl Default for CurriculumSettings {
             ghost_follows_curriculum: None,
             ignore_passive_collisions: false,
             start_success: None,
+            goal_distance_limit: None,
         }
     }
 }
@@ -150,6 +165,10 @@ pub struct CurriculumConfig {
     /// the checkpoints of runs that predate it, which started from the bottom.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub start_success: Option<f64>,
+    /// See [`CurriculumSettings::goal_distance_limit`]; absent from the checkpoints of runs
+    /// that predate it, which went to the anchors' 9 m.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal_distance_limit: Option<f64>,
     /// Starting goal distance and scenarios when disabled.
     pub fixed_goal_distance: f64,
     pub fixed_scenarios: Vec<String>,
@@ -174,9 +193,16 @@ impl CurriculumConfig {
             fixed_ghost_probability,
             ghost_schedule: Vec::new(),
             start_success: settings.start_success.map(|pct| pct / 100.0),
+            goal_distance_limit: settings.goal_distance_limit,
             fixed_goal_distance,
             fixed_scenarios,
         }
+    }
+
+    /// The anchors' goal distance at rolling success `pct` (in %), held at the limit.
+    fn goal_distance_at(&self, pct: f64) -> f64 {
+        let anchored = interp(pct, &SUCCESS_ANCHORS, &GOAL_DISTANCE);
+        self.goal_distance_limit.map_or(anchored, |limit| anchored.min(limit))
     }
 }
 
@@ -213,7 +239,7 @@ impl Curriculum {
         let pct = 100.0 * start;
         let (goal_distance, ghost) = if cfg.enabled {
             (
-                interp(pct, &SUCCESS_ANCHORS, &GOAL_DISTANCE),
+                cfg.goal_distance_at(pct),
                 if cfg.ghost_follows_curriculum {
                     interp(pct, &SUCCESS_ANCHORS, &GHOST)
                 } else {
@@ -278,7 +304,7 @@ impl Curriculum {
             return false;
         }
         let pct = 100.0 * self.highest;
-        let target = interp(pct, &SUCCESS_ANCHORS, &GOAL_DISTANCE);
+        let target = self.cfg.goal_distance_at(pct);
         let distance = if target > self.goal_distance {
             (self.goal_distance + self.cfg.max_distance_step).min(target)
         } else {
@@ -392,7 +418,12 @@ impl Curriculum {
         } else {
             interp(100.0 * c.highest, &SUCCESS_ANCHORS, &GHOST)
         };
-        let goal_distance = if cfg.enabled { c.goal_distance } else { cfg.fixed_goal_distance };
+        // A limit set or lowered since the checkpoint holds the goals there from the resume on.
+        let goal_distance = if cfg.enabled {
+            cfg.goal_distance_limit.map_or(c.goal_distance, |limit| c.goal_distance.min(limit))
+        } else {
+            cfg.fixed_goal_distance
+        };
         if ghost != c.ghost_probability || goal_distance != c.goal_distance {
             tracing::info!(
                 ghost_probability = ghost,
@@ -520,6 +551,48 @@ mod tests {
         let bad = CurriculumSettings { start_success: Some(120.0), ..Default::default() };
         assert!(bad.validate().unwrap_err().contains("curriculum.start_success 120"));
         assert!(CurriculumSettings { window_episodes: 0, ..Default::default() }.validate().is_err());
+    }
+
+    /// A goal-distance limit of 5 m: from 55 % (the anchors' 5 m) the goals stay at 5 m while
+    /// the success climbs to 95 % (anchors 9 m), scenarios still unlock (6 at 95 %) and the
+    /// exploration level still falls; a start above the limit starts at it; a resumed run
+    /// given a limit below its goals (9 m) drops to it, as a new version; a limit of 0 or NaN
+    /// is refused by name.
+    #[test]
+    fn the_goal_distance_stops_at_its_limit() {
+        let limited = CurriculumSettings { goal_distance_limit: Some(5.0), ..Default::default() };
+        let cfg = CurriculumConfig::from_settings(&limited, false, 1.0, 9.0, vec!["random".into()]);
+        let mut c = Curriculum::new(CurriculumConfig { max_distance_step: 10.0, ..cfg.clone() });
+        c.rolling = 0.55;
+        c.highest = 0.55;
+        c.update(0.55);
+        assert!((c.goal_distance - 5.0).abs() < 1e-12, "{}", c.goal_distance);
+        c.rolling = 0.95;
+        c.update(0.95);
+        assert_eq!((c.goal_distance, c.max_scenario), (5.0, 6));
+        assert!(c.exploration < exploration_level(55.0));
+
+        let start = CurriculumSettings { start_success: Some(82.0), ..limited.clone() };
+        let c = Curriculum::new(CurriculumConfig::from_settings(&start, false, 1.0, 9.0, vec!["a".into()]));
+        assert_eq!((c.goal_distance, c.max_scenario), (5.0, 6));
+
+        let unlimited = CurriculumConfig { goal_distance_limit: None, ..cfg.clone() };
+        let far = Curriculum::new(CurriculumConfig { start_success: Some(0.9), ..unlimited.clone() });
+        assert_eq!(far.goal_distance, 9.0);
+        let saved = serde_json::to_string(&far).unwrap();
+        let resumed =
+            Curriculum::resumed_under(&saved, CurriculumConfig { start_success: Some(0.9), ..cfg }).unwrap();
+        assert_eq!((resumed.goal_distance, resumed.version), (5.0, far.version + 1));
+        // A checkpoint written before the setting existed has no limit.
+        let mut old: serde_json::Value = serde_json::from_str(&saved).unwrap();
+        assert!(old["cfg"].get("goal_distance_limit").is_none());
+        old["cfg"].as_object_mut().unwrap().remove("goal_distance_limit");
+        assert_eq!(Curriculum::restore(&old.to_string()).unwrap().cfg.goal_distance_limit, None);
+
+        for bad in [0.0, f64::NAN] {
+            let settings = CurriculumSettings { goal_distance_limit: Some(bad), ..Default::default() };
+            assert!(settings.validate().unwrap_err().contains("curriculum.goal_distance_limit"), "{bad}");
+        }
     }
 
     #[test]

@@ -566,4 +566,22 @@ mod tests {
         let e = TrainPreset::from_toml(&text, "tagd.toml").unwrap_err().to_string();
         assert!(e.contains("learner.encoder.scale") && e.contains("`paper` profile"), "{e}");
     }
+
+    /// `[curriculum] goal_distance_limit` reaches the orchestrator's curriculum; a bad one is
+    /// refused by name before a run starts.
+    #[test]
+    fn the_goal_distance_limit_reaches_the_curriculum() {
+        let shipped = include_str!("../presets/sac-2core-shipped.toml");
+        let limited = |value: &str| {
+            shipped.replace("[curriculum]\n", &format!("[curriculum]\ngoal_distance_limit = {value}\n"))
+        };
+        let preset = TrainPreset::from_toml(&limited("6.0"), "goal6.toml").unwrap();
+        assert_eq!(preset.curriculum_config().goal_distance_limit, Some(6.0));
+        assert_eq!(
+            TrainPreset::from_toml(shipped, "p").unwrap().curriculum_config().goal_distance_limit,
+            None
+        );
+        let e = TrainPreset::from_toml(&limited("-1.0"), "goal6.toml").unwrap_err().to_string();
+        assert!(e.contains("goal6.toml") && e.contains("curriculum.goal_distance_limit -1"), "{e}");
+    }
 }
