@@ -1,7 +1,7 @@
 //! The public code's curriculum: rolling success r ← 0.9·r + 0.1·s over successive windows of
 //! episodes, monotone on the highest r seen, and piecewise-linear anchors for the goal distance
-//! (which rises at most 0.2 m per update), the ghost probability, the exploration level and the
-//! highest unlocked scenario (truncated to an integer).
+//! (which rises at most 0.2 m per update, up to an optional limit), the ghost probability, the
+//! exploration level and the highest unlocked scenario (truncated to an integer).
 //!
 //! The exploration level is the public code's PPO entropy-coefficient anchors (0.02 → 0.005)
 //! mapped onto [0, 1]: 1 at the start, 0 at full success. Learners turn it into their own knob
@@ -92,8 +92,8 @@ pub struct CurriculumSettings {
     /// The farthest the curriculum takes the goal distance, metres; the anchors go on
     /// unlocking scenarios and lowering the exploration level above it. Unset: the anchors'
     /// 9 m, as the paper trains. For a recipe that holds the training distribution still
-    /// once it is reached (the fourteenth run's test-suite score fell while its goals went
-    /// from 6 m to 9 m; `models/README.md`).
+    /// once it is reached: the fourteenth run's test-suite score fell while its goals went
+    /// from 6 m to 9 m, the fifteenth's, held at 6 m, did not (`models/README.md`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub goal_distance_limit: Option<f64>,
 }
