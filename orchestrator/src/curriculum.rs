@@ -201,8 +201,12 @@ impl CurriculumConfig {
 
     /// The anchors' goal distance at rolling success `pct` (in %), held at the limit.
     fn goal_distance_at(&self, pct: f64) -> f64 {
-        let anchored = interp(pct, &SUCCESS_ANCHORS, &GOAL_DISTANCE);
-        self.goal_distance_limit.map_or(anchored, |limit| anchored.min(limit))
+        self.within_limit(interp(pct, &SUCCESS_ANCHORS, &GOAL_DISTANCE))
+    }
+
+    /// `distance`, or the goal-distance limit where that is lower.
+    fn within_limit(&self, distance: f64) -> f64 {
+        self.goal_distance_limit.map_or(distance, |limit| distance.min(limit))
     }
 }
 
@@ -419,11 +423,8 @@ impl Curriculum {
             interp(100.0 * c.highest, &SUCCESS_ANCHORS, &GHOST)
         };
         // A limit set or lowered since the checkpoint holds the goals there from the resume on.
-        let goal_distance = if cfg.enabled {
-            cfg.goal_distance_limit.map_or(c.goal_distance, |limit| c.goal_distance.min(limit))
-        } else {
-            cfg.fixed_goal_distance
-        };
+        let goal_distance =
+            if cfg.enabled { cfg.within_limit(c.goal_distance) } else { cfg.fixed_goal_distance };
         if ghost != c.ghost_probability || goal_distance != c.goal_distance {
             tracing::info!(
                 ghost_probability = ghost,
