@@ -87,6 +87,7 @@ fn dashboard_suite_with_a_learned_policy_and_planners() {
     for method in ["| CALF | E2E RL |", "| MPPI | Model-Based |", "| zero | Reference |"] {
         assert!(table.contains(method), "{method} missing from\n{table}");
     }
+    assert!(!table.contains("by the episode's v_max"), "the grid's fixed v_max has no bands:\n{table}");
     let csv = std::fs::read_to_string(out.join("table.csv")).unwrap();
     assert_eq!(csv.lines().count(), 4, "header + 3 methods");
     assert!(csv.starts_with("method,type,episodes,sr,sr_lo,sr_hi,acr"));
@@ -238,6 +239,37 @@ fn tagd_and_mlp_policies_evaluate() {
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
     for row in ["| TAGD | E2E RL |", "| VanillaE2E | E2E RL |", "| CALF_PPO | E2E RL |"] {
         assert!(table.contains(row), "{row} missing from\n{table}");
+    }
+    assert!(!table.contains("by the episode's v_max"), "a fixed v_max has no bands:\n{table}");
+
+    // Drawn from the table's range, v_max splits the outcomes into bands, in both outputs.
+    let drawn = dir.path().join("drawn");
+    let o = legnav(&[
+        "eval",
+        "--policy",
+        &mlp,
+        "--suite",
+        "custom",
+        "--scenarios",
+        "converging-crowds",
+        "--episodes",
+        "6",
+        "--out",
+        drawn.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let table = std::fs::read_to_string(drawn.join("table.md")).unwrap();
+    assert!(table.contains("Outcomes (%) by the episode's v_max"), "{table}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(drawn.join("table.json")).unwrap()).unwrap();
+    let bands = json["by_vmax_band"]["VanillaE2E"].as_array().unwrap();
+    let episodes: u64 = bands.iter().map(|b| b["summary"]["episodes"].as_u64().unwrap()).sum();
+    assert_eq!(episodes, 6, "every episode in one band: {bands:?}");
+    for b in bands {
+        let (lo, hi) = (b["lo"].as_f64().unwrap(), b["hi"].as_f64().unwrap());
+        assert!((0.2 - 1e-6..2.0 + 1e-6).contains(&lo) && hi > lo && (hi - lo - 0.3).abs() < 1e-5, "{b}");
+        let row = format!("| VanillaE2E | {lo:.2}–{hi:.2} | {} |", b["summary"]["episodes"]);
+        assert!(table.contains(&row), "{row} missing from\n{table}");
     }
 
     let mut slow = paper.clone();

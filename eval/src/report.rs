@@ -12,6 +12,7 @@ pub mod curves;
 pub mod dashboard;
 pub mod milestones;
 pub mod snapshots;
+pub mod vmax_bands;
 
 /// One row of the table.
 #[derive(Clone, Debug, Serialize)]

@@ -196,14 +196,20 @@ fn write_outputs(out: &Path, suite: &Suite, runs: &[ControllerRun]) -> Result<Ve
             suite.seed
         ),
     };
+    let by_vmax_band = report::vmax_bands::bands(&records);
+    let table =
+        report::markdown(&rows, &per_scenario, &caption) + &report::vmax_bands::markdown(&by_vmax_band);
     for (name, text) in [
-        ("table.md", report::markdown(&rows, &per_scenario, &caption)),
+        ("table.md", table),
         ("table.csv", report::csv(&rows)),
         (
             "table.json",
-            serde_json::to_string_pretty(
-                &json!({"caption": caption, "rows": rows, "per_scenario": per_scenario}),
-            )?,
+            serde_json::to_string_pretty(&json!({
+                "caption": caption,
+                "rows": rows,
+                "per_scenario": per_scenario,
+                "by_vmax_band": by_vmax_band,
+            }))?,
         ),
         ("throughput.json", serde_json::to_string_pretty(&report::throughput(runs))?),
     ] {
