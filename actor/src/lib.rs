@@ -12,6 +12,7 @@ use legnav_proto::chunk::{ChunkBuilder, Layout};
 use legnav_proto::v1 as pb;
 use legnav_proto::v1::orchestrator_client::OrchestratorClient;
 use legnav_sim::batch::BatchEnv;
+use legnav_sim::config::TerminalRewardOverrides;
 use legnav_sim::reward::Outcome;
 use legnav_sim::{EpisodeSettings, SimConfig, SimModel, VecEnv};
 use legnav_transport::auth::Credentials;
@@ -229,6 +230,19 @@ fn register(
     Ok(rt.block_on(orchestrator.register(request))?.into_inner())
 }
 
+/// The terminal rewards a registration reply hands out, as overrides of the profile's (their
+/// values are checked when they are set).
+fn terminal_rewards_from(message: Option<&pb::TerminalRewards>) -> TerminalRewardOverrides {
+    message.map_or_else(TerminalRewardOverrides::default, |t| TerminalRewardOverrides {
+        goal: t.goal,
+        obstacle: t.obstacle,
+        wall: t.wall,
+        active: t.active,
+        passive: t.passive,
+        timeout: t.timeout,
+    })
+}
+
 fn settings_for(model: &SimModel, c: &pb::CurriculumState) -> Result<EpisodeSettings, ActorError> {
     let names: Vec<&str> = c.unlocked_scenarios.iter().map(String::as_str).collect();
     let names = if names.is_empty() { vec!["random"] } else { names };
@@ -248,7 +262,11 @@ pub fn is_ready() -> bool {
 /// Runs until `max_env_steps` or until the learner is gone for longer than the timeout.
 pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
-    let sim = SimConfig::profile(&cfg.profile)?;
+    let (mut link, reply) = Link::open(cfg, &rt)?;
+    // The run's rewards come with the registration, so that the preset, not each actor's
+    // command line, says how every actor is rewarded.
+    let sim = SimConfig::profile(&cfg.profile)?
+        .with_terminal_rewards(&terminal_rewards_from(reply.terminal_rewards.as_ref()))?;
     let model = SimModel::new(sim.clone())?;
     let layout = Layout {
         observation_len: sim.observation_len(),
@@ -256,8 +274,6 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
         frame_len: sim.lidar.rays,
     };
     let (o, n) = (layout.observation_len, cfg.envs);
-
-    let (mut link, reply) = Link::open(cfg, &rt)?;
     let id = link.id;
     let mut curriculum = reply.curriculum.unwrap_or_default();
     let (env_seed, act_seed) = legnav_policy::trainer::actor_seeds(reply.run_seed, id);
@@ -270,6 +286,7 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
         goal_distance = curriculum.max_goal_distance,
         ghost_probability = curriculum.ghost_probability,
         scenarios = curriculum.unlocked_scenarios.len(),
+        terminal_rewards = ?sim.reward.terminal,
         "actor started"
     );
 
@@ -451,6 +468,22 @@ mod tests {
             "{refused:?}"
         );
         assert!(check_layout(policy, 4, 10, 3).is_err(), "another action count");
+    }
+
+    /// A registration's terminal rewards are set over the profile's; a value no simulator can
+    /// use (from a broken or hostile peer) is refused by name.
+    #[test]
+    fn the_registration_sets_the_terminal_rewards() {
+        let paper = SimConfig::profile("paper").unwrap();
+        let unchanged = paper.clone().with_terminal_rewards(&terminal_rewards_from(None)).unwrap();
+        assert_eq!(unchanged.reward.terminal, paper.reward.terminal);
+        let message = pb::TerminalRewards { passive: Some(-9.0), timeout: Some(-12.0), ..Default::default() };
+        let set = paper.clone().with_terminal_rewards(&terminal_rewards_from(Some(&message))).unwrap();
+        let t = &set.reward.terminal;
+        assert_eq!((t.passive, t.timeout, t.active, t.goal), (-9.0, -12.0, -50.0, 20.0));
+        let hostile = pb::TerminalRewards { goal: Some(f32::NAN), ..Default::default() };
+        let refused = paper.with_terminal_rewards(&terminal_rewards_from(Some(&hostile))).unwrap_err();
+        assert!(refused.to_string().contains("terminal_rewards.goal"), "{refused}");
     }
 
     #[test]

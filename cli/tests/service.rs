@@ -201,7 +201,7 @@ fn bad_messages_are_rejected_and_counted() {
         let mut orch = pb::orchestrator_client::OrchestratorClient::connect(addr.clone()).await.unwrap();
         let reg = orch
             .register(pb::RegisterRequest {
-                protocol_version: 1,
+                protocol_version: legnav_proto::PROTOCOL_VERSION,
                 name: "test".into(),
                 requested_id: -1,
                 token: String::new(),
@@ -387,7 +387,9 @@ fn supervisor_restarts_a_killed_learner_and_no_child_outlives_it() {
 /// with chunks of one step and weights published after every update: the service makes the
 /// single-process loop's updates. After the same env steps the learner's policy equals the
 /// single-process trainer's bit for bit (every loss on the way was the same, or they would
-/// have drifted apart).
+/// have drifted apart). The preset sets every terminal reward over the profile's: the actor
+/// is handed them when it registers, or the episodes that ended would have been rewarded
+/// otherwise and the two learners would differ.
 #[test]
 fn lock_step_service_reproduces_the_single_process_learner() {
     use legnav_policy::acting::ActMode;
@@ -404,6 +406,14 @@ fn lock_step_service_reproduces_the_single_process_learner() {
     preset.service.publish_every_updates = 1;
     preset.service.chunk_steps = 1;
     preset.curriculum.enabled = false;
+    preset.sim.terminal_rewards = legnav_sim::config::TerminalRewardOverrides {
+        goal: Some(23.0),
+        obstacle: Some(-31.0),
+        wall: Some(-32.0),
+        active: Some(-47.0),
+        passive: Some(-9.0),
+        timeout: Some(-11.0),
+    };
     let (envs, steps) = (4usize, 48usize);
     let updates = ((envs * steps - 64) as f64 * preset.learner.updates_per_transition) as u64;
 
@@ -440,7 +450,8 @@ fn lock_step_service_reproduces_the_single_process_learner() {
     .unwrap();
 
     // The same run in one process.
-    let sim = SimConfig::profile(&preset.sim.profile).unwrap();
+    let sim = preset.sim.sim_config().unwrap();
+    assert_ne!(sim.reward.terminal, SimConfig::profile(&preset.sim.profile).unwrap().reward.terminal);
     let learner = OffPolicy::new(preset.learner.clone(), sim.observation_len(), 2, preset.seed).unwrap();
     let mut trainer = OffPolicyTrainer::like_service(learner, preset.seed, preset.run.replay_capacity);
     let model = SimModel::new(sim.clone()).unwrap();
@@ -452,6 +463,7 @@ fn lock_step_service_reproduces_the_single_process_learner() {
         trainer.step(&mut venv).unwrap();
     }
     assert_eq!(trainer.progress().updates, updates);
+    assert!(trainer.progress().episodes > 0, "no episode ended: the terminal rewards were not tried");
     let obs = venv.observations().to_vec();
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(0);
     let single = trainer.learner.policy().act(&obs, envs, ActMode::Deterministic, &mut rng);

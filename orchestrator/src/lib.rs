@@ -152,6 +152,9 @@ pub struct Orchestrator {
     rejected: BTreeMap<String, u64>,
     /// The learner's shared-memory data plane (prefix and key), handed to registering actors.
     pub shm: Option<legnav_proto::ShmAccess>,
+    /// The run's terminal rewards over the simulator profile's, handed to registering actors
+    /// (none: the profile's own).
+    pub terminal_rewards: Option<pb::TerminalRewards>,
     /// Registration allowance per peer address.
     registrations: PeerBuckets,
 }
@@ -169,6 +172,7 @@ impl Orchestrator {
             recent_limit: 500,
             rejected: BTreeMap::new(),
             shm: None,
+            terminal_rewards: None,
             registrations: PeerBuckets::new(REGISTER_BURST, REGISTERS_PER_SECOND),
         }
     }
@@ -282,6 +286,7 @@ impl Orchestrator {
             curriculum: Some(self.curriculum.to_proto()),
             shm_prefix: self.shm.as_ref().map(|s| s.prefix.clone()).unwrap_or_default(),
             shm_key: self.shm.as_ref().map(|s| s.key.clone()).unwrap_or_default().into(),
+            terminal_rewards: self.terminal_rewards,
         })
     }
 
@@ -480,7 +485,7 @@ mod tests {
 
     fn register(o: &mut Orchestrator, token: &str, id: i64) -> Result<pb::RegisterReply, Status> {
         o.register(&pb::RegisterRequest {
-            protocol_version: 1,
+            protocol_version: legnav_proto::PROTOCOL_VERSION,
             name: "a".into(),
             requested_id: id,
             token: token.into(),
@@ -500,6 +505,24 @@ mod tests {
         assert_eq!(s.rejected_by_reason.get("auth"), Some(&1));
         assert_eq!(s.rejected_by_reason.get("unknown_actor"), Some(&1));
         assert_eq!(s.actors.len(), 2);
+    }
+
+    /// Registering actors are handed the run's terminal rewards; an actor of protocol version 1,
+    /// which would not read them, is refused.
+    #[test]
+    fn registration_hands_out_the_terminal_rewards() {
+        let mut o = orch(None);
+        assert_eq!(register(&mut o, "", -1).unwrap().terminal_rewards, None);
+        let rewards = pb::TerminalRewards { passive: Some(-9.0), ..Default::default() };
+        o.terminal_rewards = Some(rewards);
+        assert_eq!(register(&mut o, "", -1).unwrap().terminal_rewards, Some(rewards));
+        let old = o.register(&pb::RegisterRequest {
+            protocol_version: 1,
+            name: "old".into(),
+            requested_id: -1,
+            token: String::new(),
+        });
+        assert_eq!(old.unwrap_err().code(), tonic::Code::FailedPrecondition);
     }
 
     /// One address registers a burst of `REGISTER_BURST` times, then is refused (counted as
@@ -546,7 +569,7 @@ mod tests {
         let mut o = orch(None);
         let named = |o: &mut Orchestrator, name: String| {
             o.register(&pb::RegisterRequest {
-                protocol_version: 1,
+                protocol_version: legnav_proto::PROTOCOL_VERSION,
                 name,
                 requested_id: -1,
                 token: String::new(),
@@ -589,7 +612,13 @@ mod tests {
                 ..Default::default()
             })
             .collect();
-        let c = o.report(&pb::EpisodeBatch { protocol_version: 1, actor_id: 0, episodes }).unwrap();
+        let c = o
+            .report(&pb::EpisodeBatch {
+                protocol_version: legnav_proto::PROTOCOL_VERSION,
+                actor_id: 0,
+                episodes,
+            })
+            .unwrap();
         assert!((c.rolling_success - 0.07).abs() < 1e-12);
         let s = o.status(&LearnerSnapshot { weights_version: 5, ..Default::default() });
         let r = s.recent_outcomes.unwrap();
@@ -608,7 +637,12 @@ mod tests {
                 ..Default::default()
             })
             .collect();
-        o.report(&pb::EpisodeBatch { protocol_version: 1, actor_id: 0, episodes: timeouts }).unwrap();
+        o.report(&pb::EpisodeBatch {
+            protocol_version: legnav_proto::PROTOCOL_VERSION,
+            actor_id: 0,
+            episodes: timeouts,
+        })
+        .unwrap();
         // A scenario no curriculum knows is refused (it would label a new metric series).
         let unknown = vec![pb::EpisodeReport {
             outcome: pb::Outcome::Goal as i32,
@@ -616,7 +650,12 @@ mod tests {
             scenario: "x<script>".repeat(40),
             ..Default::default()
         }];
-        o.report(&pb::EpisodeBatch { protocol_version: 1, actor_id: 0, episodes: unknown }).unwrap();
+        o.report(&pb::EpisodeBatch {
+            protocol_version: legnav_proto::PROTOCOL_VERSION,
+            actor_id: 0,
+            episodes: unknown,
+        })
+        .unwrap();
         let s = o.status(&LearnerSnapshot::default());
         assert_eq!(s.rejected_by_reason.get("bad_episode"), Some(&1));
         assert_eq!(s.recent_outcomes.unwrap().episodes, 10, "the refused episode was counted");

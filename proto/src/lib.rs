@@ -11,8 +11,10 @@ pub mod v1 {
 pub mod chunk;
 pub mod rate;
 
-/// Bumped with every incompatible change of the messages' meaning.
-pub const PROTOCOL_VERSION: u32 = 1;
+/// Bumped with every incompatible change of the messages' meaning. 2: `RegisterReply` carries
+/// the run's terminal rewards, which an actor of version 1 would ignore (and so be rewarded
+/// otherwise than the learner's preset says).
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// gRPC message-size limit both ends set (weights blobs are 1–3 MB; chunks of 64 envs × 16
 /// steps are about 1 MB in f32).

@@ -52,7 +52,7 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     )?;
     let preset = &opts.preset;
     std::fs::create_dir_all(&opts.run_dir).doing(|| format!("creating {}", opts.run_dir.display()))?;
-    let sim = SimConfig::profile(&preset.sim.profile)?;
+    let sim = preset.sim.sim_config().map_err(ServiceError::Run)?;
     let run = RunDir::new(&opts.run_dir);
     for (path, text) in [(run.config(), preset.to_toml()), (run.sim_config(), sim.to_toml_string())] {
         write_file(&path, text.as_bytes())?;
@@ -60,12 +60,14 @@ pub fn run_learner(opts: LearnerOptions) -> Result<()> {
     let run_id = run.run_id();
     // The orchestrator lives in this process unless one elsewhere is named.
     let embedded = opts.orchestrator.is_none().then(|| {
-        Arc::new(Mutex::new(Orchestrator::new(
+        let mut orchestrator = Orchestrator::new(
             run_id.clone(),
             preset.seed,
             opts.token.clone(),
             Curriculum::new(preset.curriculum_config()),
-        )))
+        );
+        orchestrator.terminal_rewards = preset.sim.terminal_rewards_message();
+        Arc::new(Mutex::new(orchestrator))
     });
     let _ = std::fs::remove_file(RunDir::new(&opts.run_dir).metrics_addr());
     let dashboard = crate::live_dashboard::DashboardState::new();

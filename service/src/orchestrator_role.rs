@@ -10,7 +10,6 @@ use crate::{Doing, Result, ServiceError, write_file};
 use legnav_orchestrator::{Curriculum, LearnerSnapshot, Orchestrator, OrchestratorService};
 use legnav_policy::run_dir::RunDir;
 use legnav_proto::v1 as pb;
-use legnav_sim::SimConfig;
 use tracing::info;
 
 use crate::grpc_server::{SERVING, grpc_server, serving};
@@ -46,13 +45,14 @@ pub fn run_orchestrator(opts: OrchestratorOptions) -> Result<()> {
     let preset = opts.preset;
     std::fs::create_dir_all(&opts.run_dir).doing(|| format!("creating {}", opts.run_dir.display()))?;
     write_file(&RunDir::new(&opts.run_dir).config(), preset.to_toml().as_bytes())?;
-    let sim = SimConfig::profile(&preset.sim.profile)?;
+    let sim = preset.sim.sim_config().map_err(ServiceError::Run)?;
     let mut orchestrator = Orchestrator::new(
         RunDir::new(&opts.run_dir).run_id(),
         preset.seed,
         opts.token.clone(),
         Curriculum::new(preset.curriculum_config()),
     );
+    orchestrator.terminal_rewards = preset.sim.terminal_rewards_message();
     let state_file = RunDir::new(&opts.run_dir).orchestrator_state();
     let saved_state = match std::fs::read_to_string(&state_file) {
         Ok(text) => Some(text),

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use legnav_orchestrator::curriculum::{CurriculumConfig, CurriculumSettings};
 use legnav_policy::run_dir::RunDir;
+use legnav_sim::config::TerminalRewardOverrides;
 use serde::{Deserialize, Serialize};
 
 use legnav_policy::offpolicy::{OffPolicy, OffPolicyConfig};
@@ -77,10 +78,36 @@ pub struct SimSection {
     pub envs: usize,
     pub max_goal_distance: f32,
     pub ghost_probability: f32,
+    /// Terminal rewards set over the profile's for training (`[sim.terminal_rewards]`, e.g.
+    /// `passive = -9.0`); actors are handed them when they register.
+    #[serde(default, skip_serializing_if = "TerminalRewardOverrides::is_empty")]
+    pub terminal_rewards: TerminalRewardOverrides,
 }
 
 impl SimSection {
+    /// The simulator configuration the run's environments step: the profile with
+    /// `terminal_rewards` set over it.
+    pub fn sim_config(&self) -> Result<legnav_sim::SimConfig, String> {
+        legnav_sim::SimConfig::profile(&self.profile)
+            .and_then(|sim| sim.with_terminal_rewards(&self.terminal_rewards))
+            .map_err(|e| format!("sim: {e}"))
+    }
+
+    /// `terminal_rewards` as registering actors are handed them (none when it sets nothing).
+    pub fn terminal_rewards_message(&self) -> Option<legnav_proto::v1::TerminalRewards> {
+        let t = &self.terminal_rewards;
+        (!t.is_empty()).then_some(legnav_proto::v1::TerminalRewards {
+            goal: t.goal,
+            obstacle: t.obstacle,
+            wall: t.wall,
+            active: t.active,
+            passive: t.passive,
+            timeout: t.timeout,
+        })
+    }
+
     pub fn validate(&self) -> Result<(), String> {
+        self.terminal_rewards.validate().map_err(|e| format!("sim: {e}"))?;
         if self.envs == 0 {
             return Err("sim.envs must be at least 1".into());
         }
@@ -583,5 +610,37 @@ mod tests {
         );
         let e = TrainPreset::from_toml(&limited("-1.0"), "goal6.toml").unwrap_err().to_string();
         assert!(e.contains("goal6.toml") && e.contains("curriculum.goal_distance_limit -1"), "{e}");
+    }
+
+    /// `[sim.terminal_rewards]` sets the run's rewards over the profile's (the environments the
+    /// learner's process steps and what actors are handed), is written back with the resolved
+    /// preset, and a bad one is refused by name before a run starts.
+    #[test]
+    fn terminal_rewards_reach_the_environments_and_the_actors() {
+        let shipped = include_str!("../presets/sac-2core-shipped.toml");
+        let with = |table: &str| {
+            shipped.replace("ghost_probability = 0.5\n", &format!("ghost_probability = 0.5\n{table}\n"))
+        };
+        let preset =
+            TrainPreset::from_toml(&with("terminal_rewards = { passive = -9.0 }"), "p9.toml").unwrap();
+        let sim = preset.sim.sim_config().unwrap();
+        let t = &sim.reward.terminal;
+        assert_eq!((t.passive, t.timeout, t.active), (-9.0, -9.0, -50.0));
+        let message = preset.sim.terminal_rewards_message().unwrap();
+        assert_eq!((message.passive, message.timeout), (Some(-9.0), None));
+        let again = TrainPreset::from_toml(&preset.to_toml(), "resolved").unwrap();
+        assert_eq!(again.sim.terminal_rewards, preset.sim.terminal_rewards);
+
+        let plain = TrainPreset::from_toml(shipped, "p").unwrap();
+        assert_eq!(plain.sim.terminal_rewards_message(), None);
+        assert_eq!(plain.sim.sim_config().unwrap(), legnav_sim::SimConfig::profile("paper-goal-4m").unwrap());
+        assert!(!plain.to_toml().contains("terminal_rewards"), "nothing is written for no overrides");
+
+        let e =
+            TrainPreset::from_toml(&with("terminal_rewards = { pasive = -9.0 }"), "typo.toml").unwrap_err();
+        assert!(e.to_string().contains("typo.toml") && e.to_string().contains("pasive"), "{e}");
+        let e =
+            TrainPreset::from_toml(&with("terminal_rewards = { passive = -1e9 }"), "big.toml").unwrap_err();
+        assert!(e.to_string().contains("terminal_rewards.passive"), "{e}");
     }
 }

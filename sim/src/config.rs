@@ -291,6 +291,84 @@ pub struct TerminalRewards {
     pub timeout: f32,
 }
 
+/// Terminal rewards a training run sets over its profile's (a preset's `[sim.terminal_rewards]`):
+/// each value given replaces the profile's, the others stay. Training only: the evaluation
+/// scores outcomes, not rewards, so a policy trained under them is measured as any other.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TerminalRewardOverrides {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal: Option<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obstacle: Option<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wall: Option<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub active: Option<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub passive: Option<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub timeout: Option<f32>,
+}
+
+/// The largest terminal reward magnitude an override may set: the profiles' are at most 50,
+/// and a value far beyond it would swamp the dense terms (and the critic's scale).
+pub const MAX_TERMINAL_REWARD: f32 = 1000.0;
+
+impl TerminalRewardOverrides {
+    pub fn is_empty(&self) -> bool {
+        self.fields().iter().all(|(_, v)| v.is_none())
+    }
+
+    fn fields(&self) -> [(&'static str, Option<f32>); 6] {
+        [
+            ("goal", self.goal),
+            ("obstacle", self.obstacle),
+            ("wall", self.wall),
+            ("active", self.active),
+            ("passive", self.passive),
+            ("timeout", self.timeout),
+        ]
+    }
+
+    /// Every value given is a finite number within ±[`MAX_TERMINAL_REWARD`]; the error names
+    /// the first that is not.
+    pub fn validate(&self) -> Result<(), SimError> {
+        for (name, value) in self.fields() {
+            if let Some(v) = value
+                && !(v.is_finite() && v.abs() <= MAX_TERMINAL_REWARD)
+            {
+                return Err(SimError::Config(format!(
+                    "terminal_rewards.{name} must be a finite number within ±{MAX_TERMINAL_REWARD} (got {v})"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl SimConfig {
+    /// This configuration with `overrides` set over its terminal rewards (checked first).
+    pub fn with_terminal_rewards(mut self, overrides: &TerminalRewardOverrides) -> Result<Self, SimError> {
+        overrides.validate()?;
+        let t = &mut self.reward.terminal;
+        let o = overrides;
+        for (slot, value) in [
+            (&mut t.goal, o.goal),
+            (&mut t.obstacle, o.obstacle),
+            (&mut t.wall, o.wall),
+            (&mut t.active, o.active),
+            (&mut t.passive, o.passive),
+            (&mut t.timeout, o.timeout),
+        ] {
+            if let Some(v) = value {
+                *slot = v;
+            }
+        }
+        Ok(self)
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RewardConfig {
@@ -499,6 +577,32 @@ impl SimConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn terminal_reward_overrides_replace_only_the_values_given() {
+        let o = TerminalRewardOverrides { passive: Some(-9.0), goal: Some(25.0), ..Default::default() };
+        let c = SimConfig::profile("paper-goal-4m").unwrap().with_terminal_rewards(&o).unwrap();
+        assert_eq!(
+            c.reward.terminal,
+            TerminalRewards {
+                goal: 25.0,
+                obstacle: -30.0,
+                wall: -30.0,
+                active: -50.0,
+                passive: -9.0,
+                timeout: -9.0
+            }
+        );
+        assert!(TerminalRewardOverrides::default().is_empty() && !o.is_empty());
+        let parsed: TerminalRewardOverrides = toml::from_str("passive = -9.0").unwrap();
+        assert_eq!(parsed, TerminalRewardOverrides { passive: Some(-9.0), ..Default::default() });
+        assert!(toml::from_str::<TerminalRewardOverrides>("pasive = -9.0").is_err());
+        for bad in [f32::NAN, f32::INFINITY, -1000.5] {
+            let o = TerminalRewardOverrides { timeout: Some(bad), ..Default::default() };
+            let e = SimConfig::profile("paper").unwrap().with_terminal_rewards(&o).unwrap_err();
+            assert!(e.to_string().contains("terminal_rewards.timeout"), "{e}");
+        }
+    }
 
     /// Pins every value of the `paper` profile (paper Tables 3–4; docs/model.md).
     #[test]

@@ -10,7 +10,7 @@ use anyhow::{Context, Result, bail};
 use legnav_policy::offpolicy::OffPolicy;
 use legnav_policy::trainer::OffPolicyTrainer;
 use legnav_service::preset::TrainPreset;
-use legnav_sim::{SimConfig, SimModel, VecEnv};
+use legnav_sim::{SimModel, VecEnv};
 use legnav_transport::TransportKind;
 use serde::Serialize;
 
@@ -59,7 +59,7 @@ impl Window {
 
 /// The single-process loop with `envs` environments, timed for `seconds` after its warm-up.
 fn single_process(preset: &TrainPreset, envs: usize, seconds: f64) -> Result<Window> {
-    let sim = SimConfig::profile(&preset.sim.profile)?;
+    let sim = preset.sim.sim_config().map_err(anyhow::Error::msg)?;
     let learner = OffPolicy::new(preset.learner.clone(), sim.observation_len(), 2, preset.seed)
         .map_err(|e| anyhow::anyhow!("learner config: {e}"))?;
     let mut trainer = OffPolicyTrainer::like_service(learner, preset.seed, preset.run.replay_capacity);

@@ -13,7 +13,7 @@ use anyhow::{Context, Result};
 use legnav_policy::run_dir::RunDir;
 use legnav_policy::trainer::OffPolicyTrainer;
 use legnav_service::preset::TrainPreset;
-use legnav_sim::{SimConfig, VecEnv};
+use legnav_sim::VecEnv;
 use serde::Serialize;
 use tracing::info;
 
@@ -86,7 +86,7 @@ pub fn run(opts: &TrainOptions) -> Result<()> {
             (preset.clone(), dir, trainer)
         }
     };
-    let sim = SimConfig::profile(&preset.sim.profile)?;
+    let sim = preset.sim.sim_config().map_err(anyhow::Error::msg)?;
     let mut progress_file = prepare_run_dir(&run_dir, &preset.to_toml(), &sim)?;
 
     let model = legnav_sim::SimModel::new(sim.clone())?;

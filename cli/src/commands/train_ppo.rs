@@ -120,7 +120,7 @@ pub fn run(opts: &TrainOptions, fresh: Option<PpoPreset>) -> Result<()> {
     // Whole rollouts: the budget is rounded up to the next one.
     let rollout = preset.rollout_env_steps();
     let total = preset.run.total_env_steps.div_ceil(rollout) * rollout;
-    let sim = SimConfig::profile(&preset.sim.profile)?;
+    let sim = preset.sim.sim_config().map_err(anyhow::Error::msg)?;
     let mut progress_file = prepare_run_dir(&run_dir, &preset.to_toml(), &sim)?;
 
     let model = legnav_sim::SimModel::new(sim)?;
