@@ -262,11 +262,12 @@ pub fn is_ready() -> bool {
 /// Runs until `max_env_steps` or until the learner is gone for longer than the timeout.
 pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    // A profile this binary does not know fails before anything is sent to the learner.
+    let profile = SimConfig::profile(&cfg.profile)?;
     let (mut link, reply) = Link::open(cfg, &rt)?;
     // The run's rewards come with the registration, so that the preset, not each actor's
     // command line, says how every actor is rewarded.
-    let sim = SimConfig::profile(&cfg.profile)?
-        .with_terminal_rewards(&terminal_rewards_from(reply.terminal_rewards.as_ref()))?;
+    let sim = profile.with_terminal_rewards(&terminal_rewards_from(reply.terminal_rewards.as_ref()))?;
     let model = SimModel::new(sim.clone())?;
     let layout = Layout {
         observation_len: sim.observation_len(),
