@@ -12,7 +12,7 @@ use legnav_proto::chunk::{ChunkBuilder, Layout};
 use legnav_proto::v1 as pb;
 use legnav_proto::v1::orchestrator_client::OrchestratorClient;
 use legnav_sim::batch::BatchEnv;
-use legnav_sim::config::TerminalRewardOverrides;
+use legnav_sim::config::{TerminalRewardOverrides, TerminalRewards};
 use legnav_sim::reward::Outcome;
 use legnav_sim::{EpisodeSettings, SimConfig, SimModel, VecEnv};
 use legnav_transport::auth::Credentials;
@@ -38,6 +38,12 @@ pub enum ActorError {
     NoSharedMemory,
     #[error("runtime: {0}")]
     Runtime(#[from] std::io::Error),
+    #[error(
+        "the run's terminal rewards changed while this actor was reconnecting (it registered under \
+         {was:?}, the learner now hands out {now:?}); restart the actor to build its environments \
+         with the new ones"
+    )]
+    TerminalRewardsChanged { was: Box<TerminalRewards>, now: Box<TerminalRewards> },
 }
 
 #[derive(Clone, Debug)]
@@ -136,26 +142,38 @@ struct Link<'a> {
     id: u32,
     orchestrator: OrchestratorClient<AuthChannel>,
     data: Box<dyn DataPlane>,
+    /// The actor's profile, to read each registration's terminal rewards against.
+    profile: &'a SimConfig,
+    /// The terminal rewards the environments were built with, from the first registration.
+    terminal_rewards: TerminalRewards,
 }
 
 impl<'a> Link<'a> {
-    /// Registers (under the requested id, if any) and opens the data plane.
+    /// Registers (under the requested id, if any) and opens the data plane; also returns the
+    /// simulator configuration the registration sets (the profile under the run's rewards).
     fn open(
         cfg: &'a ActorConfig,
         rt: &'a tokio::runtime::Runtime,
-    ) -> Result<(Self, pb::RegisterReply), ActorError> {
+        profile: &'a SimConfig,
+    ) -> Result<(Self, pb::RegisterReply, SimConfig), ActorError> {
         let mut orchestrator = rt.block_on(orchestrator_client(cfg, cfg.connect_timeout))?;
         let reply = register(rt, cfg, &mut orchestrator, cfg.requested_id)?;
+        let sim = rewarded(profile, &reply)?;
         let data = data_plane(cfg, rt, reply.actor_id, &reply, cfg.connect_timeout)?;
-        Ok((Self { cfg, rt, id: reply.actor_id, orchestrator, data }, reply))
+        let terminal_rewards = sim.reward.terminal.clone();
+        let link = Self { cfg, rt, id: reply.actor_id, orchestrator, data, profile, terminal_rewards };
+        Ok((link, reply, sim))
     }
 
     /// Connects, registers under this actor's id and opens the data plane, waiting for the
-    /// learner until `deadline`.
+    /// learner until `deadline`. A learner that now hands out other terminal rewards (its
+    /// preset edited before a restart) is refused: the environments keep the rewards they
+    /// were built with, and their transitions would silently train the run on the old ones.
     fn reconnect(&mut self, deadline: Instant) -> Result<(), ActorError> {
         let left = || deadline.saturating_duration_since(Instant::now());
         let mut orchestrator = self.rt.block_on(orchestrator_client(self.cfg, left()))?;
         let reply = register(self.rt, self.cfg, &mut orchestrator, Some(self.id))?;
+        same_terminal_rewards(&self.terminal_rewards, &rewarded(self.profile, &reply)?.reward.terminal)?;
         self.data = data_plane(self.cfg, self.rt, self.id, &reply, left())?;
         self.orchestrator = orchestrator;
         Ok(())
@@ -243,6 +261,20 @@ fn terminal_rewards_from(message: Option<&pb::TerminalRewards>) -> TerminalRewar
     })
 }
 
+/// `profile` under the terminal rewards a registration reply hands out.
+fn rewarded(profile: &SimConfig, reply: &pb::RegisterReply) -> Result<SimConfig, ActorError> {
+    Ok(profile.clone().with_terminal_rewards(&terminal_rewards_from(reply.terminal_rewards.as_ref()))?)
+}
+
+/// The rewards a later registration hands out are those the environments were built with
+/// (by value: an override equal to the profile's own reads the same as none).
+fn same_terminal_rewards(was: &TerminalRewards, now: &TerminalRewards) -> Result<(), ActorError> {
+    if was == now {
+        return Ok(());
+    }
+    Err(ActorError::TerminalRewardsChanged { was: Box::new(was.clone()), now: Box::new(now.clone()) })
+}
+
 fn settings_for(model: &SimModel, c: &pb::CurriculumState) -> Result<EpisodeSettings, ActorError> {
     let names: Vec<&str> = c.unlocked_scenarios.iter().map(String::as_str).collect();
     let names = if names.is_empty() { vec!["random"] } else { names };
@@ -264,10 +296,9 @@ pub fn run(cfg: &ActorConfig) -> Result<u64, ActorError> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     // A profile this binary does not know fails before anything is sent to the learner.
     let profile = SimConfig::profile(&cfg.profile)?;
-    let (mut link, reply) = Link::open(cfg, &rt)?;
     // The run's rewards come with the registration, so that the preset, not each actor's
     // command line, says how every actor is rewarded.
-    let sim = profile.with_terminal_rewards(&terminal_rewards_from(reply.terminal_rewards.as_ref()))?;
+    let (mut link, reply, sim) = Link::open(cfg, &rt, &profile)?;
     let model = SimModel::new(sim.clone())?;
     let layout = Layout {
         observation_len: sim.observation_len(),
@@ -485,6 +516,26 @@ mod tests {
         let hostile = pb::TerminalRewards { goal: Some(f32::NAN), ..Default::default() };
         let refused = paper.with_terminal_rewards(&terminal_rewards_from(Some(&hostile))).unwrap_err();
         assert!(refused.to_string().contains("terminal_rewards.goal"), "{refused}");
+    }
+
+    /// A re-registration is compared by the rewards it sets, not by how its message spells
+    /// them: the profile's own value given as an override is no change, another value is.
+    #[test]
+    fn a_reconnection_refuses_changed_terminal_rewards() {
+        let paper = SimConfig::profile("paper").unwrap();
+        let reply =
+            |t: Option<pb::TerminalRewards>| pb::RegisterReply { terminal_rewards: t, ..Default::default() };
+        let first = rewarded(&paper, &reply(None)).unwrap().reward.terminal;
+        let spelled_out =
+            pb::TerminalRewards { passive: Some(paper.reward.terminal.passive), ..Default::default() };
+        let same = rewarded(&paper, &reply(Some(spelled_out))).unwrap().reward.terminal;
+        assert!(same_terminal_rewards(&first, &same).is_ok());
+        let edited = pb::TerminalRewards { passive: Some(-15.0), ..Default::default() };
+        let now = rewarded(&paper, &reply(Some(edited))).unwrap().reward.terminal;
+        let refused = same_terminal_rewards(&first, &now).unwrap_err();
+        let message = refused.to_string();
+        assert!(message.contains("passive: -15.0") && message.contains("restart the actor"), "{message}");
+        assert!(!is_transient(&refused), "retrying cannot cure it");
     }
 
     #[test]
