@@ -86,7 +86,7 @@ impl Learner for FlakyLearner {
 /// Which calls the orchestrator fails (the n-th, counting from 1) as if the learner (which
 /// embeds it) were restarting, and the terminal rewards it hands out from the second
 /// registration on (a learner restarted under an edited preset).
-#[derive(Clone, Default)]
+#[derive(Default)]
 struct Faults {
     registration: Option<u32>,
     heartbeat: Option<u32>,
